@@ -1,0 +1,41 @@
+"""The demonstration bundle format (``tlfd.demonstration/1``)."""
+
+from backend.demonstrations.bundle import (
+    FORMAT,
+    JOINT_CHANNELS,
+    N_CHANNELS,
+    BundleError,
+    BundleTooLargeError,
+    Demonstration,
+    Event,
+    JointStream,
+    Phrase,
+    SessionInfo,
+    TrialSpan,
+    bundle_to_dict,
+    decode_bundle_bytes,
+    encode_bundle,
+    parse_bundle,
+    read_bundle,
+    write_bundle,
+)
+
+__all__ = [
+    "FORMAT",
+    "JOINT_CHANNELS",
+    "N_CHANNELS",
+    "BundleError",
+    "BundleTooLargeError",
+    "Demonstration",
+    "Event",
+    "JointStream",
+    "Phrase",
+    "SessionInfo",
+    "TrialSpan",
+    "bundle_to_dict",
+    "decode_bundle_bytes",
+    "encode_bundle",
+    "parse_bundle",
+    "read_bundle",
+    "write_bundle",
+]

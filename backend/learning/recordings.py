@@ -1,0 +1,154 @@
+"""What learning reads and what it produces: plain dataclasses over numpy arrays.
+
+This module is the contract between the learning code (segmentation, clustering, policy),
+the evaluation, and the services that load recordings from the store and save models. It
+imports nothing of the database or the web. Learning never sees annotations: a
+:class:`TrialRecording` has no field for them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from backend.demonstrations.bundle import Demonstration, Event, JointStream, Phrase
+
+
+@dataclass(frozen=True)
+class TrialRecording:
+    """Everything the rig captured during one trial (paper eq. 1: j_R, j_C, v_R, v_C, r).
+
+    Joint arrays are the frames of the session's streams that fall in ``[start_s, end_s)``:
+    ``(n, 12)`` float64 in metres, NaN where tracking was lost (not yet interpolated).
+    Phrases and events are those that start inside the trial; times stay session-relative.
+    """
+
+    session_id: str
+    participant: str
+    trial_index: int
+    start_s: float
+    end_s: float
+    robot_joints: np.ndarray
+    robot_t0_s: float
+    robot_rate_hz: float
+    child_joints: np.ndarray
+    child_t0_s: float
+    child_rate_hz: float
+    robot_phrases: tuple[Phrase, ...] = ()
+    child_phrases: tuple[Phrase, ...] = ()
+    events: tuple[Event, ...] = ()
+
+    @property
+    def key(self) -> tuple[str, int]:
+        return (self.session_id, self.trial_index)
+
+    def robot_times_s(self) -> np.ndarray:
+        return self.robot_t0_s + np.arange(len(self.robot_joints)) / self.robot_rate_hz
+
+    def child_times_s(self) -> np.ndarray:
+        return self.child_t0_s + np.arange(len(self.child_joints)) / self.child_rate_hz
+
+
+def _slice(stream: JointStream, start_s: float, end_s: float) -> tuple[np.ndarray, float]:
+    i0, i1 = stream.index_at(start_s), stream.index_at(end_s)
+    return stream.frames[i0:i1], stream.t0 + i0 / stream.rate_hz
+
+
+def trial_recordings(demo: Demonstration) -> list[TrialRecording]:
+    """Split a demonstration into its trials (on ``trial_start`` events), annotations left out."""
+    out = []
+    for span in demo.trials():
+        rj, rt0 = _slice(demo.robot_joints, span.start_s, span.end_s)
+        cj, ct0 = _slice(demo.child_joints, span.start_s, span.end_s)
+        last = span.index == len(demo.trials()) - 1
+
+        def inside(t: float, span=span, last=last) -> bool:
+            return span.start_s <= t < span.end_s or (last and t == span.end_s)
+
+        out.append(
+            TrialRecording(
+                session_id=demo.session.id,
+                participant=demo.session.participant,
+                trial_index=span.index,
+                start_s=span.start_s,
+                end_s=span.end_s,
+                robot_joints=rj,
+                robot_t0_s=rt0,
+                robot_rate_hz=demo.robot_joints.rate_hz,
+                child_joints=cj,
+                child_t0_s=ct0,
+                child_rate_hz=demo.child_joints.rate_hz,
+                robot_phrases=tuple(p for p in demo.robot_phrases if inside(p.start)),
+                child_phrases=tuple(p for p in demo.child_phrases if inside(p.start)),
+                events=tuple(e for e in demo.events if inside(e.t)),
+            )
+        )
+    return out
+
+
+@dataclass(frozen=True)
+class Action:
+    """A segmented robot action: a span of one trial with at most one robot phrase.
+
+    ``joints`` is the robot's joint segment over the span, gaps interpolated, ``(n, 12)``.
+    """
+
+    session_id: str
+    trial_index: int
+    start_s: float
+    end_s: float
+    phrase: str | None
+    joints: np.ndarray = field(repr=False, compare=False)
+    rate_hz: float = 20.0
+
+    @property
+    def trial_key(self) -> tuple[str, int]:
+        return (self.session_id, self.trial_index)
+
+
+PRUNED = -1  # label of an action that clustering dropped (a tiny skill cluster) or a repair deleted
+
+
+@dataclass
+class BehaviorModel:
+    """The learned structure T = {t_i}, t_i = {B_i}: per action, its skill and its behavior.
+
+    ``skill_of_action[i]`` and ``behavior_of_action[i]`` are integer ids (``PRUNED`` for dropped
+    actions); behavior ids are global (unique across skills) and each behavior lies in one
+    skill (``skill_of_behavior``). ``hidden[i]`` marks actions kept for the policy but never
+    performed. ``trial_skill`` maps each trial key to its skill id (``PRUNED`` if dropped).
+    A repair edits a copy of these arrays; the actions themselves never change.
+    """
+
+    actions: list[Action]
+    skill_of_action: np.ndarray
+    behavior_of_action: np.ndarray
+    trial_skill: dict[tuple[str, int], int]
+    hidden: np.ndarray | None = None
+    params: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        n = len(self.actions)
+        self.skill_of_action = np.asarray(self.skill_of_action, dtype=np.int64).reshape(n)
+        self.behavior_of_action = np.asarray(self.behavior_of_action, dtype=np.int64).reshape(n)
+        self.hidden = np.zeros(n, dtype=bool) if self.hidden is None else np.asarray(self.hidden, dtype=bool)
+
+    @property
+    def skill_of_behavior(self) -> dict[int, int]:
+        out: dict[int, int] = {}
+        for s, b in zip(self.skill_of_action.tolist(), self.behavior_of_action.tolist(), strict=True):
+            if b != PRUNED:
+                out[b] = s
+        return out
+
+    def skills(self) -> list[int]:
+        return sorted({int(s) for s in self.skill_of_action if s != PRUNED})
+
+    def behaviors_of_skill(self, skill: int) -> list[int]:
+        return sorted({b for b, s in self.skill_of_behavior.items() if s == skill})
+
+    def actions_of_trial(self, key: tuple[str, int]) -> list[int]:
+        """Indices of the trial's actions in time order."""
+        idx = [i for i, a in enumerate(self.actions) if a.trial_key == key]
+        return sorted(idx, key=lambda i: self.actions[i].start_s)
