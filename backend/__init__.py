@@ -1,0 +1,3 @@
+"""tlfd: the Transparent LfD Console backend."""
+
+__version__ = "0.1.0"

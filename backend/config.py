@@ -16,7 +16,9 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="TLFD_", env_file=".env", extra="ignore")
 
-    data_dir: Path = Field(default=Path("data"), description="Where the SQLite file, caches and exports live.")
+    data_dir: Path = Field(
+        default=Path("data"), description="Where the SQLite file, caches and exports live."
+    )
     database_url: str | None = Field(
         default=None,
         validation_alias=AliasChoices("DATABASE_URL", "TLFD_DATABASE_URL"),
@@ -28,8 +30,12 @@ class Settings(BaseSettings):
     )
     host: str = "127.0.0.1"
     port: int = 8000
-    max_upload_bytes: int = Field(default=256 * 1024 * 1024, description="Largest bundle accepted (bytes, after gzip).")
-    local_user: str = Field(default="local", description="Who the audit trail names until roles exist.")
+    max_upload_bytes: int = Field(
+        default=256 * 1024 * 1024, description="Largest bundle accepted (bytes, after gzip)."
+    )
+    local_user: str = Field(
+        default="local", description="Who the audit trail names until roles exist."
+    )
 
     @property
     def resolved_database_url(self) -> str:

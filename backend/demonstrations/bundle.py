@@ -105,9 +105,13 @@ class JointStream:
         return cls(0.0, rate_hz, np.zeros((0, N_CHANNELS)), np.zeros(0, dtype=bool))
 
     @classmethod
-    def from_array(cls, frames: np.ndarray, *, t0: float = 0.0, rate_hz: float = 20.0) -> JointStream:
+    def from_array(
+        cls, frames: np.ndarray, *, t0: float = 0.0, rate_hz: float = 20.0
+    ) -> JointStream:
         frames = np.asarray(frames, dtype=np.float64).reshape(-1, N_CHANNELS)
-        return cls(t0, rate_hz, frames, np.isnan(frames).all(axis=1) if len(frames) else np.zeros(0, bool))
+        return cls(
+            t0, rate_hz, frames, np.isnan(frames).all(axis=1) if len(frames) else np.zeros(0, bool)
+        )
 
 
 @dataclass(frozen=True)
@@ -174,7 +178,9 @@ def _number(obj: dict[str, Any], key: str, path: str, *, optional: bool = False)
     return float(v)
 
 
-def _string(obj: dict[str, Any], key: str, path: str, *, optional: bool = False, non_empty: bool = False) -> str | None:
+def _string(
+    obj: dict[str, Any], key: str, path: str, *, optional: bool = False, non_empty: bool = False
+) -> str | None:
     if key not in obj or obj[key] is None:
         if optional:
             return None
@@ -235,7 +241,9 @@ def _joint_stream(raw: Any, path: str) -> JointStream:
             if v is None:
                 continue
             if not _is_number(v):
-                raise BundleError(f"{path}.frames[{i}][{j}]", f"expected a number or null, got {_kind(v)}")
+                raise BundleError(
+                    f"{path}.frames[{i}][{j}]", f"expected a number or null, got {_kind(v)}"
+                )
             frames[i, j] = v
     return JointStream(t0, rate, frames, lost)
 
@@ -265,12 +273,17 @@ def _events(raw: Any, path: str) -> list[Event]:
         kind = _string(obj, "type", p, non_empty=True)
         assert kind is not None
         if out and t < out[-1].t:
-            raise BundleError(f"{p}.t", f"{t:g} is earlier than the event before it ({out[-1].t:g}); events must be in time order")
+            raise BundleError(
+                f"{p}.t",
+                f"{t:g} is earlier than the event before it ({out[-1].t:g}); events must be in time order",
+            )
         value = obj.get("value")
         if kind == "prompt_level" and not (type(value) is int and 1 <= value <= 4):
             raise BundleError(f"{p}.value", f"prompt_level must be an integer 1-4, got {value!r}")
         if kind == "reward" and not isinstance(value, str):
-            raise BundleError(f"{p}.value", f"reward must name the reward as a string, got {_kind(value)}")
+            raise BundleError(
+                f"{p}.value", f"reward must name the reward as a string, got {_kind(value)}"
+            )
         extra = {k: v for k, v in obj.items() if k not in ("t", "type", "value")}
         out.append(Event(t, kind, value, "value" in obj, extra))
     return out
@@ -282,7 +295,9 @@ def _annotations(raw: Any, path: str) -> dict[str, Any]:
         p = f"{path}.trials[{i}]"
         tro = _object(tr, p)
         if type(tro.get("index")) is not int or tro["index"] < 0:
-            raise BundleError(f"{p}.index", f"expected a non-negative integer, got {_kind(tro.get('index'))}")
+            raise BundleError(
+                f"{p}.index", f"expected a non-negative integer, got {_kind(tro.get('index'))}"
+            )
         _string(tro, "skill", p)
         resp = _string(tro, "response", p, optional=True)
         if resp is not None and resp not in ("verbal", "gestural"):
@@ -312,11 +327,18 @@ def parse_bundle(doc: Any) -> Demonstration:
         wizard=_string(s, "wizard", "session", non_empty=True) or "",
         recorded_at=_string(s, "recorded_at", "session", optional=True),
         notes=_string(s, "notes", "session", optional=True) or "",
-        extra={k: v for k, v in s.items() if k not in ("id", "participant", "wizard", "recorded_at", "notes")},
+        extra={
+            k: v
+            for k, v in s.items()
+            if k not in ("id", "participant", "wizard", "recorded_at", "notes")
+        },
     )
     channels = _array(root.get("joint_channels"), "joint_channels")
     if tuple(channels) != JOINT_CHANNELS:
-        raise BundleError("joint_channels", f"expected exactly {list(JOINT_CHANNELS)} in that order, got {channels}")
+        raise BundleError(
+            "joint_channels",
+            f"expected exactly {list(JOINT_CHANNELS)} in that order, got {channels}",
+        )
     for key in ("robot_joints", "child_joints", "robot_phrases", "child_phrases", "events"):
         if key not in root:
             raise BundleError(key, "required field is missing")
@@ -344,13 +366,17 @@ def decode_bundle_bytes(data: bytes, *, max_bytes: int | None = None) -> Demonst
     if data[:2] == GZIP_MAGIC:
         data = _gunzip_limited(data, max_bytes)
     elif max_bytes is not None and len(data) > max_bytes:
-        raise BundleTooLargeError("", f"bundle is {len(data)} bytes, more than the limit of {max_bytes}")
+        raise BundleTooLargeError(
+            "", f"bundle is {len(data)} bytes, more than the limit of {max_bytes}"
+        )
     try:
         doc = json.loads(data, parse_constant=_refuse_constant)
     except UnicodeDecodeError as exc:
         raise BundleError("", f"not UTF-8 text: {exc}") from None
     except json.JSONDecodeError as exc:
-        raise BundleError("", f"not valid JSON: {exc.msg} at line {exc.lineno} column {exc.colno}") from None
+        raise BundleError(
+            "", f"not valid JSON: {exc.msg} at line {exc.lineno} column {exc.colno}"
+        ) from None
     return parse_bundle(doc)
 
 
@@ -364,7 +390,9 @@ def _gunzip_limited(data: bytes, max_bytes: int | None) -> bytes:
         while True:
             out.write(buf)
             if max_bytes is not None and out.tell() > max_bytes:
-                raise BundleTooLargeError("", f"decompressed bundle exceeds the limit of {max_bytes} bytes")
+                raise BundleTooLargeError(
+                    "", f"decompressed bundle exceeds the limit of {max_bytes} bytes"
+                )
             if not d.unconsumed_tail:
                 break
             buf = d.decompress(d.unconsumed_tail, chunk)
@@ -378,7 +406,9 @@ def read_bundle(path: str | Path, *, max_bytes: int | None = None) -> Demonstrat
     """Read a ``.json`` or ``.json.gz`` bundle file."""
     path = Path(path)
     if max_bytes is not None and path.stat().st_size > max_bytes:
-        raise BundleTooLargeError("", f"{path} is {path.stat().st_size} bytes, more than the limit of {max_bytes}")
+        raise BundleTooLargeError(
+            "", f"{path} is {path.stat().st_size} bytes, more than the limit of {max_bytes}"
+        )
     return decode_bundle_bytes(path.read_bytes(), max_bytes=max_bytes)
 
 

@@ -132,12 +132,16 @@ class BehaviorModel:
         n = len(self.actions)
         self.skill_of_action = np.asarray(self.skill_of_action, dtype=np.int64).reshape(n)
         self.behavior_of_action = np.asarray(self.behavior_of_action, dtype=np.int64).reshape(n)
-        self.hidden = np.zeros(n, dtype=bool) if self.hidden is None else np.asarray(self.hidden, dtype=bool)
+        self.hidden = (
+            np.zeros(n, dtype=bool) if self.hidden is None else np.asarray(self.hidden, dtype=bool)
+        )
 
     @property
     def skill_of_behavior(self) -> dict[int, int]:
         out: dict[int, int] = {}
-        for s, b in zip(self.skill_of_action.tolist(), self.behavior_of_action.tolist(), strict=True):
+        for s, b in zip(
+            self.skill_of_action.tolist(), self.behavior_of_action.tolist(), strict=True
+        ):
             if b != PRUNED:
                 out[b] = s
         return out

@@ -1,0 +1,42 @@
+"""The FastAPI application: REST API under /api/v1, OpenAPI docs at /docs, the console pages."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from fastapi import FastAPI
+from fastapi.responses import FileResponse
+from fastapi.staticfiles import StaticFiles
+
+from backend import __version__
+from backend.api.errors import ApiError, api_error_handler
+from backend.api.routes import health, sessions
+from backend.config import Settings, get_settings
+
+FRONTEND_DIR = Path(__file__).resolve().parents[2] / "frontend"
+PAGES = ("repair", "console", "sessions")
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """Build the app. The schema must already be migrated (``tlfd serve`` runs ``alembic upgrade``)."""
+    settings = settings or get_settings()
+    app = FastAPI(
+        title="Transparent LfD Console",
+        version=__version__,
+        description="Stores Wizard-of-Oz DTT demonstrations, learns skills/behaviors/actions from them, "
+        "and serves transparent KNN suggestions with their neighbor evidence.",
+    )
+    app.state.settings = settings
+    app.add_exception_handler(ApiError, api_error_handler)
+    app.include_router(health.router, prefix="/api/v1")
+    app.include_router(sessions.router)
+
+    app.mount("/static", StaticFiles(directory=FRONTEND_DIR), name="static")
+
+    @app.get("/", include_in_schema=False)
+    def index() -> FileResponse:
+        return FileResponse(FRONTEND_DIR / "index.html")
+
+    for page in PAGES:
+        app.add_api_route(f"/{page}", index, include_in_schema=False, methods=["GET"])
+    return app

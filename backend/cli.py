@@ -1,0 +1,325 @@
+"""``tlfd``: the command line. Every command calls the same service functions as the REST API.
+
+With ``--json`` a command prints only JSON on standard output; progress and messages go to
+standard error. A command that fails prints what is wrong and where, and exits non-zero.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from collections.abc import Callable, Sequence
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+from backend.config import Settings, get_settings
+
+EXIT_OK, EXIT_ERROR, EXIT_USAGE = 0, 1, 2
+
+
+class CliError(Exception):
+    """An error the user can act on: printed as one line, exit status 1."""
+
+
+def _out(args: argparse.Namespace, payload: Any, text: Callable[[], str] | str) -> None:
+    if args.json:
+        json.dump(payload, sys.stdout, indent=2, default=str)
+        sys.stdout.write("\n")
+    else:
+        print(text() if callable(text) else text)
+
+
+def _note(msg: str) -> None:
+    print(msg, file=sys.stderr)
+
+
+def _progress(total: int, desc: str):  # type: ignore[no-untyped-def]
+    from tqdm import tqdm
+
+    return tqdm(
+        total=total,
+        desc=desc,
+        file=sys.stderr,
+        unit="session",
+        disable=total <= 1 and not sys.stderr.isatty(),
+    )
+
+
+def _migrate(settings: Settings) -> None:
+    from backend.db.migrate import upgrade_to_head
+
+    upgrade_to_head(settings)
+
+
+# --------------------------------------------------------------------------- sessions
+
+
+def cmd_import(args: argparse.Namespace, settings: Settings) -> int:
+    from backend.db.session import session_scope
+    from backend.demonstrations import BundleError, read_bundle
+    from backend.services.sessions import import_demonstrations
+
+    _migrate(settings)
+    demos = []
+    # Validate every file before storing any: one invocation is all or nothing.
+    with _progress(len(args.files), "validate") as bar:
+        for f in args.files:
+            try:
+                demos.append(read_bundle(f, max_bytes=settings.max_upload_bytes))
+            except FileNotFoundError:
+                raise CliError(f"{f}: no such file") from None
+            except BundleError as exc:
+                raise CliError(f"{f}: {exc}") from None
+            bar.update()
+    ids = [d.session.id for d in demos]
+    dupes = sorted({i for i in ids if ids.count(i) > 1})
+    if dupes:
+        raise CliError(f"the same session id appears in more than one file: {', '.join(dupes)}")
+    with session_scope(settings) as db:
+        stored = import_demonstrations(db, demos, replace=args.replace, actor=settings.local_user)
+    rows = [asdict(s) for s in stored]
+    _out(
+        args, rows, lambda: "\n".join(f"imported {r['id']} ({r['n_trials']} trials)" for r in rows)
+    )
+    return EXIT_OK
+
+
+def cmd_list(args: argparse.Namespace, settings: Settings) -> int:
+    from backend.db.session import session_scope
+    from backend.services.sessions import list_sessions
+
+    _migrate(settings)
+    with session_scope(settings) as db:
+        rows = [asdict(s) for s in list_sessions(db, participant=args.participant)]
+
+    def table() -> str:
+        if not rows:
+            return "no sessions stored (tlfd import FILE, or tlfd demo)"
+        head = (
+            f"{'session':<16} {'participant':<12} {'wizard':<8} {'trials':>6} {'min':>6} annotated"
+        )
+        lines = [head] + [
+            f"{r['id']:<16} {r['participant']:<12} {r['wizard']:<8} {r['n_trials']:>6} "
+            f"{r['duration_s'] / 60:>6.1f} {'yes' if r['has_annotations'] else 'no'}"
+            for r in rows
+        ]
+        return "\n".join(lines)
+
+    _out(args, rows, table)
+    return EXIT_OK
+
+
+def cmd_export(args: argparse.Namespace, settings: Settings) -> int:
+    from backend.db.session import session_scope
+    from backend.demonstrations import encode_bundle, write_bundle
+    from backend.services.sessions import load_demonstration, session_ids
+
+    _migrate(settings)
+    with session_scope(settings) as db:
+        keys = session_ids(db) if args.all else args.sessions
+        if not keys:
+            raise CliError("name the sessions to export, or pass --all")
+        if args.out is None:
+            if len(keys) != 1:
+                raise CliError("exporting several sessions needs --out DIR")
+            demo = load_demonstration(db, keys[0], include_annotations=not args.no_annotations)
+            sys.stdout.buffer.write(encode_bundle(demo))
+            sys.stdout.buffer.write(b"\n")
+            return EXIT_OK
+        out = Path(args.out)
+        single_file = len(keys) == 1 and out.name.endswith((".json", ".json.gz"))
+        written = []
+        with _progress(len(keys), "export") as bar:
+            for key in keys:
+                demo = load_demonstration(db, key, include_annotations=not args.no_annotations)
+                target = out if single_file else out / f"{key}.json{'.gz' if args.gzip else ''}"
+                written.append(str(write_bundle(demo, target)))
+                bar.update()
+    _out(args, written, lambda: "\n".join(f"wrote {w}" for w in written))
+    return EXIT_OK
+
+
+def cmd_delete(args: argparse.Namespace, settings: Settings) -> int:
+    from backend.db.session import session_scope
+    from backend.services.sessions import delete_session
+
+    _migrate(settings)
+    with session_scope(settings) as db:
+        for key in args.sessions:
+            delete_session(db, key, actor=settings.local_user)
+    _out(args, {"deleted": args.sessions}, f"deleted {', '.join(args.sessions)}")
+    return EXIT_OK
+
+
+def cmd_simulate(args: argparse.Namespace, settings: Settings) -> int:
+    from backend.simulation import simulate_dataset, write_dataset
+
+    demos = simulate_dataset(
+        n_participants=args.participants,
+        n_sessions=args.sessions,
+        n_trials=args.trials,
+        random_state=args.seed,
+    )
+    paths = [str(p) for p in write_dataset(Path(args.out), demos, gzip=args.gzip)]
+    _out(args, paths, lambda: f"wrote {len(paths)} sessions to {args.out}")
+    return EXIT_OK
+
+
+def ensure_bundled_dataset(settings: Settings, *, random_state: int = 0) -> int:
+    """Import the bundled simulated dataset (paper-sized, seeded) unless sessions are stored."""
+    from backend.db.session import session_scope
+    from backend.services.sessions import import_demonstrations, session_ids
+    from backend.simulation import simulate_dataset
+
+    with session_scope(settings) as db:
+        if session_ids(db):
+            return 0
+        _note(
+            "importing the bundled simulated dataset (4 participants x 4 sessions x 9 trials) ..."
+        )
+        demos = simulate_dataset(random_state=random_state)
+        import_demonstrations(db, demos, actor=settings.local_user)
+        return len(demos)
+
+
+# --------------------------------------------------------------------------- service
+
+
+def cmd_migrate(args: argparse.Namespace, settings: Settings) -> int:
+    _migrate(settings)
+    _out(
+        args,
+        {"database": settings.resolved_database_url, "status": "at head"},
+        "database schema is at head",
+    )
+    return EXIT_OK
+
+
+def _serve(settings: Settings) -> None:
+    import uvicorn
+
+    from backend.api.main import create_app
+
+    _note(
+        f"console: http://{settings.host}:{settings.port}/   API docs: http://{settings.host}:{settings.port}/docs"
+    )
+    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level="warning")
+
+
+def cmd_serve(args: argparse.Namespace, settings: Settings) -> int:
+    settings = settings.model_copy(
+        update={"host": args.host or settings.host, "port": args.port or settings.port}
+    )
+    _migrate(settings)
+    _serve(settings)
+    return EXIT_OK
+
+
+def cmd_demo(args: argparse.Namespace, settings: Settings) -> int:
+    settings = settings.model_copy(
+        update={"host": args.host or settings.host, "port": args.port or settings.port}
+    )
+    _migrate(settings)
+    n = ensure_bundled_dataset(settings)
+    if n:
+        _note(f"imported {n} simulated sessions into {settings.resolved_database_url}")
+    print(f"Transparent LfD Console: http://{settings.host}:{settings.port}/", flush=True)
+    _serve(settings)
+    return EXIT_OK
+
+
+# --------------------------------------------------------------------------- parser
+
+
+def build_parser() -> argparse.ArgumentParser:
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument(
+        "--json", action="store_true", help="print only JSON on stdout (progress on stderr)"
+    )
+    common.add_argument(
+        "--data-dir", help="where the SQLite store lives (default: ./data or TLFD_DATA_DIR)"
+    )
+
+    p = argparse.ArgumentParser(
+        prog="tlfd", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    s = sub.add_parser(
+        "import", parents=[common], help="store demonstration bundles (.json / .json.gz)"
+    )
+    s.add_argument("files", nargs="+", metavar="FILE")
+    s.add_argument(
+        "--replace", action="store_true", help="overwrite stored sessions with the same id"
+    )
+    s.set_defaults(func=cmd_import)
+
+    s = sub.add_parser("list", parents=[common], help="list stored sessions")
+    s.add_argument("--participant", help="only this participant's sessions")
+    s.set_defaults(func=cmd_list)
+
+    s = sub.add_parser("export", parents=[common], help="write stored sessions back as bundles")
+    s.add_argument("sessions", nargs="*", metavar="SESSION_ID")
+    s.add_argument("--all", action="store_true", help="every stored session")
+    s.add_argument("--out", "-o", help="a directory (or one .json/.json.gz file); default: stdout")
+    s.add_argument("--gzip", action="store_true", help="write .json.gz files")
+    s.add_argument("--no-annotations", action="store_true", help="leave annotations out")
+    s.set_defaults(func=cmd_export)
+
+    s = sub.add_parser("delete", parents=[common], help="delete stored sessions")
+    s.add_argument("sessions", nargs="+", metavar="SESSION_ID")
+    s.set_defaults(func=cmd_delete)
+
+    s = sub.add_parser(
+        "simulate", parents=[common], help="write seeded simulated DTT sessions as bundles"
+    )
+    s.add_argument("--out", "-o", required=True, help="directory to write the bundles to")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--participants", type=int, default=4)
+    s.add_argument("--sessions", type=int, default=4, help="sessions per participant")
+    s.add_argument("--trials", type=int, default=9, help="trials per session")
+    s.add_argument("--gzip", action="store_true")
+    s.set_defaults(func=cmd_simulate)
+
+    s = sub.add_parser(
+        "migrate", parents=[common], help="bring the database schema to the newest version"
+    )
+    s.set_defaults(func=cmd_migrate)
+
+    for name, func, text in (
+        ("serve", cmd_serve, "run the web service"),
+        ("demo", cmd_demo, "store the bundled simulated dataset (if empty) and run the service"),
+    ):
+        s = sub.add_parser(name, parents=[common], help=text)
+        s.add_argument("--host", help="interface to listen on (default 127.0.0.1)")
+        s.add_argument("--port", type=int, help="port (default 8000)")
+        s.set_defaults(func=func)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    args = build_parser().parse_args(argv)
+    if args.data_dir:
+        os.environ["TLFD_DATA_DIR"] = args.data_dir
+        get_settings.cache_clear()
+    settings = get_settings()
+    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        return args.func(args, settings)
+    except CliError as exc:
+        _note(f"tlfd {args.command}: {exc}")
+        return EXIT_ERROR
+    except (LookupError, ValueError) as exc:
+        # Domain errors (unknown session, session exists, invalid bundle) carry their own message.
+        _note(f"tlfd {args.command}: {exc}")
+        return EXIT_ERROR
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,217 @@
+"""SQL tables of the store. Alembic owns the schema (``migrations/``); the app never calls
+``create_all``.
+
+Joint streams are stored as one compact blob per stream (little-endian float64, NaN where a
+number was lost, plus a bit mask of frames that were ``null`` whole), not a row per frame.
+Annotations live in their own table so that learning, which reads sessions through
+``backend.services.sessions.load_demonstration(..., include_annotations=False)``, never sees them.
+"""
+
+from __future__ import annotations
+
+from datetime import UTC, datetime
+from typing import Any
+
+from sqlalchemy import (
+    JSON,
+    DateTime,
+    Float,
+    ForeignKey,
+    Integer,
+    LargeBinary,
+    String,
+    Text,
+    UniqueConstraint,
+)
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
+
+
+def utcnow() -> datetime:
+    return datetime.now(UTC)
+
+
+class Base(DeclarativeBase):
+    type_annotation_map = {dict[str, Any]: JSON, list[Any]: JSON}
+
+
+class Participant(Base):
+    """A child (or an adult standing in for one), known only by a pseudonymous code."""
+
+    __tablename__ = "participants"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    code: Mapped[str] = mapped_column(String(64), unique=True)
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    sessions: Mapped[list[TherapySession]] = relationship(back_populates="participant")
+
+
+class Wizard(Base):
+    """The operator who teleoperated the robot."""
+
+    __tablename__ = "wizards"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    code: Mapped[str] = mapped_column(String(64), unique=True)
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+
+class TherapySession(Base):
+    """One recorded Wizard-of-Oz session (one bundle)."""
+
+    __tablename__ = "sessions"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    session_key: Mapped[str] = mapped_column(
+        String(200), unique=True, doc="The bundle's session.id"
+    )
+    participant_id: Mapped[int] = mapped_column(
+        ForeignKey("participants.id", ondelete="RESTRICT"), index=True
+    )
+    wizard_id: Mapped[int] = mapped_column(
+        ForeignKey("wizards.id", ondelete="RESTRICT"), index=True
+    )
+    recorded_at: Mapped[str | None] = mapped_column(String(64), nullable=True)
+    notes: Mapped[str] = mapped_column(Text, default="")
+    extra: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    duration_s: Mapped[float] = mapped_column(Float)
+    source_sha256: Mapped[str] = mapped_column(String(64))
+    imported_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+    participant: Mapped[Participant] = relationship(back_populates="sessions")
+    wizard: Mapped[Wizard] = relationship()
+    trials: Mapped[list[Trial]] = relationship(
+        back_populates="session",
+        cascade="all, delete-orphan",
+        order_by="Trial.index",
+        passive_deletes=True,
+    )
+    joint_streams: Mapped[list[JointStreamBlob]] = relationship(
+        cascade="all, delete-orphan", passive_deletes=True
+    )
+    phrases: Mapped[list[PhraseRow]] = relationship(
+        cascade="all, delete-orphan", order_by="PhraseRow.ordinal", passive_deletes=True
+    )
+    events: Mapped[list[EventRow]] = relationship(
+        cascade="all, delete-orphan", order_by="EventRow.ordinal", passive_deletes=True
+    )
+    annotation: Mapped[Annotation | None] = relationship(
+        cascade="all, delete-orphan", passive_deletes=True
+    )
+
+
+class Trial(Base):
+    """The span between consecutive ``trial_start`` events (the last ends with the session)."""
+
+    __tablename__ = "trials"
+    __table_args__ = (UniqueConstraint("session_id", "index"),)
+    id: Mapped[int] = mapped_column(primary_key=True)
+    session_id: Mapped[int] = mapped_column(
+        ForeignKey("sessions.id", ondelete="CASCADE"), index=True
+    )
+    index: Mapped[int] = mapped_column(Integer)
+    start_s: Mapped[float] = mapped_column(Float)
+    end_s: Mapped[float] = mapped_column(Float)
+    session: Mapped[TherapySession] = relationship(back_populates="trials")
+
+
+class JointStreamBlob(Base):
+    """A whole 12-channel joint stream as one blob: ``frames`` float64 LE (n*12), ``lost`` packed bits."""
+
+    __tablename__ = "joint_streams"
+    __table_args__ = (UniqueConstraint("session_id", "source"),)
+    id: Mapped[int] = mapped_column(primary_key=True)
+    session_id: Mapped[int] = mapped_column(
+        ForeignKey("sessions.id", ondelete="CASCADE"), index=True
+    )
+    source: Mapped[str] = mapped_column(String(16), doc="'robot' or 'child'")
+    t0_s: Mapped[float] = mapped_column(Float)
+    rate_hz: Mapped[float] = mapped_column(Float)
+    n_frames: Mapped[int] = mapped_column(Integer)
+    frames: Mapped[bytes] = mapped_column(LargeBinary)
+    lost: Mapped[bytes] = mapped_column(LargeBinary)
+
+
+class PhraseRow(Base):
+    __tablename__ = "phrases"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    session_id: Mapped[int] = mapped_column(
+        ForeignKey("sessions.id", ondelete="CASCADE"), index=True
+    )
+    speaker: Mapped[str] = mapped_column(String(16), doc="'robot' or 'child'")
+    ordinal: Mapped[int] = mapped_column(Integer)
+    start_s: Mapped[float] = mapped_column(Float)
+    end_s: Mapped[float] = mapped_column(Float)
+    text: Mapped[str] = mapped_column(Text)
+    confidence: Mapped[float | None] = mapped_column(Float, nullable=True)
+
+
+class EventRow(Base):
+    __tablename__ = "events"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    session_id: Mapped[int] = mapped_column(
+        ForeignKey("sessions.id", ondelete="CASCADE"), index=True
+    )
+    ordinal: Mapped[int] = mapped_column(Integer)
+    t_s: Mapped[float] = mapped_column(Float)
+    type: Mapped[str] = mapped_column(String(64))
+    # The event's value wrapped as {"v": value} so a JSON null value and a missing value differ.
+    value: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
+    extra: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+
+
+class Annotation(Base):
+    """Ground truth of a session, kept apart from what learning reads."""
+
+    __tablename__ = "annotations"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    session_id: Mapped[int] = mapped_column(
+        ForeignKey("sessions.id", ondelete="CASCADE"), unique=True
+    )
+    content: Mapped[dict[str, Any]] = mapped_column(JSON)
+
+
+class Job(Base):
+    """A long-running piece of work (learning, evaluation, import) with pollable progress."""
+
+    __tablename__ = "jobs"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    kind: Mapped[str] = mapped_column(String(32))
+    status: Mapped[str] = mapped_column(
+        String(16), default="queued", doc="queued|running|succeeded|failed"
+    )
+    stage: Mapped[str] = mapped_column(String(64), default="")
+    progress: Mapped[float] = mapped_column(Float, default=0.0)
+    params: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    result: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
+    error: Mapped[str | None] = mapped_column(Text, nullable=True)
+    created_by: Mapped[str] = mapped_column(String(64), default="")
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    updated_at: Mapped[datetime] = mapped_column(
+        DateTime(timezone=True), default=utcnow, onupdate=utcnow
+    )
+
+
+class AuditEntry(Base):
+    """Append-only: who did what to which session or model, and when."""
+
+    __tablename__ = "audit_log"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    actor: Mapped[str] = mapped_column(String(64))
+    action: Mapped[str] = mapped_column(String(64))
+    target_type: Mapped[str] = mapped_column(String(32))
+    target_id: Mapped[str] = mapped_column(String(200))
+    detail: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+
+
+__all__ = [
+    "Annotation",
+    "AuditEntry",
+    "Base",
+    "EventRow",
+    "Job",
+    "JointStreamBlob",
+    "Participant",
+    "PhraseRow",
+    "TherapySession",
+    "Trial",
+    "Wizard",
+    "utcnow",
+]

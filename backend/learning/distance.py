@@ -1,0 +1,414 @@
+"""The action distance D_a of the paper (eq. 3-4): gesture DTW plus phrase-embedding distance.
+
+.. math::
+
+    D_a(a_1, a_2) = \\alpha \\frac{dtw(j_1, j_2)}{\\min(|j_1|, |j_2|)} + \\beta \\lVert\\psi_1 - \\psi_2\\rVert
+    \\qquad (3)
+
+    \\alpha = c \\frac{G}{G + V}, \\quad \\beta = d \\frac{V}{G + V} \\qquad (4)
+
+``dtw`` is tslearn's: the square root of the summed squared Euclidean frame distances along the
+optimal warping path, no window. It is computed here by a numba kernel that runs over many
+pairs in parallel (it returns the same values as ``tslearn.metrics.dtw``; tests check that).
+
+Two weightings are implemented:
+
+``weighting="paper"``
+    eq. 4 as written: G = avg(g_1) + avg(g_2) (mean joint speed, units of the joints per second),
+    V = 1 if either action has a phrase. ``c`` and ``d`` are ``gesture_weight / gesture_scale_``
+    and ``verbal_weight / verbal_scale_`` (unit-median scaling: each term's median over the
+    fitted actions becomes 1). G carries the joints' unit and V does not, so alpha/beta move if
+    the joints are given in millimetres, and a held pose (low speed) loses its gesture weight.
+
+``weighting="unit_free"`` (default)
+    each modality is measured in units of its own robust scale (the median of the term over
+    pairs of fitted actions) and the two are added with constant weights ``c = gesture_weight``,
+    ``d = verbal_weight``: D_a is invariant to the joints' unit and body size, and a held pose
+    keeps its full weight. Rest-versus-rest gesture distances are small in these units, so the
+    "attention" the paper wants from eq. 4 (ignore gesture when the robot is at rest) remains.
+
+An action without a phrase is compared verbally to one with a phrase at
+``missing_phrase_distance`` (1 = the zero vector of the literal reading, sqrt(2) = an
+unrelated phrase); two actions without phrases have no verbal term (V = 0). An action without
+joints (tracking lost for the whole trial) has no gesture term.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+
+Segment = tuple[np.ndarray, np.ndarray | None]
+
+
+# --------------------------------------------------------------------------- DTW kernels
+
+
+@numba.njit(cache=True, fastmath=False, nogil=True)
+def _dtw_pair(x: np.ndarray, y: np.ndarray, buf: np.ndarray) -> float:
+    """tslearn's dtw: sqrt of the min-cost path of squared Euclidean frame distances."""
+    n, m = x.shape[0], y.shape[0]
+    d = x.shape[1]
+    inf = np.inf
+    prev = buf[0]
+    cur = buf[1]
+    for j in range(m + 1):
+        prev[j] = inf
+    prev[0] = 0.0
+    for i in range(n):
+        cur[0] = inf
+        for j in range(m):
+            s = 0.0
+            for k in range(d):
+                diff = x[i, k] - y[j, k]
+                s += diff * diff
+            best = prev[j]
+            if prev[j + 1] < best:
+                best = prev[j + 1]
+            if cur[j] < best:
+                best = cur[j]
+            cur[j + 1] = s + best
+        prev, cur = cur, prev
+    return math.sqrt(prev[m])
+
+
+@numba.njit(cache=True, parallel=True, nogil=True)
+def _dtw_pairs(
+    data_a: np.ndarray,
+    off_a: np.ndarray,
+    data_b: np.ndarray,
+    off_b: np.ndarray,
+    pairs: np.ndarray,
+    max_len: int,
+    n_chunks: int,
+) -> np.ndarray:
+    n_pairs = pairs.shape[0]
+    out = np.empty(n_pairs)
+    chunk = (n_pairs + n_chunks - 1) // n_chunks
+    for c in numba.prange(n_chunks):
+        buf = np.empty((2, max_len + 1))
+        for p in range(c * chunk, min((c + 1) * chunk, n_pairs)):
+            i, j = pairs[p, 0], pairs[p, 1]
+            x = data_a[off_a[i] : off_a[i + 1]]
+            y = data_b[off_b[j] : off_b[j + 1]]
+            out[p] = _dtw_pair(x, y, buf)
+    return out
+
+
+def _pack(segments: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    lengths = np.array([len(s) for s in segments], dtype=np.int64)
+    offsets = np.zeros(len(segments) + 1, dtype=np.int64)
+    np.cumsum(lengths, out=offsets[1:])
+    dim = segments[0].shape[1] if segments else 12
+    data = (
+        np.ascontiguousarray(np.concatenate(segments), dtype=np.float64)
+        if len(segments) and offsets[-1]
+        else np.zeros((0, dim))
+    )
+    return data, offsets
+
+
+def dtw_pairs(
+    segments_a: Sequence[np.ndarray], segments_b: Sequence[np.ndarray], pairs: np.ndarray
+) -> np.ndarray:
+    """DTW (tslearn's definition) of ``segments_a[i]`` and ``segments_b[j]`` for each row (i, j) of ``pairs``."""
+    pairs = np.ascontiguousarray(pairs, dtype=np.int64).reshape(-1, 2)
+    if len(pairs) == 0:
+        return np.zeros(0)
+    da, oa = _pack(segments_a)
+    db, ob = _pack(segments_b)
+    max_len = int(max(np.diff(ob).max(initial=0), 1))
+    # A few chunks per thread balance the uneven pair costs across cores.
+    n_chunks = max(1, min(len(pairs), numba.get_num_threads() * 8))
+    return _dtw_pairs(da, oa, db, ob, pairs, max_len, n_chunks)
+
+
+def dtw_matrix(
+    segments_a: Sequence[np.ndarray], segments_b: Sequence[np.ndarray] | None = None
+) -> np.ndarray:
+    """Matrix of DTW distances; with one argument, the symmetric matrix (upper triangle computed once)."""
+    if segments_b is None:
+        n = len(segments_a)
+        iu = np.triu_indices(n, k=1)
+        pairs = np.column_stack(iu)
+        out = np.zeros((n, n))
+        vals = dtw_pairs(segments_a, segments_a, pairs)
+        out[iu] = vals
+        out.T[iu] = vals
+        return out
+    na, nb = len(segments_a), len(segments_b)
+    ii, jj = np.meshgrid(np.arange(na), np.arange(nb), indexing="ij")
+    pairs = np.column_stack([ii.ravel(), jj.ravel()])
+    return dtw_pairs(segments_a, segments_b, pairs).reshape(na, nb)
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) the DTW kernels, once per process."""
+    x = np.zeros((3, 12))
+    dtw_matrix([x, x])
+
+
+# --------------------------------------------------------------------------- actions
+
+
+def mean_activity(joints: np.ndarray, *, rate_hz: float) -> float:
+    """Mean gestural activity avg(g) of a segment: L2 norm of the joints' time derivative (units/s)."""
+    if len(joints) < 2:
+        return 0.0
+    speed = np.linalg.norm(np.diff(joints, axis=0), axis=1) * rate_hz
+    return float(speed.mean())
+
+
+@dataclass(frozen=True)
+class ActionSet:
+    """Actions packed for fast D_a queries (build with :meth:`ActionDistance.prepare`)."""
+
+    segments: tuple[np.ndarray, ...]
+    lengths: np.ndarray
+    has_joints: np.ndarray
+    embeddings: np.ndarray
+    has_phrase: np.ndarray
+    activity: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.segments)
+
+    def subset(self, index: Sequence[int] | np.ndarray) -> ActionSet:
+        idx = np.asarray(index, dtype=np.int64)
+        return ActionSet(
+            segments=tuple(self.segments[i] for i in idx),
+            lengths=self.lengths[idx],
+            has_joints=self.has_joints[idx],
+            embeddings=self.embeddings[idx],
+            has_phrase=self.has_phrase[idx],
+            activity=self.activity[idx],
+        )
+
+
+class ActionDistance:
+    """The fitted action metric D_a (eq. 3-4), for robot actions or the child's state alike.
+
+    Parameters
+    ----------
+    gesture_weight, verbal_weight:
+        ``c`` and ``d`` of eq. 4, in units of each term's fitted median (so 1 and 1 weigh the
+        two modalities equally).
+    weighting:
+        ``"unit_free"`` (default) or ``"paper"``; see the module docstring.
+    missing_phrase_distance:
+        Verbal distance between an action with a phrase and one without.
+    rate_hz:
+        Frame rate of the joint segments, for the activity G of eq. 4.
+    max_fit_pairs:
+        Pairs sampled to estimate the scales in :meth:`fit`.
+    random_state:
+        Seed of that sample.
+
+    Fitted attributes
+    -----------------
+    gesture_scale_:
+        Median normalised DTW ``dtw / min(|j1|, |j2|)`` over the sampled pairs (joint units).
+    verbal_scale_:
+        Median ``||psi1 - psi2||`` over sampled pairs that both have a phrase.
+    n_fit_actions_:
+        Number of actions the scales came from.
+    """
+
+    def __init__(
+        self,
+        *,
+        gesture_weight: float = 1.0,
+        verbal_weight: float = 1.0,
+        weighting: str = "unit_free",
+        missing_phrase_distance: float = math.sqrt(2.0),
+        rate_hz: float = 20.0,
+        max_fit_pairs: int = 20000,
+        random_state: int | None = 0,
+    ) -> None:
+        self.gesture_weight = gesture_weight
+        self.verbal_weight = verbal_weight
+        self.weighting = weighting
+        self.missing_phrase_distance = missing_phrase_distance
+        self.rate_hz = rate_hz
+        self.max_fit_pairs = max_fit_pairs
+        self.random_state = random_state
+
+    # ------------------------------------------------------------------ packing
+
+    def prepare(
+        self, joints: Sequence[np.ndarray], embeddings: Sequence[np.ndarray | None]
+    ) -> ActionSet:
+        """Pack actions: joints ``(n_i, d)`` (``n_i = 0`` for no tracking) and unit embeddings or None."""
+        if len(joints) != len(embeddings):
+            raise ValueError(f"{len(joints)} joint segments but {len(embeddings)} embeddings")
+        segs = []
+        for j in joints:
+            a = np.ascontiguousarray(j, dtype=np.float64)
+            if a.ndim != 2:
+                raise ValueError(
+                    f"joint segment must be 2-D (frames, channels), got shape {a.shape}"
+                )
+            if not np.isfinite(a).all():
+                raise ValueError("joint segments must be finite (interpolate lost frames first)")
+            segs.append(a)
+        lengths = np.array([len(s) for s in segs], dtype=np.int64)
+        dim = next((e.shape[0] for e in embeddings if e is not None), 1)
+        emb = np.zeros((len(embeddings), dim))
+        has_phrase = np.zeros(len(embeddings), dtype=bool)
+        for i, e in enumerate(embeddings):
+            if e is not None:
+                emb[i] = e
+                has_phrase[i] = True
+        activity = np.array([mean_activity(s, rate_hz=self.rate_hz) for s in segs])
+        return ActionSet(tuple(segs), lengths, lengths > 0, emb, has_phrase, activity)
+
+    def _as_set(self, actions: ActionSet | Sequence[Segment]) -> ActionSet:
+        if isinstance(actions, ActionSet):
+            return actions
+        return self.prepare([a[0] for a in actions], [a[1] for a in actions])
+
+    # ------------------------------------------------------------------ fitting
+
+    def fit(self, actions: ActionSet | Sequence[Segment]) -> ActionDistance:
+        """Estimate the terms' scales (unit-median scaling) from a sample of pairs of ``actions``."""
+        s = self._as_set(actions)
+        n = len(s)
+        rng = np.random.default_rng(self.random_state)
+        iu = np.triu_indices(n, k=1)
+        pairs = np.column_stack(iu)
+        if len(pairs) > self.max_fit_pairs:
+            pairs = pairs[rng.choice(len(pairs), self.max_fit_pairs, replace=False)]
+        g = pairs[s.has_joints[pairs[:, 0]] & s.has_joints[pairs[:, 1]]]
+        self.gesture_scale_ = _positive_median(self._gesture_terms(s, s, g))
+        v = pairs[s.has_phrase[pairs[:, 0]] & s.has_phrase[pairs[:, 1]]]
+        ev = np.linalg.norm(s.embeddings[v[:, 0]] - s.embeddings[v[:, 1]], axis=1)
+        self.verbal_scale_ = _positive_median(ev)
+        self.n_fit_actions_ = n
+        return self
+
+    def _check_fitted(self) -> None:
+        if not hasattr(self, "gesture_scale_"):
+            raise RuntimeError("ActionDistance is not fitted: call fit() first")
+
+    # ------------------------------------------------------------------ terms
+
+    def _gesture_terms(self, a: ActionSet, b: ActionSet, pairs: np.ndarray) -> np.ndarray:
+        """dtw(j1, j2) / min(|j1|, |j2|) for each pair (eq. 3, first term without alpha)."""
+        if len(pairs) == 0:
+            return np.zeros(0)
+        raw = dtw_pairs(a.segments, b.segments, pairs)
+        shorter = np.minimum(a.lengths[pairs[:, 0]], b.lengths[pairs[:, 1]])
+        return raw / np.maximum(shorter, 1)
+
+    def terms(
+        self, a: ActionSet | Sequence[Segment], b: ActionSet | Sequence[Segment] | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Matrices (gesture term, verbal term, alpha, beta) of eq. 3-4 for all pairs of ``a`` x ``b``.
+
+        ``D_a = alpha * gesture + beta * verbal`` elementwise.
+        """
+        self._check_fitted()
+        sa = self._as_set(a)
+        symmetric = b is None
+        sb = sa if symmetric else self._as_set(b)
+        na, nb = len(sa), len(sb)
+        gest = np.zeros((na, nb))
+        both_j = sa.has_joints[:, None] & sb.has_joints[None, :]
+        if symmetric:
+            iu = np.triu_indices(na, k=1)
+            pairs = np.column_stack(iu)
+            pairs = pairs[both_j[iu]]
+            vals = self._gesture_terms(sa, sb, pairs)
+            gest[pairs[:, 0], pairs[:, 1]] = vals
+            gest[pairs[:, 1], pairs[:, 0]] = vals
+        else:
+            pairs = np.argwhere(both_j)
+            gest[pairs[:, 0], pairs[:, 1]] = self._gesture_terms(sa, sb, pairs)
+
+        pa, pb = sa.has_phrase[:, None], sb.has_phrase[None, :]
+        # ||psi1 - psi2|| for unit vectors, from the Gram matrix (clipped for rounding).
+        gram = sa.embeddings @ sb.embeddings.T
+        verbal = np.sqrt(np.clip(2.0 - 2.0 * gram, 0.0, 4.0))
+        verbal = np.where(pa & pb, verbal, np.where(pa | pb, self.missing_phrase_distance, 0.0))
+        if symmetric:
+            np.fill_diagonal(verbal, 0.0)
+        v_ind = (pa | pb).astype(np.float64)
+
+        if self.weighting == "paper":
+            g_sum = sa.activity[:, None] + sb.activity[None, :]
+            denom = g_sum + v_ind
+            with np.errstate(invalid="ignore", divide="ignore"):
+                alpha = np.where(denom > 0, g_sum / denom, 0.0)
+                beta = np.where(denom > 0, v_ind / denom, 0.0)
+        elif self.weighting == "unit_free":
+            alpha = np.ones((na, nb))
+            beta = v_ind
+        else:
+            raise ValueError(
+                f"unknown weighting {self.weighting!r} (expected 'unit_free' or 'paper')"
+            )
+        alpha = np.where(both_j, alpha, 0.0) * (self.gesture_weight / self.gesture_scale_)
+        beta = beta * (self.verbal_weight / self.verbal_scale_)
+        return gest, verbal, alpha, beta
+
+    # ------------------------------------------------------------------ D_a
+
+    def pairwise(
+        self, a: ActionSet | Sequence[Segment], b: ActionSet | Sequence[Segment] | None = None
+    ) -> np.ndarray:
+        """D_a for all pairs: ``(len(a), len(b))``, or the symmetric ``(len(a), len(a))`` matrix."""
+        gest, verbal, alpha, beta = self.terms(a, b)
+        out = alpha * gest + beta * verbal
+        if b is None:
+            np.fill_diagonal(out, 0.0)
+        return out
+
+    def one_to_many(
+        self, query: Segment | ActionSet, table: ActionSet | Sequence[Segment]
+    ) -> np.ndarray:
+        """D_a from one action (joints, embedding or None) to every action of ``table``: ``(len(table),)``.
+
+        Pass ``table`` as a prepared :class:`ActionSet` for repeated queries (the live policy).
+        """
+        q = query if isinstance(query, ActionSet) else self.prepare([query[0]], [query[1]])
+        return self.pairwise(q, self._as_set(table))[0]
+
+    def get_params(self) -> dict:
+        return {
+            "gesture_weight": self.gesture_weight,
+            "verbal_weight": self.verbal_weight,
+            "weighting": self.weighting,
+            "missing_phrase_distance": self.missing_phrase_distance,
+            "rate_hz": self.rate_hz,
+            "max_fit_pairs": self.max_fit_pairs,
+            "random_state": self.random_state,
+        }
+
+    def to_dict(self) -> dict:
+        """Parameters and fitted scales, JSON-ready (to store beside a model)."""
+        out = {"params": self.get_params()}
+        if hasattr(self, "gesture_scale_"):
+            out["gesture_scale_"] = self.gesture_scale_
+            out["verbal_scale_"] = self.verbal_scale_
+            out["n_fit_actions_"] = self.n_fit_actions_
+        return out
+
+    @classmethod
+    def from_dict(cls, data: dict) -> ActionDistance:
+        """Rebuild a (fitted) metric from :meth:`to_dict`."""
+        out = cls(**data["params"])
+        if "gesture_scale_" in data:
+            out.gesture_scale_ = float(data["gesture_scale_"])
+            out.verbal_scale_ = float(data["verbal_scale_"])
+            out.n_fit_actions_ = int(data["n_fit_actions_"])
+        return out
+
+
+def _positive_median(values: np.ndarray) -> float:
+    """Median of the positive values, 1.0 if there are none (a term that never varies)."""
+    v = values[np.isfinite(values) & (values > 0)]
+    return float(np.median(v)) if len(v) else 1.0

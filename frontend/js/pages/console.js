@@ -1,0 +1,4 @@
+// Console page: filled in by its own issue.
+export async function render(root) {
+  root.innerHTML = `<h1>Console</h1><p class="muted">This page arrives with its issue.</p>`;
+}
