@@ -1,0 +1,499 @@
+"""The session generator: a wizard delivering DTT trials to a :class:`SimulatedParticipant`."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+from datetime import UTC, datetime, timedelta
+from pathlib import Path
+
+import numpy as np
+
+from backend.demonstrations.bundle import (
+    Demonstration,
+    Event,
+    JointStream,
+    Phrase,
+    SessionInfo,
+    write_bundle,
+)
+from backend.simulation.config import NAO_ARM_M, SimulationConfig, response_kind
+from backend.simulation.motion import Body, MotionStyle, add_sway, add_tracker_noise, gesture_frames
+from backend.simulation.participant import (
+    TARGET_GESTURE,
+    ParticipantResponse,
+    SimulatedParticipant,
+    person_rng,
+)
+from backend.simulation.speech import WizardVoice, recognise
+
+
+@dataclass(frozen=True)
+class _Performed:
+    """One robot action as the wizard performed it (true spans, before recognition)."""
+
+    skill: str
+    behavior: str
+    start_s: float
+    end_s: float
+    text: str | None
+    speech: tuple[float, float] | None
+    gesture: str | None
+    gesture_start_s: float | None
+    frames: np.ndarray | None
+
+
+class SimulatedWizard:
+    """The therapist teleoperating the robot: body, voice, and delivery habits (from the name)."""
+
+    def __init__(self, name: str, *, config: SimulationConfig, population_seed: int = 0) -> None:
+        self.name = name
+        self.config = config
+        rng = person_rng(f"wizard/{name}", population_seed)
+        style = MotionStyle.draw(rng, arm_m=config.wizard_arm_m, arm_spread=config.arm_spread)
+        if config.robot_scale:
+            # The NAO's own joints: a small, smooth copy of the wizard's motion.
+            style = replace(style, arm_m=NAO_ARM_M * style.arm_m / config.wizard_arm_m)
+        self.style = style
+        self.body = Body(style)
+        wording = config.wording
+        if wording == "mixed":
+            wording = "standard" if rng.random() < 0.5 else "alternative"
+        self.voice = WizardVoice(wording=wording, rng=rng)
+        self.p_sad_face = float(rng.uniform(0.2, 0.8))
+        self.angry_weights = rng.dirichlet(np.ones(3))
+        self.praise_gesture_rate = float(
+            np.clip(rng.normal(config.praise_gesture_rate, 0.08), 0.0, 1.0)
+        )
+        self.talk_gesture_rate = float(
+            np.clip(rng.normal(config.talk_gesture_rate, 0.06), 0.0, 1.0)
+        )
+        self.prompt_base_level = int(rng.integers(1, 3))
+        self.reaction_s = float(rng.uniform(0.6, 1.2))
+        self.redisplay_on_prompt = float(rng.uniform(0.3, 0.8))
+
+    def perform(
+        self, *, skill: str, behavior: str, start_s: float, rng: np.random.Generator
+    ) -> _Performed:
+        """One action starting at ``start_s``: what is said and which gesture goes with it."""
+        rate = self.config.rate_hz
+        text = self.voice.phrase(skill=skill, behavior=behavior, rng=rng)
+        speech_s = self.voice.duration_s(text, rng)
+        gesture: str | None = None
+        lead_s = 0.0  # gesture onset relative to the speech onset
+        if behavior == "sd" or (
+            behavior == "prompt"
+            and skill.startswith("emotion_")
+            and rng.random() < self.redisplay_on_prompt
+        ):
+            if skill.startswith("emotion_"):
+                gesture = self._emotion_display(skill, rng)
+                lead_s = float(rng.uniform(-0.5, 0.5))
+            elif skill.startswith("imitation_"):
+                gesture = TARGET_GESTURE[skill]
+                lead_s = float(rng.uniform(0.3, 0.9)) * speech_s  # "do this", then the model
+            elif skill == "manding" and rng.random() < 0.35:
+                gesture = "palms_up"
+                lead_s = float(rng.uniform(-0.2, 0.3))
+        if behavior == "prompt" and skill in TARGET_GESTURE:
+            gesture = TARGET_GESTURE[skill]
+            lead_s = float(rng.uniform(-0.6, 0.4))
+        elif behavior == "praise" and rng.random() < self.praise_gesture_rate:
+            gesture = "clap" if rng.random() < 0.5 else "thumbs_up"
+            lead_s = float(rng.uniform(-0.3, 0.3))
+        elif behavior.startswith("reward_") and rng.random() < 0.3:
+            gesture = "offer"
+            lead_s = float(rng.uniform(-0.2, 0.4))
+        if gesture is None and rng.random() < self.talk_gesture_rate:
+            gesture = "beat"
+            lead_s = float(rng.uniform(0.0, 0.4))
+
+        frames = gesture_frames(self.body, gesture, rate_hz=rate, rng=rng) if gesture else None
+        speech0 = start_s + max(0.0, -lead_s) if gesture else start_s
+        gesture0 = speech0 + lead_s if gesture else None
+        end = speech0 + speech_s
+        if frames is not None and gesture0 is not None:
+            end = max(end, gesture0 + (len(frames) - 1) / rate)
+        return _Performed(
+            skill,
+            behavior,
+            start_s,
+            end,
+            text,
+            (speech0, speech0 + speech_s),
+            gesture,
+            gesture0,
+            frames,
+        )
+
+    def _emotion_display(self, skill: str, rng: np.random.Generator) -> str:
+        if skill == "emotion_sad":
+            return "sad_face" if rng.random() < self.p_sad_face else "sad_slump"
+        if skill == "emotion_happy":
+            return "happy"
+        return str(rng.choice(("angry_cross", "angry_hips", "angry_fists"), p=self.angry_weights))
+
+
+def _rng(random_state: int | np.random.Generator) -> np.random.Generator:
+    return (
+        random_state
+        if isinstance(random_state, np.random.Generator)
+        else np.random.default_rng(random_state)
+    )
+
+
+def simulate_session(
+    *,
+    session_id: str,
+    participant: str,
+    wizard: str,
+    n_trials: int = 9,
+    random_state: int | np.random.Generator,
+    config: SimulationConfig | None = None,
+    recorded_at: str | None = None,
+) -> Demonstration:
+    """One annotated Wizard-of-Oz DTT session of ``n_trials`` trials.
+
+    Skills are drawn without repetition from ``config.skills`` (cycling when more trials
+    than skills are asked for). The participant's and the wizard's fixed traits come from
+    their names and ``config.population_seed`` (0 when unset); everything else from
+    ``random_state``.
+    """
+    cfg = config or SimulationConfig()
+    rng = _rng(random_state)
+    skills = _draw_skills(cfg.skills, n_trials, rng)
+    return _simulate(
+        session_id=session_id,
+        participant=participant,
+        wizard=wizard,
+        skills=skills,
+        rng=rng,
+        config=cfg,
+        recorded_at=recorded_at,
+    )
+
+
+def _draw_skills(pool: Sequence[str], n: int, rng: np.random.Generator) -> list[str]:
+    out: list[str] = []
+    while len(out) < n:
+        out.extend(pool[i] for i in rng.permutation(len(pool)))
+    return out[:n]
+
+
+def _simulate(
+    *,
+    session_id: str,
+    participant: str,
+    wizard: str,
+    skills: Sequence[str],
+    rng: np.random.Generator,
+    config: SimulationConfig,
+    recorded_at: str | None,
+) -> Demonstration:
+    cfg = config
+    seed = cfg.population_seed or 0
+    child = SimulatedParticipant(participant, config=cfg, population_seed=seed)
+    wiz = SimulatedWizard(wizard, config=cfg, population_seed=seed)
+
+    performed: list[_Performed] = []
+    responses: list[ParticipantResponse] = []
+    events: list[Event] = []
+    trial_notes: list[dict[str, object]] = []
+    t = float(rng.uniform(1.0, 3.0))
+    for index, skill in enumerate(skills):
+        events.append(Event(round(t, 3), "trial_start"))
+        trial_notes.append({"index": index, "skill": skill, "response": response_kind(skill)})
+        t += float(rng.uniform(0.3, 1.2))  # the toggle comes slightly before the S^D
+        act = wiz.perform(skill=skill, behavior="sd", start_s=t, rng=rng)
+        performed.append(act)
+        t = act.end_s
+        last_behavior = "sd"
+        corrections = 0
+        while True:
+            resp = child.respond(skill=skill, behavior=last_behavior, after_s=t, rng=rng)
+            responses.append(resp)
+            window_s = float(rng.uniform(*cfg.response_window_s))
+            if resp.outcome == "none":
+                t = t + window_s  # waited the whole response window for nothing
+            else:
+                t = max(resp.last_s or t, t) + wiz.reaction_s * float(rng.uniform(0.6, 1.5))
+            if resp.outcome == "correct":
+                behavior = f"reward_{resp.reward}" if skill == "manding" else "praise"
+                if skill == "manding":
+                    events.append(
+                        Event(
+                            round(t - float(rng.uniform(0.0, 0.3)), 3), "reward", resp.reward, True
+                        )
+                    )
+                act = wiz.perform(skill=skill, behavior=behavior, start_s=t, rng=rng)
+                performed.append(act)
+                t = act.end_s
+                thanks = child.respond(skill=skill, behavior=behavior, after_s=t, rng=rng)
+                responses.append(thanks)
+                t = max(t, thanks.last_s or t)
+                break
+            if corrections >= cfg.max_corrections:
+                break  # the S^D was given up on: move to the next trial without a reward
+            corrections += 1
+            level = min(4, wiz.prompt_base_level + corrections - 1)
+            if resp.outcome == "incorrect":
+                # Error correction: the S^D again, then the prompt straight after. Annotated as
+                # two actions ("sd", "prompt"): a learner cannot tell this S^D from the first.
+                act = wiz.perform(skill=skill, behavior="sd", start_s=t, rng=rng)
+                performed.append(act)
+                t = act.end_s + float(rng.uniform(0.25, 0.6))
+            events.append(
+                Event(round(t - float(rng.uniform(0.05, 0.2)), 3), "prompt_level", level, True)
+            )
+            act = wiz.perform(skill=skill, behavior="prompt", start_s=t, rng=rng)
+            performed.append(act)
+            t = act.end_s
+            last_behavior = "prompt"
+        t += float(rng.uniform(1.0, 3.0))  # the wizard takes a breath before the next toggle
+    end_s = t + float(rng.uniform(0.5, 1.5))
+
+    robot = _robot_stream(wiz, performed, end_s=end_s, rng=rng)
+    child_stream = _child_stream(child, responses, end_s=end_s, rng=rng)
+    robot_phrases = _robot_phrases(performed, cfg, rng)
+    child_phrases = sorted(
+        (p for r in responses for p in r.phrases), key=lambda p: (p.start, p.end)
+    )
+    actions = [
+        {
+            "start": round(a.start_s, 3),
+            "end": round(a.end_s, 3),
+            "skill": a.skill,
+            "behavior": a.behavior,
+        }
+        for a in performed
+    ]
+    return Demonstration(
+        session=SessionInfo(
+            id=session_id,
+            participant=participant,
+            wizard=wizard,
+            recorded_at=recorded_at,
+            notes="simulated by backend.simulation",
+        ),
+        robot_joints=robot,
+        child_joints=child_stream,
+        robot_phrases=robot_phrases,
+        child_phrases=child_phrases,
+        events=sorted(events, key=lambda e: e.t),
+        annotations={"trials": trial_notes, "actions": actions},
+    )
+
+
+# --------------------------------------------------------------------------- streams
+
+
+def _paste(
+    frames: np.ndarray, motion: np.ndarray, start_s: float, rate_hz: float, busy: np.ndarray
+) -> bool:
+    """Write ``motion`` into ``frames`` from ``start_s`` unless that overlaps earlier motion."""
+    i0 = round(start_s * rate_hz)
+    i1 = min(len(frames), i0 + len(motion))
+    if i0 >= i1 or i0 < 0 or busy[i0:i1].any():
+        return False
+    frames[i0:i1] = motion[: i1 - i0]
+    busy[i0:i1] = True
+    return True
+
+
+def _finish(
+    frames: np.ndarray,
+    *,
+    style: MotionStyle,
+    rate_hz: float,
+    jitter_m: float,
+    cfg: SimulationConfig,
+    rng: np.random.Generator,
+) -> JointStream:
+    add_sway(frames, style=style, rate_hz=rate_hz, rng=rng)
+    lost = add_tracker_noise(
+        frames,
+        rate_hz=rate_hz,
+        jitter_m=jitter_m,
+        dropout_rate=cfg.dropout_rate,
+        partial_null_rate=cfg.partial_null_rate,
+        dropout_burst_s=cfg.dropout_burst_s,
+        swaps_per_min=cfg.swaps_per_min,
+        rng=rng,
+    )
+    frames = np.round(frames, 4)  # 0.1 mm is far below tracker noise; keeps bundles small
+    return JointStream(0.0, rate_hz, frames, lost)
+
+
+def _scatter_fidgets(
+    frames: np.ndarray,
+    busy: np.ndarray,
+    make,
+    *,
+    per_min: float,
+    rate_hz: float,
+    rng: np.random.Generator,
+) -> None:
+    n = len(frames)
+    for _ in range(rng.poisson(per_min * n / rate_hz / 60.0)):
+        motion = make()
+        start_s = float(rng.uniform(0.0, max(0.0, n / rate_hz - len(motion) / rate_hz)))
+        _paste(frames, motion, start_s, rate_hz, busy)
+
+
+def _robot_stream(
+    wiz: SimulatedWizard, performed: list[_Performed], *, end_s: float, rng: np.random.Generator
+) -> JointStream:
+    cfg = wiz.config
+    rate = cfg.rate_hz
+    n = int(np.ceil(end_s * rate))
+    frames = wiz.body.rest_frames(1).repeat(n, axis=0)
+    busy = np.zeros(n, dtype=bool)
+    for a in performed:
+        i0, i1 = int(a.start_s * rate) - 10, int(np.ceil(a.end_s * rate)) + 10
+        busy[max(0, i0) : i1] = True  # keep stray wizard motion away from true actions
+    for a in performed:
+        if a.frames is not None and a.gesture_start_s is not None:
+            i0 = round(a.gesture_start_s * rate)
+            i1 = min(n, i0 + len(a.frames))
+            frames[i0:i1] = a.frames[: i1 - i0]
+    _scatter_fidgets(
+        frames, busy, lambda: gesture_frames(wiz.body, str(rng.choice(("scratch", "touch_nose", "beat"))), rate_hz=rate, rng=rng),
+        per_min=cfg.wizard_fidgets_per_min, rate_hz=rate, rng=rng,
+    )  # fmt: skip
+    jitter = cfg.tracker_jitter_m * (wiz.style.arm_m / cfg.wizard_arm_m if cfg.robot_scale else 1.0)
+    return _finish(frames, style=wiz.style, rate_hz=rate, jitter_m=jitter, cfg=cfg, rng=rng)
+
+
+def _child_stream(
+    child: SimulatedParticipant,
+    responses: list[ParticipantResponse],
+    *,
+    end_s: float,
+    rng: np.random.Generator,
+) -> JointStream:
+    cfg = child.config
+    rate = cfg.child_rate_hz or cfg.rate_hz
+    n = int(np.ceil(end_s * rate))
+    frames = child.body.rest_frames(1).repeat(n, axis=0)
+    busy = np.zeros(n, dtype=bool)
+    for r in responses:
+        if r.motion is not None and r.motion_start_s is not None:
+            _paste(frames, r.motion, r.motion_start_s, rate, busy)
+    _scatter_fidgets(
+        frames,
+        busy,
+        lambda: child.fidget_frames(rng),
+        per_min=cfg.child_fidgets_per_min,
+        rate_hz=rate,
+        rng=rng,
+    )
+    return _finish(
+        frames, style=child.style, rate_hz=rate, jitter_m=cfg.tracker_jitter_m, cfg=cfg, rng=rng
+    )
+
+
+def _robot_phrases(
+    performed: list[_Performed], cfg: SimulationConfig, rng: np.random.Generator
+) -> list[Phrase]:
+    out: list[Phrase] = []
+    for a in performed:
+        if a.text is None or a.speech is None or rng.random() < cfg.stt_drop_rate:
+            continue
+        s, e = a.speech
+        words = a.text.split()
+        if len(words) >= 3 and rng.random() < cfg.stt_split_rate:
+            # A pause mid-sentence: the recogniser returns two phrases.
+            k = int(rng.integers(1, len(words)))
+            cut = s + (e - s) * k / len(words)
+            out.append(
+                recognise(
+                    " ".join(words[:k]),
+                    start_s=s,
+                    end_s=cut - 0.05,
+                    error_rate=cfg.stt_error_rate,
+                    rng=rng,
+                )
+            )
+            out.append(
+                recognise(
+                    " ".join(words[k:]),
+                    start_s=cut + 0.1,
+                    end_s=e,
+                    error_rate=cfg.stt_error_rate,
+                    rng=rng,
+                )
+            )
+        else:
+            out.append(
+                recognise(a.text, start_s=s, end_s=e, error_rate=cfg.stt_error_rate, rng=rng)
+            )
+    return sorted(out, key=lambda p: (p.start, p.end))
+
+
+# --------------------------------------------------------------------------- datasets
+
+
+def simulate_dataset(
+    *,
+    n_participants: int = 4,
+    n_sessions: int = 4,
+    n_trials: int = 9,
+    random_state: int = 0,
+    config: SimulationConfig | None = None,
+) -> list[Demonstration]:
+    """The bundled dataset: ``n_participants`` x ``n_sessions`` sessions of ``n_trials``.
+
+    Defaults give the paper's size (4 x 4 x 9 = 144 trials). Session ids are
+    ``S-P01-1`` ..., participants ``P01`` ..., wizards ``W1`` ... (``config.n_wizards``,
+    assigned round-robin over participants). Skills are balanced over the dataset (each
+    session a varied mix, every skill about equally often). Deterministic for a seed.
+    """
+    cfg = config or SimulationConfig()
+    if cfg.population_seed is None:
+        cfg = replace(cfg, population_seed=random_state)
+    root = np.random.SeedSequence(random_state)
+    schedule_rng = np.random.default_rng(root.spawn(1)[0])
+    session_seeds = root.spawn(n_participants * n_sessions + 1)[1:]
+    counts = dict.fromkeys(cfg.skills, 0)
+    base = datetime(2026, 11, 2, 9, 0, tzinfo=UTC)
+    demos: list[Demonstration] = []
+    for p in range(n_participants):
+        participant = f"P{p + 1:02d}"
+        wizard = f"W{p % cfg.n_wizards + 1}"
+        for s in range(n_sessions):
+            skills = _balanced_skills(counts, n_trials, schedule_rng)
+            when = base + timedelta(days=7 * s, hours=p)
+            demos.append(
+                _simulate(
+                    session_id=f"S-{participant}-{s + 1}",
+                    participant=participant,
+                    wizard=wizard,
+                    skills=skills,
+                    rng=np.random.default_rng(session_seeds[p * n_sessions + s]),
+                    config=cfg,
+                    recorded_at=when.strftime("%Y-%m-%dT%H:%M:%SZ"),
+                )
+            )
+    return demos
+
+
+def _balanced_skills(counts: dict[str, int], n: int, rng: np.random.Generator) -> list[str]:
+    """The ``n`` least used skills so far (ties broken at random), in random order."""
+    chosen: list[str] = []
+    while len(chosen) < n:
+        pool = [s for s in counts if s not in chosen] or list(counts)
+        order = sorted(pool, key=lambda s: (counts[s], rng.random()))
+        take = order[: n - len(chosen)]
+        for s in take:
+            counts[s] += 1
+        chosen.extend(take)
+    return [chosen[i] for i in rng.permutation(len(chosen))]
+
+
+def write_dataset(
+    out_dir: Path, demos: Sequence[Demonstration], *, gzip: bool = False
+) -> list[Path]:
+    """Write one bundle per session (``<session id>.json`` or ``.json.gz``) into ``out_dir``."""
+    out_dir = Path(out_dir)
+    suffix = ".json.gz" if gzip else ".json"
+    return [write_bundle(d, out_dir / f"{d.session.id}{suffix}") for d in demos]
