@@ -1,0 +1,403 @@
+"""Segmenting a trial into robot actions (paper §IV-B, Fig. 2).
+
+Per trial:
+
+1. lost joint frames are interpolated linearly in time (never zero-filled);
+2. the robot joints are smoothed with a Savitzky-Golay filter and the gestural activity
+   ``g_k = ||d/dt smoothed j_R||`` is taken (one scalar per frame, joint units per second);
+3. ``g_k`` is thresholded into a motion mask; small gaps are closed by binary dilation then
+   erosion, and motion bursts shorter than ``min_gesture_s`` are dropped;
+4. robot voice activity is the union of the phrase spans;
+5. the two masks are OR'ed; every positive region is an action, split between phrases so
+   that at most one continuous phrase lies in each action.
+
+Threshold (``activity_threshold``): an explicit value in joint units per second, or ``None`` to
+adapt to the data. The adaptive rule is scale-free: the noise level of ``g`` is estimated from
+the residual of the smoothing (robust MAD, propagated through the derivative filter), and
+the threshold is the larger of ``noise_factor`` times that level and the Otsu cut of
+``log g`` (rest and motion are two modes of the log speed whatever the unit or body size).
+The ``paper`` preset uses the Otsu cut of ``g`` itself.
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.ndimage import binary_closing, label
+from scipy.signal import savgol_coeffs, savgol_filter
+
+from backend.learning.recordings import Action, TrialRecording
+
+
+@dataclass(frozen=True)
+class SegmentationParams:
+    """Knobs of :func:`segment_trial`. Times in seconds, the threshold in joint units per second."""
+
+    smooth_window_s: float = 0.35
+    smooth_polyorder: int = 2
+    activity_threshold: float | None = None
+    threshold_rule: str = "log_otsu"  # "log_otsu" (default) or "otsu" (paper preset)
+    noise_factor: float = 4.0
+    gap_s: float = 0.4
+    min_gesture_s: float = 0.3
+    min_action_s: float = 0.2
+
+
+@dataclass
+class SegmentationTrace:
+    """The intermediate signals of one trial's segmentation, for plots like the paper's Fig. 2."""
+
+    times_s: np.ndarray
+    joints: np.ndarray
+    activity: np.ndarray
+    threshold: float
+    noise_level: float
+    motion_mask: np.ndarray
+    voice_mask: np.ndarray
+    action_mask: np.ndarray
+    spans_s: list[tuple[float, float]] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+
+
+# --------------------------------------------------------------------------- signals
+
+
+def interpolate_lost(frames: np.ndarray) -> tuple[np.ndarray, bool]:
+    """Fill NaN samples by linear interpolation in time per channel (edges hold the nearest value).
+
+    Returns the filled frames and whether any sample was tracked at all (``False``: the caller
+    has no joints for this trial). A channel lost for the whole trial takes the same axis of
+    the sibling joint (hand <-> elbow of the same arm), else the mean of that axis over the
+    other joints: the nearest physical guess, never a zero.
+    """
+    frames = np.asarray(frames, dtype=np.float64)
+    out = frames.copy()
+    n = len(frames)
+    if n == 0 or not np.isfinite(frames).any():
+        return out, False
+    idx = np.arange(n)
+    for c in range(frames.shape[1]):
+        ok = np.isfinite(frames[:, c])
+        if ok.any() and not ok.all():
+            out[:, c] = np.interp(idx, idx[ok], frames[ok, c])
+    dead = ~np.isfinite(out).all(axis=0)
+    for c in np.flatnonzero(dead):
+        sibling = c + 3 if (c // 3) % 2 == 0 else c - 3
+        same_axis = [k for k in range(c % 3, out.shape[1], 3) if not dead[k]]
+        if 0 <= sibling < out.shape[1] and not dead[sibling]:
+            out[:, c] = out[:, sibling]
+        elif same_axis:
+            out[:, c] = out[:, same_axis].mean(axis=1)
+        else:
+            out[:, c] = np.nanmean(out[:, ~dead])
+    return out, True
+
+
+def _window_frames(window_s: float, rate_hz: float, polyorder: int, n: int) -> int:
+    w = max(round(window_s * rate_hz), polyorder + 1)
+    w += 1 - w % 2  # odd
+    return w if w <= n else (n if n % 2 else n - 1)
+
+
+def gestural_activity(
+    joints: np.ndarray, *, rate_hz: float, window_s: float = 0.35, polyorder: int = 2
+) -> np.ndarray:
+    """g = L2 norm of the time derivative of the Savitzky-Golay smoothed joints (units/s), per frame."""
+    n = len(joints)
+    if n < 2:
+        return np.zeros(n)
+    w = _window_frames(window_s, rate_hz, polyorder, n)
+    if w <= polyorder:
+        deriv = np.gradient(joints, axis=0) * rate_hz
+    else:
+        deriv = savgol_filter(
+            joints, w, polyorder, deriv=1, delta=1.0 / rate_hz, axis=0, mode="interp"
+        )
+    return np.linalg.norm(deriv, axis=1)
+
+
+def activity_noise_level(
+    joints: np.ndarray, *, rate_hz: float, window_s: float = 0.35, polyorder: int = 2
+) -> float:
+    """Typical g of pure tracker noise: residual MAD propagated through the derivative filter.
+
+    With white noise of std sigma per channel, the smoothing residual has std
+    ``sigma * ||delta - s||`` and the derivative ``sigma * ||h||`` (s, h: the smoothing and
+    derivative filters), so the noise speed norm over the channels is
+    ``||h|| / ||delta - s|| * sqrt(sum_c residual_std_c^2)``.
+    """
+    n = len(joints)
+    w = _window_frames(window_s, rate_hz, polyorder, n)
+    if n < 5 or w <= polyorder:
+        return 0.0
+    smooth = savgol_coeffs(w, polyorder)
+    deriv = savgol_coeffs(w, polyorder, deriv=1, delta=1.0 / rate_hz)
+    resid_filter = -smooth.copy()
+    resid_filter[w // 2] += 1.0
+    resid = joints - savgol_filter(joints, w, polyorder, axis=0, mode="interp")
+    mad = np.median(np.abs(resid - np.median(resid, axis=0)), axis=0) * 1.4826
+    return float(np.linalg.norm(deriv) / np.linalg.norm(resid_filter) * np.sqrt(np.sum(mad**2)))
+
+
+def otsu_threshold(values: np.ndarray, *, bins: int = 256) -> float:
+    """Otsu's cut of a 1-D sample: the split maximising the between-class variance."""
+    v = np.asarray(values, dtype=np.float64)
+    v = v[np.isfinite(v)]
+    if len(v) < 2 or v.min() == v.max():
+        return float(v.max()) if len(v) else 0.0
+    hist, edges = np.histogram(v, bins=bins)
+    centers = 0.5 * (edges[:-1] + edges[1:])
+    w0 = np.cumsum(hist)
+    w1 = w0[-1] - w0
+    m0 = np.cumsum(hist * centers)
+    mt = m0[-1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        between = (mt * w0 - m0 * w0[-1]) ** 2 / (w0 * w1)
+    between[~np.isfinite(between)] = -1.0
+    k = int(np.argmax(between[:-1]))
+    return float(edges[k + 1])
+
+
+def adaptive_threshold(
+    activity: np.ndarray, noise_level: float, params: SegmentationParams
+) -> float:
+    """The motion threshold for ``activity`` (see the module docstring)."""
+    if params.activity_threshold is not None:
+        return float(params.activity_threshold)
+    a = activity[np.isfinite(activity)]
+    if len(a) == 0:
+        return np.inf
+    if params.threshold_rule == "otsu":
+        return otsu_threshold(a)
+    if params.threshold_rule != "log_otsu":
+        raise ValueError(f"unknown threshold_rule {params.threshold_rule!r}")
+    floor = params.noise_factor * noise_level
+    pos = a[a > 0]
+    if len(pos) < 2:
+        return max(floor, np.finfo(float).tiny)
+    cut = float(np.exp(otsu_threshold(np.log(pos))))
+    return max(cut, floor)
+
+
+# --------------------------------------------------------------------------- segmentation
+
+
+def _mask_runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    lab, n = label(mask)
+    if n == 0:
+        return []
+    out = []
+    for k in range(1, n + 1):
+        idx = np.flatnonzero(lab == k)
+        out.append((int(idx[0]), int(idx[-1]) + 1))
+    return out
+
+
+def _usable_phrases(trial: TrialRecording, warnings: list[str]) -> list:
+    phrases = []
+    for p in sorted(trial.robot_phrases, key=lambda p: p.start):
+        if not p.text.strip():
+            warnings.append(
+                f"trial {trial.session_id}#{trial.trial_index}: empty robot phrase at {p.start:.2f} s ignored"
+            )
+            continue
+        phrases.append(p)
+    return phrases
+
+
+def trace_trial(
+    trial: TrialRecording,
+    *,
+    params: SegmentationParams | None = None,
+    threshold: float | None = None,
+) -> SegmentationTrace:
+    """Run the segmentation of one trial and return every intermediate signal.
+
+    ``threshold`` overrides the activity threshold (the pipeline passes one fitted per session).
+    """
+    params = params or SegmentationParams()
+    name = f"trial {trial.session_id}#{trial.trial_index}"
+    warnings: list[str] = []
+    rate = trial.robot_rate_hz
+    joints, has_joints = interpolate_lost(trial.robot_joints)
+    n = len(joints)
+    times = trial.robot_t0_s + np.arange(n) / rate
+    if n and not has_joints:
+        warnings.append(f"{name}: robot joints lost for the whole trial; actions from speech only")
+    elif n and np.isnan(trial.robot_joints).any():
+        lost = float(np.isnan(trial.robot_joints).any(axis=1).mean())
+        if lost > 0.5:
+            warnings.append(f"{name}: {lost:.0%} of robot joint frames lost (interpolated)")
+
+    kw = {"rate_hz": rate, "window_s": params.smooth_window_s, "polyorder": params.smooth_polyorder}
+    if has_joints:
+        activity = gestural_activity(joints, **kw)
+        noise = activity_noise_level(joints, **kw)
+    else:
+        activity, noise = np.zeros(n), 0.0
+    thr = threshold if threshold is not None else adaptive_threshold(activity, noise, params)
+    motion = activity > thr if has_joints else np.zeros(n, dtype=bool)
+    gap = max(round(params.gap_s * rate), 0)
+    if gap and motion.any():
+        padded = np.pad(motion, gap)
+        motion = binary_closing(padded, structure=np.ones(2 * (gap // 2) + 1, dtype=bool))[gap:-gap]
+    min_len = int(np.ceil(params.min_gesture_s * rate))
+    for a, b in _mask_runs(motion):
+        if b - a < min_len:
+            motion[a:b] = False
+
+    phrases = _usable_phrases(trial, warnings)
+    voice = np.zeros(n, dtype=bool)
+    for p in phrases:
+        i0 = int(np.ceil((p.start - trial.robot_t0_s) * rate - 1e-9))
+        i1 = int(np.ceil((p.end - trial.robot_t0_s) * rate - 1e-9))
+        voice[max(i0, 0) : max(min(i1, n), 0)] = True
+    action_mask = motion | voice
+
+    spans = _spans(times, rate, motion, phrases, activity)
+    spans = [(s, e) for s, e in spans if e - s >= params.min_action_s]
+    if not spans:
+        warnings.append(f"{name}: no robot activity found (no motion above threshold, no phrases)")
+    return SegmentationTrace(
+        times_s=times,
+        joints=joints
+        if has_joints
+        else np.zeros((0, trial.robot_joints.shape[1] if trial.robot_joints.ndim == 2 else 12)),
+        activity=activity,
+        threshold=float(thr) if np.isfinite(thr) else float("inf"),
+        noise_level=noise,
+        motion_mask=motion,
+        voice_mask=voice,
+        action_mask=action_mask,
+        spans_s=spans,
+        warnings=warnings,
+    )
+
+
+def _spans(
+    times: np.ndarray, rate: float, motion: np.ndarray, phrases: Sequence, activity: np.ndarray
+) -> list[tuple[float, float]]:
+    """Regions of (motion OR voice), in seconds, split so each holds at most one phrase."""
+    dt = 1.0 / rate
+    # Intervals in time: motion runs (frame i covers [t_i, t_i + dt)) and phrase spans.
+    intervals: list[tuple[float, float, int]] = []  # (start, end, phrase index or -1)
+    for a, b in _mask_runs(motion):
+        intervals.append((float(times[a]), float(times[b - 1] + dt), -1))
+    for k, p in enumerate(phrases):
+        intervals.append((float(p.start), float(max(p.end, p.start + dt)), k))
+    intervals.sort()
+    regions: list[list[tuple[float, float, int]]] = []
+    end = -np.inf
+    for iv in intervals:
+        if regions and iv[0] <= end:
+            regions[-1].append(iv)
+            end = max(end, iv[1])
+        else:
+            regions.append([iv])
+            end = iv[1]
+    out: list[tuple[float, float]] = []
+    for reg in regions:
+        start, stop = reg[0][0], max(iv[1] for iv in reg)
+        ph = sorted({iv[2] for iv in reg if iv[2] >= 0})
+        if len(ph) <= 1:
+            out.append((start, stop))
+            continue
+        # Cut between consecutive phrases at the calmest frame of the gap (or where the
+        # phrases touch), so each piece holds one phrase and the motion nearest to it.
+        cuts = []
+        for k0, k1 in itertools.pairwise(ph):
+            a, b = phrases[k0].end, phrases[k1].start
+            if b <= a:  # overlapping recognitions: cut in the middle of the overlap
+                cuts.append(0.5 * (a + b))
+                continue
+            sel = np.flatnonzero((times >= a) & (times < b))
+            cuts.append(float(times[sel[np.argmin(activity[sel])]]) if len(sel) else 0.5 * (a + b))
+        bounds = [start, *cuts, stop]
+        out.extend(
+            (bounds[i], bounds[i + 1]) for i in range(len(bounds) - 1) if bounds[i + 1] > bounds[i]
+        )
+    return out
+
+
+def segment_trial(
+    trial: TrialRecording,
+    *,
+    params: SegmentationParams | None = None,
+    threshold: float | None = None,
+) -> list[Action]:
+    """The robot actions of one trial, in time order (see :func:`trace_trial` for the signals)."""
+    return actions_from_trace(trial, trace_trial(trial, params=params, threshold=threshold))
+
+
+def actions_from_trace(trial: TrialRecording, trace: SegmentationTrace) -> list[Action]:
+    """Cut the joints and the phrase of each span of ``trace`` into :class:`Action` objects."""
+    rate = trial.robot_rate_hz
+    phrases = [p for p in trial.robot_phrases if p.text.strip()]
+    out = []
+    for start, end in trace.spans_s:
+        if len(trace.joints):
+            i0 = int(
+                np.clip(np.ceil((start - trial.robot_t0_s) * rate - 1e-9), 0, len(trace.joints) - 1)
+            )
+            i1 = int(
+                np.clip(np.ceil((end - trial.robot_t0_s) * rate - 1e-9), i0 + 1, len(trace.joints))
+            )
+            seg = trace.joints[i0:i1].copy()
+        else:
+            seg = np.zeros((0, 12))
+        inside = [p for p in phrases if _overlap(p.start, p.end, start, end) > 0]
+        text = (
+            max(inside, key=lambda p: _overlap(p.start, p.end, start, end)).text if inside else None
+        )
+        out.append(
+            Action(
+                session_id=trial.session_id,
+                trial_index=trial.trial_index,
+                start_s=float(start),
+                end_s=float(end),
+                phrase=text,
+                joints=seg,
+                rate_hz=rate,
+            )
+        )
+    return out
+
+
+def _overlap(a0: float, a1: float, b0: float, b1: float) -> float:
+    return max(0.0, min(a1, b1) - max(a0, b0))
+
+
+def session_thresholds(
+    trials: Sequence[TrialRecording], *, params: SegmentationParams
+) -> dict[str, float]:
+    """One adaptive activity threshold per session, from the pooled activity of its trials.
+
+    A single trial may hold too little rest (or too little motion) for the two-mode rule; the
+    session holds plenty of both. Explicit ``params.activity_threshold`` wins.
+    """
+    by_session: dict[str, list[TrialRecording]] = {}
+    for t in trials:
+        by_session.setdefault(t.session_id, []).append(t)
+    out = {}
+    for sid, ts in by_session.items():
+        acts, noises, weights = [], [], []
+        for t in ts:
+            joints, ok = interpolate_lost(t.robot_joints)
+            if not ok or len(joints) < 5:
+                continue
+            kw = {
+                "rate_hz": t.robot_rate_hz,
+                "window_s": params.smooth_window_s,
+                "polyorder": params.smooth_polyorder,
+            }
+            acts.append(gestural_activity(joints, **kw))
+            noises.append(activity_noise_level(joints, **kw))
+            weights.append(len(joints))
+        if not acts:
+            continue
+        noise = float(np.average(noises, weights=weights))
+        out[sid] = adaptive_threshold(np.concatenate(acts), noise, params)
+    return out
