@@ -14,7 +14,9 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 
 
 class Settings(BaseSettings):
-    model_config = SettingsConfigDict(env_prefix="TLFD_", env_file=".env", extra="ignore")
+    model_config = SettingsConfigDict(
+        env_prefix="TLFD_", env_file=".env", extra="ignore", populate_by_name=True
+    )
 
     data_dir: Path = Field(
         default=Path("data"), description="Where the SQLite file, caches and exports live."

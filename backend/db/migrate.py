@@ -20,4 +20,7 @@ def alembic_config(url: str) -> Config:
 
 
 def upgrade_to_head(settings: Settings | None = None) -> None:
-    command.upgrade(alembic_config((settings or get_settings()).resolved_database_url), "head")
+    url = (settings or get_settings()).resolved_database_url
+    if url.startswith("sqlite:///"):
+        Path(url.removeprefix("sqlite:///")).parent.mkdir(parents=True, exist_ok=True)
+    command.upgrade(alembic_config(url), "head")
