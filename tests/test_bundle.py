@@ -133,7 +133,7 @@ def test_nan_and_infinity_are_refused(bundle_doc) -> None:
 
 
 def test_not_json_says_where() -> None:
-    with pytest.raises(BundleError, match="not valid JSON: .* line 1 column"):
+    with pytest.raises(BundleError, match=r"not valid JSON: .* line 1 column"):
         decode_bundle_bytes(b'{"format": ')
 
 
