@@ -29,6 +29,8 @@ import numpy as np
 from scipy.ndimage import binary_closing, label
 from scipy.signal import savgol_coeffs, savgol_filter
 
+from backend.demonstrations.bundle import N_CHANNELS as N_JOINT_CHANNELS
+from backend.demonstrations.bundle import Phrase
 from backend.learning.recordings import Action, TrialRecording
 
 
@@ -44,6 +46,27 @@ class SegmentationParams:
     gap_s: float = 0.4
     min_gesture_s: float = 0.3
     min_action_s: float = 0.2
+    # Held poses: also count frames whose posture is far from the session's rest posture.
+    use_posture: bool = True
+    posture_threshold: float | None = None
+    # Recogniser fragments closer than this are one continuous phrase (intra-utterance pause).
+    phrase_merge_gap_s: float = 0.25
+    # Motion with no phrase shorter than this is a stray movement (fidget), not an action.
+    min_silent_action_s: float = 1.0
+
+
+@dataclass(frozen=True)
+class SessionCalibration:
+    """Per-session constants of the segmentation, fitted on all its trials (see :func:`calibrate_sessions`).
+
+    ``activity_threshold`` in joint units per second; ``rest_posture`` ``(12,)`` in joint units;
+    ``posture_threshold`` (distance from rest, joint units) or ``None`` when posture is unused.
+    """
+
+    activity_threshold: float
+    noise_level: float
+    rest_posture: np.ndarray | None = None
+    posture_threshold: float | None = None
 
 
 @dataclass
@@ -55,10 +78,13 @@ class SegmentationTrace:
     activity: np.ndarray
     threshold: float
     noise_level: float
+    excursion: np.ndarray
+    posture_threshold: float | None
     motion_mask: np.ndarray
     voice_mask: np.ndarray
     action_mask: np.ndarray
     spans_s: list[tuple[float, float]] = field(default_factory=list)
+    phrases: list[Phrase | None] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
 
 
@@ -208,15 +234,33 @@ def _usable_phrases(trial: TrialRecording, warnings: list[str]) -> list:
     return phrases
 
 
+def merge_phrases(phrases: Sequence[Phrase], *, max_gap_s: float) -> list[Phrase]:
+    """Join recogniser fragments separated by less than ``max_gap_s`` into one continuous phrase."""
+    out: list[Phrase] = []
+    for p in sorted(phrases, key=lambda p: p.start):
+        if out and p.start - out[-1].end < max_gap_s:
+            q = out[-1]
+            conf = (
+                None
+                if q.confidence is None or p.confidence is None
+                else min(q.confidence, p.confidence)
+            )
+            out[-1] = Phrase(q.start, max(q.end, p.end), f"{q.text} {p.text}", conf)
+        else:
+            out.append(p)
+    return out
+
+
 def trace_trial(
     trial: TrialRecording,
     *,
     params: SegmentationParams | None = None,
-    threshold: float | None = None,
+    calibration: SessionCalibration | None = None,
 ) -> SegmentationTrace:
     """Run the segmentation of one trial and return every intermediate signal.
 
-    ``threshold`` overrides the activity threshold (the pipeline passes one fitted per session).
+    ``calibration`` holds the session's fitted thresholds and rest posture (the pipeline
+    passes them); without it they are fitted on this trial alone.
     """
     params = params or SegmentationParams()
     name = f"trial {trial.session_id}#{trial.trial_index}"
@@ -231,25 +275,34 @@ def trace_trial(
         lost = float(np.isnan(trial.robot_joints).any(axis=1).mean())
         if lost > 0.5:
             warnings.append(f"{name}: {lost:.0%} of robot joint frames lost (interpolated)")
+    if calibration is None and has_joints:
+        calibration = calibrate_sessions([trial], params=params).get(trial.session_id)
 
     kw = {"rate_hz": rate, "window_s": params.smooth_window_s, "polyorder": params.smooth_polyorder}
-    if has_joints:
-        activity = gestural_activity(joints, **kw)
-        noise = activity_noise_level(joints, **kw)
-    else:
-        activity, noise = np.zeros(n), 0.0
-    thr = threshold if threshold is not None else adaptive_threshold(activity, noise, params)
-    motion = activity > thr if has_joints else np.zeros(n, dtype=bool)
+    activity = gestural_activity(joints, **kw) if has_joints else np.zeros(n)
+    excursion = np.zeros(n)
+    thr, noise, p_thr = np.inf, 0.0, None
+    motion = np.zeros(n, dtype=bool)
+    if has_joints and calibration is not None:
+        thr, noise = calibration.activity_threshold, calibration.noise_level
+        motion = activity > thr
+        if calibration.rest_posture is not None and calibration.posture_threshold is not None:
+            smooth = _smooth(joints, **kw)
+            excursion = np.linalg.norm(smooth - calibration.rest_posture, axis=1)
+            p_thr = calibration.posture_threshold
+            motion |= excursion > p_thr
     gap = max(round(params.gap_s * rate), 0)
     if gap and motion.any():
         padded = np.pad(motion, gap)
         motion = binary_closing(padded, structure=np.ones(2 * (gap // 2) + 1, dtype=bool))[gap:-gap]
     min_len = int(np.ceil(params.min_gesture_s * rate))
-    for a, b in _mask_runs(motion):
-        if b - a < min_len:
-            motion[a:b] = False
+    for i0, i1 in _mask_runs(motion):
+        if i1 - i0 < min_len:
+            motion[i0:i1] = False
 
     phrases = _usable_phrases(trial, warnings)
+    if params.phrase_merge_gap_s > 0:
+        phrases = merge_phrases(phrases, max_gap_s=params.phrase_merge_gap_s)
     voice = np.zeros(n, dtype=bool)
     for p in phrases:
         i0 = int(np.ceil((p.start - trial.robot_t0_s) * rate - 1e-9))
@@ -258,34 +311,45 @@ def trace_trial(
     action_mask = motion | voice
 
     spans = _spans(times, rate, motion, phrases, activity)
-    spans = [(s, e) for s, e in spans if e - s >= params.min_action_s]
+    spans = [
+        (s0, e0, k)
+        for s0, e0, k in spans
+        if e0 - s0
+        >= (params.min_action_s if k >= 0 else max(params.min_action_s, params.min_silent_action_s))
+    ]
     if not spans:
         warnings.append(f"{name}: no robot activity found (no motion above threshold, no phrases)")
     return SegmentationTrace(
         times_s=times,
-        joints=joints
-        if has_joints
-        else np.zeros((0, trial.robot_joints.shape[1] if trial.robot_joints.ndim == 2 else 12)),
+        joints=joints if has_joints else np.zeros((0, N_JOINT_CHANNELS)),
         activity=activity,
-        threshold=float(thr) if np.isfinite(thr) else float("inf"),
+        threshold=float(thr),
         noise_level=noise,
+        excursion=excursion,
+        posture_threshold=p_thr,
         motion_mask=motion,
         voice_mask=voice,
         action_mask=action_mask,
-        spans_s=spans,
+        spans_s=[(s0, e0) for s0, e0, _ in spans],
+        phrases=[phrases[k] if k >= 0 else None for _, _, k in spans],
         warnings=warnings,
     )
 
 
 def _spans(
-    times: np.ndarray, rate: float, motion: np.ndarray, phrases: Sequence, activity: np.ndarray
-) -> list[tuple[float, float]]:
-    """Regions of (motion OR voice), in seconds, split so each holds at most one phrase."""
+    times: np.ndarray,
+    rate: float,
+    motion: np.ndarray,
+    phrases: Sequence[Phrase],
+    activity: np.ndarray,
+) -> list[tuple[float, float, int]]:
+    """Regions of (motion OR voice) as ``(start_s, end_s, phrase index or -1)``, split so each
+    holds at most one phrase."""
     dt = 1.0 / rate
     # Intervals in time: motion runs (frame i covers [t_i, t_i + dt)) and phrase spans.
-    intervals: list[tuple[float, float, int]] = []  # (start, end, phrase index or -1)
-    for a, b in _mask_runs(motion):
-        intervals.append((float(times[a]), float(times[b - 1] + dt), -1))
+    intervals: list[tuple[float, float, int]] = []
+    for i0, i1 in _mask_runs(motion):
+        intervals.append((float(times[i0]), float(times[i1 - 1] + dt), -1))
     for k, p in enumerate(phrases):
         intervals.append((float(p.start), float(max(p.end, p.start + dt)), k))
     intervals.sort()
@@ -298,15 +362,15 @@ def _spans(
         else:
             regions.append([iv])
             end = iv[1]
-    out: list[tuple[float, float]] = []
+    out: list[tuple[float, float, int]] = []
     for reg in regions:
         start, stop = reg[0][0], max(iv[1] for iv in reg)
         ph = sorted({iv[2] for iv in reg if iv[2] >= 0})
         if len(ph) <= 1:
-            out.append((start, stop))
+            out.append((start, stop, ph[0] if ph else -1))
             continue
-        # Cut between consecutive phrases at the calmest frame of the gap (or where the
-        # phrases touch), so each piece holds one phrase and the motion nearest to it.
+        # Cut between consecutive phrases at the calmest frame of the gap, so each piece
+        # holds one phrase and the motion nearest to it.
         cuts = []
         for k0, k1 in itertools.pairwise(ph):
             a, b = phrases[k0].end, phrases[k1].start
@@ -317,7 +381,9 @@ def _spans(
             cuts.append(float(times[sel[np.argmin(activity[sel])]]) if len(sel) else 0.5 * (a + b))
         bounds = [start, *cuts, stop]
         out.extend(
-            (bounds[i], bounds[i + 1]) for i in range(len(bounds) - 1) if bounds[i + 1] > bounds[i]
+            (bounds[i], bounds[i + 1], ph[i])
+            for i in range(len(bounds) - 1)
+            if bounds[i + 1] > bounds[i]
         )
     return out
 
@@ -326,39 +392,35 @@ def segment_trial(
     trial: TrialRecording,
     *,
     params: SegmentationParams | None = None,
-    threshold: float | None = None,
+    calibration: SessionCalibration | None = None,
 ) -> list[Action]:
     """The robot actions of one trial, in time order (see :func:`trace_trial` for the signals)."""
-    return actions_from_trace(trial, trace_trial(trial, params=params, threshold=threshold))
+    return actions_from_trace(trial, trace_trial(trial, params=params, calibration=calibration))
 
 
 def actions_from_trace(trial: TrialRecording, trace: SegmentationTrace) -> list[Action]:
-    """Cut the joints and the phrase of each span of ``trace`` into :class:`Action` objects."""
+    """Cut the joints and the phrase of each span of ``trace`` into :class:`Action` objects.
+
+    ``joints`` is the interpolated (unsmoothed) robot joint segment over the span, ``(0, 12)``
+    when tracking was lost for the whole trial.
+    """
     rate = trial.robot_rate_hz
-    phrases = [p for p in trial.robot_phrases if p.text.strip()]
     out = []
-    for start, end in trace.spans_s:
+    for (start, end), phrase in zip(trace.spans_s, trace.phrases, strict=True):
         if len(trace.joints):
-            i0 = int(
-                np.clip(np.ceil((start - trial.robot_t0_s) * rate - 1e-9), 0, len(trace.joints) - 1)
-            )
-            i1 = int(
-                np.clip(np.ceil((end - trial.robot_t0_s) * rate - 1e-9), i0 + 1, len(trace.joints))
-            )
+            n = len(trace.joints)
+            i0 = int(np.clip(np.ceil((start - trial.robot_t0_s) * rate - 1e-9), 0, n - 1))
+            i1 = int(np.clip(np.ceil((end - trial.robot_t0_s) * rate - 1e-9), i0 + 1, n))
             seg = trace.joints[i0:i1].copy()
         else:
-            seg = np.zeros((0, 12))
-        inside = [p for p in phrases if _overlap(p.start, p.end, start, end) > 0]
-        text = (
-            max(inside, key=lambda p: _overlap(p.start, p.end, start, end)).text if inside else None
-        )
+            seg = np.zeros((0, N_JOINT_CHANNELS))
         out.append(
             Action(
                 session_id=trial.session_id,
                 trial_index=trial.trial_index,
                 start_s=float(start),
                 end_s=float(end),
-                phrase=text,
+                phrase=None if phrase is None else phrase.text,
                 joints=seg,
                 rate_hz=rate,
             )
@@ -366,24 +428,31 @@ def actions_from_trace(trial: TrialRecording, trace: SegmentationTrace) -> list[
     return out
 
 
-def _overlap(a0: float, a1: float, b0: float, b1: float) -> float:
-    return max(0.0, min(a1, b1) - max(a0, b0))
+def _smooth(joints: np.ndarray, *, rate_hz: float, window_s: float, polyorder: int) -> np.ndarray:
+    w = _window_frames(window_s, rate_hz, polyorder, len(joints))
+    if w <= polyorder:
+        return joints
+    return savgol_filter(joints, w, polyorder, axis=0, mode="interp")
 
 
-def session_thresholds(
+def calibrate_sessions(
     trials: Sequence[TrialRecording], *, params: SegmentationParams
-) -> dict[str, float]:
-    """One adaptive activity threshold per session, from the pooled activity of its trials.
+) -> dict[str, SessionCalibration]:
+    """Fit each session's segmentation constants on the pooled frames of its trials.
 
-    A single trial may hold too little rest (or too little motion) for the two-mode rule; the
-    session holds plenty of both. Explicit ``params.activity_threshold`` wins.
+    A single trial may hold too little rest (or too little motion) for a two-mode rule; a
+    session holds plenty of both. Activity threshold: see :func:`adaptive_threshold`. Rest
+    posture: the median smoothed posture of the frames below it (the robot spends most of
+    its still time at rest). Posture threshold: the larger of ``noise_factor`` times the
+    median distance of those still frames from rest (sway and jitter) and the Otsu cut of
+    their log distance (rest versus held poses). Explicit thresholds in ``params`` win.
     """
     by_session: dict[str, list[TrialRecording]] = {}
     for t in trials:
         by_session.setdefault(t.session_id, []).append(t)
     out = {}
     for sid, ts in by_session.items():
-        acts, noises, weights = [], [], []
+        acts, smooths, noises, weights = [], [], [], []
         for t in ts:
             joints, ok = interpolate_lost(t.robot_joints)
             if not ok or len(joints) < 5:
@@ -394,10 +463,27 @@ def session_thresholds(
                 "polyorder": params.smooth_polyorder,
             }
             acts.append(gestural_activity(joints, **kw))
+            smooths.append(_smooth(joints, **kw))
             noises.append(activity_noise_level(joints, **kw))
             weights.append(len(joints))
         if not acts:
             continue
         noise = float(np.average(noises, weights=weights))
-        out[sid] = adaptive_threshold(np.concatenate(acts), noise, params)
+        activity = np.concatenate(acts)
+        thr = adaptive_threshold(activity, noise, params)
+        rest, p_thr = None, None
+        if params.use_posture:
+            smooth = np.concatenate(smooths)
+            still = activity <= thr
+            if still.sum() >= 5:
+                rest = np.median(smooth[still], axis=0)
+                if params.posture_threshold is not None:
+                    p_thr = float(params.posture_threshold)
+                else:
+                    e = np.linalg.norm(smooth[still] - rest, axis=1)
+                    floor = params.noise_factor * float(np.median(e))
+                    pos = e[e > 0]
+                    cut = float(np.exp(otsu_threshold(np.log(pos)))) if len(pos) >= 2 else 0.0
+                    p_thr = max(cut, floor)
+        out[sid] = SessionCalibration(thr, noise, rest, p_thr)
     return out
