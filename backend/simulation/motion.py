@@ -200,7 +200,7 @@ def gesture_keyframes(
         raise ValueError(f"unknown gesture {name!r}; known: {', '.join(GESTURES)}")
     if side is None:
         side = style.dominant_side if rng.random() < 0.9 else -style.dominant_side
-    speed = style.speed * float(np.clip(rng.normal(1.0, 0.1), 0.75, 1.3))
+    speed = style.speed * float(np.clip(rng.normal(1.0, 0.08), 0.85, 1.2))
     amp = style.amplitude * float(np.clip(rng.normal(1.0, 0.12), 0.7, 1.35))
     reach = float(np.clip(rng.normal(1.0, 0.06), 0.82, 1.08))
 
@@ -240,7 +240,7 @@ def gesture_keyframes(
             base = shift(base, 0.0, 0.0, -0.35)
         add(dur(0.45, 0.75), *one(base))
         oscillate(
-            base, both=False, axis=0, size=0.12, n=int(rng.integers(2, 6)), half_s=(0.17, 0.3)
+            base, both=False, axis=0, size=0.12, n=int(rng.integers(2, 5)), half_s=(0.17, 0.28)
         )
         add(dur(0.15, 0.3), *one(base))
     elif name in ("touch_head", "partial_touch_head"):
@@ -274,14 +274,14 @@ def gesture_keyframes(
         add(dur(0.5, 1.0), *one(p))
     elif name == "sad_face":
         f = P("face", 0.02)
-        add(dur(0.9, 1.4), f, f)
-        add(
-            dur(1.4, 2.6), shift(f, 0.0, 0.02, -0.03), shift(f, 0.0, 0.02, -0.03)
-        )  # held, barely moving
+        add(dur(0.7, 1.1), f, f)
+        held = shift(f, 0.0, 0.02, -0.03)  # held, barely moving
+        add(dur(0.9, 1.8), held, held)
     elif name == "sad_slump":
         s = P("slump", 0.02)
-        add(dur(1.0, 1.5), s, s)
-        add(dur(1.5, 2.6), shift(s, 0.0, 0.02, -0.02), shift(s, 0.0, 0.02, -0.02))
+        add(dur(0.8, 1.2), s, s)
+        held = shift(s, 0.0, 0.02, -0.02)
+        add(dur(0.9, 1.8), held, held)
     elif name == "happy":
         v = P("happy_v", 0.04)
         add(dur(0.45, 0.7), v, v)
@@ -295,12 +295,13 @@ def gesture_keyframes(
         add(dur(0.15, 0.3), v, v)
     elif name == "angry_cross":
         a, b = P("cross", 0.02), P("cross_top", 0.02)
-        add(dur(0.7, 1.0), a, b) if side == RIGHT else add(dur(0.7, 1.0), b, a)
-        add(dur(1.5, 2.5), *(keys[-1][1:]))
+        left, right = (a, b) if side == RIGHT else (b, a)  # the dominant arm goes on top
+        add(dur(0.6, 0.9), left, right)
+        add(dur(0.8, 1.8), left, right)
     elif name == "angry_hips":
         h = P("hips", 0.02)
-        add(dur(0.6, 0.95), h, h)
-        add(dur(1.5, 2.5), h, h)
+        add(dur(0.6, 0.9), h, h)
+        add(dur(0.8, 1.8), h, h)
     elif name == "angry_fists":
         c = P("fists_chest", 0.02)
         add(dur(0.45, 0.7), c, c)
@@ -308,7 +309,7 @@ def gesture_keyframes(
             low = shift(c, 0.0, 0.0, -0.08 * amp)
             add(dur(0.12, 0.2), low, low)
             add(dur(0.12, 0.2), c, c)
-        add(dur(0.8, 1.5), c, c)
+        add(dur(0.4, 1.0), c, c)
     elif name == "palms_up":
         p = P("palms_up")
         add(dur(0.4, 0.7), p, p)
@@ -431,7 +432,7 @@ def _bursts(n: int, rate: float, mean_len: float, rng: np.random.Generator) -> n
     target = rate * n
     covered = 0
     while covered < target:
-        length = int(rng.geometric(1.0 / mean_len))
+        length = min(int(rng.geometric(1.0 / mean_len)), int(np.ceil(target - covered)))
         start = int(rng.integers(0, max(1, n - length)))
         before = mask[start : start + length].sum()
         mask[start : start + length] = True

@@ -97,7 +97,7 @@ class SimulatedParticipant:
             np.clip(rng.normal(cfg.share_incorrect_of_rest, 0.1), 0.0, 1.0)
         )
         self.p_correct_after_prompt = float(
-            np.clip(rng.normal(cfg.share_correct_after_prompt, 0.08), 0.0, 1.0)
+            np.clip(rng.normal(cfg.share_correct_after_prompt, cfg.participant_spread), 0.0, 1.0)
         )
         self.latency_s = float(rng.uniform(0.7, 1.6))
         self.verbose = float(rng.uniform(0.1, 0.7))

@@ -249,7 +249,7 @@ def _simulate(
             performed.append(act)
             t = act.end_s
             last_behavior = "prompt"
-        t += float(rng.uniform(1.0, 3.0))  # the wizard takes a breath before the next toggle
+        t += float(rng.uniform(0.8, 2.5))  # the wizard takes a breath before the next toggle
     end_s = t + float(rng.uniform(0.5, 1.5))
 
     robot = _robot_stream(wiz, performed, end_s=end_s, rng=rng)
