@@ -185,6 +185,124 @@ def ensure_bundled_dataset(settings: Settings, *, random_state: int = 0) -> int:
         return len(demos)
 
 
+# --------------------------------------------------------------------------- models
+
+
+class _StageBars:
+    """One progress bar per learning stage on standard error."""
+
+    def __init__(self) -> None:
+        from tqdm import tqdm
+
+        self._tqdm = tqdm
+        self._bar = None
+        self._stage = ""
+
+    def __call__(self, stage: str, fraction: float) -> None:
+        if stage != self._stage:
+            self.close()
+            self._stage = stage
+            self._bar = self._tqdm(
+                total=100,
+                desc=f"{stage:<12}",
+                file=sys.stderr,
+                bar_format="{desc} {bar} {percentage:3.0f}%",
+            )
+        assert self._bar is not None
+        self._bar.n = round(100 * min(max(fraction, 0.0), 1.0))
+        self._bar.refresh()
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.n = 100
+            self._bar.close()
+            self._bar = None
+
+
+def _parse_overrides(pairs: Sequence[str]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for pair in pairs:
+        key, sep, raw = pair.partition("=")
+        if not sep:
+            raise CliError(f"--set expects NAME=VALUE, got {pair!r}")
+        try:
+            out[key] = json.loads(raw)
+        except json.JSONDecodeError:
+            out[key] = raw
+    return out
+
+
+def cmd_learn(args: argparse.Namespace, settings: Settings) -> int:
+    from backend.services.models import learn_model
+
+    _migrate(settings)
+    params = {**_parse_overrides(args.set), "preset": args.preset}
+    bars = _StageBars()
+    try:
+        learned = learn_model(
+            settings,
+            session_keys=args.sessions or None,
+            params=params,
+            name=args.name,
+            actor=settings.local_user,
+            progress=bars,
+        )
+    finally:
+        bars.close()
+    for w in learned.warnings:
+        _note(f"warning: {w}")
+    _out(
+        args,
+        asdict(learned),
+        lambda: (
+            f"model {learned.id}: {learned.n_skills} skills, {learned.n_behaviors} behaviors, "
+            f"{learned.n_actions} actions in {learned.timing_s.get('total', 0):.1f} s"
+        ),
+    )
+    return EXIT_OK
+
+
+def cmd_models(args: argparse.Namespace, settings: Settings) -> int:
+    from backend.db.session import session_scope
+    from backend.services.models import list_versions, model_tree
+
+    _migrate(settings)
+    with session_scope(settings) as db:
+        if args.model is not None:
+            tree = model_tree(db, args.model)
+
+            def show() -> str:
+                lines = [
+                    f"model {tree['id']} (v{tree['version']}, {tree['preset']}): {len(tree['skills'])} skills"
+                ]
+                for sk in tree["skills"]:
+                    lines.append(
+                        f"  skill {sk['id']} '{sk['name']}': {sk['n_trials']} trials, {sk['n_actions']} actions"
+                    )
+                    for b in sk["behaviors"]:
+                        lines.append(
+                            f"    behavior {b['id']} '{b['name']}': {b['n_actions']} actions"
+                        )
+                return "\n".join(lines)
+
+            _out(args, tree, show)
+            return EXIT_OK
+        rows = list_versions(db)
+    _out(
+        args,
+        rows,
+        lambda: (
+            "\n".join(
+                f"{r['id']:>4} v{r['version']} {r['kind']:<9} {r['preset']:<8} {r['n_skills']:>3} skills "
+                f"{r['n_behaviors']:>4} behaviors {'*active*' if r['active'] else ''}"
+                for r in rows
+            )
+            or "no models yet (tlfd learn)"
+        ),
+    )
+    return EXIT_OK
+
+
 # --------------------------------------------------------------------------- service
 
 

@@ -6,6 +6,8 @@ from fastapi import HTTPException, Request
 from fastapi.responses import JSONResponse
 
 from backend.demonstrations import BundleError, BundleTooLargeError
+from backend.services.jobs import JobNotFoundError, TooManyJobsError
+from backend.services.models import ActionNotFoundError, ModelNotFoundError, NothingToLearnError
 from backend.services.sessions import SessionExistsError, SessionNotFoundError
 
 # Later services register their own error types here (e.g. a model that is not found -> 404).
@@ -14,6 +16,11 @@ STATUS_OF_ERROR: dict[type[BaseException], int] = {
     BundleError: 422,
     SessionExistsError: 409,
     SessionNotFoundError: 404,
+    ModelNotFoundError: 404,
+    ActionNotFoundError: 404,
+    JobNotFoundError: 404,
+    NothingToLearnError: 422,
+    TooManyJobsError: 429,
 }
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
 from pathlib import Path
 
 from fastapi import FastAPI
@@ -10,8 +12,10 @@ from fastapi.staticfiles import StaticFiles
 
 from backend import __version__
 from backend.api.errors import ApiError, api_error_handler
-from backend.api.routes import health, sessions
+from backend.api.routes import health, jobs, models, sessions
 from backend.config import Settings, get_settings
+from backend.db.session import session_scope
+from backend.services.jobs import JobRunner, fail_interrupted_jobs
 
 FRONTEND_DIR = Path(__file__).resolve().parents[2] / "frontend"
 PAGES = ("repair", "console", "sessions")
@@ -20,7 +24,17 @@ PAGES = ("repair", "console", "sessions")
 def create_app(settings: Settings | None = None) -> FastAPI:
     """Build the app. The schema must already be migrated (``tlfd serve`` runs ``alembic upgrade``)."""
     settings = settings or get_settings()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        with session_scope(settings) as db:
+            fail_interrupted_jobs(db)  # jobs of a process that died are reported failed
+        app.state.jobs = JobRunner(settings)
+        yield
+        app.state.jobs.shutdown()
+
     app = FastAPI(
+        lifespan=lifespan,
         title="Transparent LfD Console",
         version=__version__,
         description="Stores Wizard-of-Oz DTT demonstrations, learns skills/behaviors/actions from them, "
@@ -29,7 +43,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.settings = settings
     app.add_exception_handler(ApiError, api_error_handler)
     app.include_router(health.router, prefix="/api/v1")
-    app.include_router(sessions.router)
+    for module in (sessions, models, jobs):
+        app.include_router(module.router)
 
     app.mount("/static", StaticFiles(directory=FRONTEND_DIR), name="static")
 

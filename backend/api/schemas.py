@@ -48,3 +48,21 @@ class SessionImported(BaseModel):
     n_trials: int
     replaced: bool
     sha256: str
+
+
+class JobStarted(BaseModel):
+    job_id: int
+    status_url: str
+
+
+class JobOut(BaseModel):
+    id: int
+    kind: str
+    status: str = Field(description="queued | running | succeeded | failed")
+    stage: str
+    progress: float = Field(ge=0, le=1)
+    result: dict | None
+    error: str | None
+    created_by: str
+    created_at: str
+    updated_at: str

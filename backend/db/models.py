@@ -14,6 +14,7 @@ from typing import Any
 
 from sqlalchemy import (
     JSON,
+    Boolean,
     DateTime,
     Float,
     ForeignKey,
@@ -201,6 +202,72 @@ class AuditEntry(Base):
     detail: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
 
 
+class ModelVersion(Base):
+    """An immutable learned model: skills -> behaviors -> actions, with what it was learned from.
+
+    A repair never edits a stored version: it saves a new one whose ``parent_id`` is the
+    version it started from. ``lineage_id`` is the id of the first version of the line.
+    """
+
+    __tablename__ = "model_versions"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    lineage_id: Mapped[int | None] = mapped_column(Integer, nullable=True, index=True)
+    version: Mapped[int] = mapped_column(Integer, default=1)
+    parent_id: Mapped[int | None] = mapped_column(
+        ForeignKey("model_versions.id", ondelete="SET NULL"), nullable=True
+    )
+    name: Mapped[str] = mapped_column(String(200), default="")
+    kind: Mapped[str] = mapped_column(String(16), default="learned", doc="learned|repaired|folded")
+    status: Mapped[str] = mapped_column(String(16), default="ready", doc="ready|withdrawn")
+    active: Mapped[bool] = mapped_column(Boolean, default=False, doc="the version the console uses")
+    preset: Mapped[str] = mapped_column(String(32), default="default")
+    learning_params: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    policy_params: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    session_keys: Mapped[list[Any]] = mapped_column(JSON, default=list)
+    session_hashes: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    distance_state: Mapped[dict[str, Any]] = mapped_column(
+        JSON, default=dict, doc="fitted D_a (ActionDistance)"
+    )
+    trial_skills: Mapped[list[Any]] = mapped_column(
+        JSON, default=list, doc="[[session, trial, skill], ...]"
+    )
+    skill_names: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    behavior_names: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    warnings: Mapped[list[Any]] = mapped_column(JSON, default=list)
+    timing_s: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    created_by: Mapped[str] = mapped_column(String(64), default="")
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    actions: Mapped[list[ModelAction]] = relationship(
+        cascade="all, delete-orphan", order_by="ModelAction.ordinal", passive_deletes=True
+    )
+
+
+class ModelAction(Base):
+    """One segmented action of a model version and its assignment (skill, behavior, hidden, deleted)."""
+
+    __tablename__ = "model_actions"
+    __table_args__ = (UniqueConstraint("version_id", "ordinal"),)
+    id: Mapped[int] = mapped_column(primary_key=True)
+    version_id: Mapped[int] = mapped_column(
+        ForeignKey("model_versions.id", ondelete="CASCADE"), index=True
+    )
+    ordinal: Mapped[int] = mapped_column(Integer)
+    session_key: Mapped[str] = mapped_column(String(200), index=True)
+    trial_index: Mapped[int] = mapped_column(Integer)
+    start_s: Mapped[float] = mapped_column(Float)
+    end_s: Mapped[float] = mapped_column(Float)
+    phrase: Mapped[str | None] = mapped_column(Text, nullable=True)
+    skill: Mapped[int] = mapped_column(Integer)
+    behavior: Mapped[int] = mapped_column(Integer)
+    hidden: Mapped[bool] = mapped_column(Boolean, default=False)
+    deleted: Mapped[bool] = mapped_column(Boolean, default=False)
+    rate_hz: Mapped[float] = mapped_column(Float)
+    n_frames: Mapped[int] = mapped_column(Integer)
+    joints: Mapped[bytes] = mapped_column(
+        LargeBinary, doc="float32 LE (n_frames, 12), gaps interpolated"
+    )
+
+
 __all__ = [
     "Annotation",
     "AuditEntry",
@@ -208,6 +275,8 @@ __all__ = [
     "EventRow",
     "Job",
     "JointStreamBlob",
+    "ModelAction",
+    "ModelVersion",
     "Participant",
     "PhraseRow",
     "TherapySession",

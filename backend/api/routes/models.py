@@ -1,0 +1,125 @@
+"""Learned models: start learning (a background job), list versions, read a model's tree."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import APIRouter, Request, status
+from pydantic import BaseModel, Field
+
+from backend.api.deps import ActorDep, DbDep, SettingsDep
+from backend.api.errors import http_error
+from backend.api.schemas import ErrorOut, JobStarted
+from backend.services import models as service
+from backend.services.sessions import session_ids
+
+router = APIRouter(prefix="/api/v1/models", tags=["models"])
+
+
+class LearnRequest(BaseModel):
+    sessions: list[str] | None = Field(
+        default=None, description="Session ids to learn from (default: all stored)."
+    )
+    preset: str = Field(
+        default="default", description="'default' or 'paper' (the method exactly as published)."
+    )
+    params: dict[str, Any] = Field(
+        default_factory=dict, description="Overrides of LearningParams fields."
+    )
+    name: str = Field(default="", max_length=200)
+
+
+@router.post(
+    "",
+    status_code=status.HTTP_202_ACCEPTED,
+    response_model=JobStarted,
+    responses={422: {"model": ErrorOut}, 429: {"model": ErrorOut}},
+    summary="Learn a new model from stored sessions (runs as a job; poll /api/v1/jobs/{id})",
+)
+def learn(
+    body: LearnRequest, request: Request, settings: SettingsDep, actor: ActorDep, db: DbDep
+) -> JobStarted:
+    from backend.learning.pipeline import LearningParams
+
+    try:
+        params = {**body.params, "preset": body.preset}
+        LearningParams.from_dict(params)  # refuse bad parameters now, not in the job
+        if body.sessions:
+            missing = sorted(set(body.sessions) - set(session_ids(db)))
+            if missing:
+                raise service.NothingToLearnError(f"unknown sessions: {', '.join(missing)}")
+        runner = request.app.state.jobs
+        job_id = runner.submit(
+            kind="learn",
+            params=body.model_dump(),
+            actor=actor,
+            fn=lambda progress: _learn_job(settings, body, params, actor, progress),
+        )
+    except Exception as exc:
+        raise http_error(exc) from exc
+    return JobStarted(job_id=job_id, status_url=f"/api/v1/jobs/{job_id}")
+
+
+def _learn_job(
+    settings, body: LearnRequest, params: dict[str, Any], actor: str, progress
+) -> dict[str, Any]:  # type: ignore[no-untyped-def]
+    learned = service.learn_model(
+        settings,
+        session_keys=body.sessions,
+        params=params,
+        name=body.name,
+        actor=actor,
+        progress=progress,
+    )
+    return {
+        "model_id": learned.id,
+        "n_skills": learned.n_skills,
+        "n_behaviors": learned.n_behaviors,
+        "n_actions": learned.n_actions,
+        "warnings": learned.warnings,
+        "timing_s": learned.timing_s,
+    }
+
+
+@router.get("", summary="List model versions")
+def list_models(db: DbDep) -> list[dict[str, Any]]:
+    return service.list_versions(db)
+
+
+@router.get(
+    "/{model_id}",
+    responses={404: {"model": ErrorOut}},
+    summary="A model as target skills -> behaviors -> actions",
+)
+def get_model(model_id: int, db: DbDep) -> dict[str, Any]:
+    try:
+        return service.model_tree(db, model_id)
+    except Exception as exc:
+        raise http_error(exc) from exc
+
+
+@router.get(
+    "/{model_id}/actions/{action_id}",
+    responses={404: {"model": ErrorOut}},
+    summary="One action with its joint segment (metres, demonstrator's body frame)",
+)
+def get_action(model_id: int, action_id: int, db: DbDep) -> dict[str, Any]:
+    try:
+        return service.model_action(db, model_id, action_id)
+    except Exception as exc:
+        raise http_error(exc) from exc
+
+
+@router.post(
+    "/{model_id}/activate",
+    status_code=status.HTTP_204_NO_CONTENT,
+    responses={404: {"model": ErrorOut}, 409: {"model": ErrorOut}},
+    summary="Make this version the one the console uses",
+)
+def activate(model_id: int, db: DbDep, actor: ActorDep) -> None:
+    try:
+        service.activate_version(db, model_id, actor=actor)
+        db.commit()
+    except Exception as exc:
+        db.rollback()
+        raise http_error(exc) from exc
