@@ -407,3 +407,29 @@ def test_config_rejects_nonsense() -> None:
         config=SimulationConfig(skills=("wh_cow", "manding")),
     )
     assert {t["skill"] for t in only.annotations["trials"]} == {"wh_cow", "manding"}
+
+
+def test_streams_may_have_different_rates_and_wizards_rotate() -> None:
+    cfg = SimulationConfig(child_rate_hz=15.0, n_wizards=2, wording="mixed")
+    demos = simulate_dataset(n_participants=3, n_sessions=1, n_trials=3, config=cfg)
+    assert [d.session.wizard for d in demos] == ["W1", "W2", "W1"]
+    for d in demos:
+        assert d.robot_joints.rate_hz == 20.0 and d.child_joints.rate_hz == 15.0
+        assert abs(d.robot_joints.end_s - d.child_joints.end_s) < 0.1
+        parse_bundle(bundle_to_dict(d))
+
+
+def test_participant_renders_a_live_response_window() -> None:
+    cfg = SimulationConfig(dropout_rate=0.0, partial_null_rate=0.0, swaps_per_min=0.0)
+    child = SimulatedParticipant("P03", config=cfg)
+    rng = np.random.default_rng(4)
+    resp = child.respond(
+        skill="imitation_raise_arms", behavior="prompt", after_s=100.0, rng=rng, outcome="correct"
+    )
+    stream = child.track([resp], start_s=100.0, end_s=106.0, rng=rng, fidget=False)
+    assert stream.t0 == 100.0 and stream.n_frames == 120
+    z = stream.frames[:, [2, 8]].max(axis=1)
+    onset = stream.index_at(resp.start_s)
+    # Still at rest before the answer; both hands well above the shoulders during it.
+    assert z[: max(1, onset - 1)].max() < -0.3 * child.style.arm_m
+    assert z[onset:].max() > 0.6 * child.style.arm_m

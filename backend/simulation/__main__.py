@@ -6,6 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from backend.simulation.config import SimulationConfig
 from backend.simulation.session import simulate_dataset, write_dataset
 
 
@@ -17,12 +18,21 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--sessions", type=int, default=4, help="sessions per participant")
     parser.add_argument("--trials", type=int, default=9, help="trials per session")
     parser.add_argument("--gzip", action="store_true", help="write .json.gz")
+    parser.add_argument("--wizards", type=int, default=1, help="number of wizards (W1, W2, ...)")
+    parser.add_argument(
+        "--wording", choices=("standard", "alternative", "mixed"), default="standard"
+    )
+    parser.add_argument("--robot-scale", action="store_true", help="NAO-sized robot motion")
     args = parser.parse_args(argv)
+    config = SimulationConfig(
+        n_wizards=args.wizards, wording=args.wording, robot_scale=args.robot_scale
+    )
     demos = simulate_dataset(
         n_participants=args.participants,
         n_sessions=args.sessions,
         n_trials=args.trials,
         random_state=args.seed,
+        config=config,
     )
     paths = write_dataset(args.out, demos, gzip=args.gzip)
     n_trials = sum(len(d.trials()) for d in demos)

@@ -9,14 +9,16 @@ recognised phrases with their timing.
 from __future__ import annotations
 
 import zlib
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from backend.demonstrations.bundle import Phrase
+from backend.demonstrations.bundle import JointStream, Phrase
 from backend.simulation.config import SimulationConfig, response_kind
 from backend.simulation.motion import Body, MotionStyle, gesture_frames
 from backend.simulation.speech import REWARDS, child_answer, recognise, speech_duration_s
+from backend.simulation.streams import render_stream
 
 OUTCOMES = ("correct", "incorrect", "none")
 TARGET_GESTURE = {
@@ -183,6 +185,38 @@ class SimulatedParticipant:
         """A short idle movement (scratching, hand to mouth, arm swinging), clean frames."""
         rate = self.config.child_rate_hz or self.config.rate_hz
         return gesture_frames(self.body, str(rng.choice(FIDGETS)), rate_hz=rate, rng=rng)
+
+    def track(
+        self,
+        responses: Sequence[ParticipantResponse],
+        *,
+        start_s: float,
+        end_s: float,
+        rng: np.random.Generator,
+        fidget: bool = True,
+    ) -> JointStream:
+        """The child's tracked joints over ``[start_s, end_s)``: rest, the responses' motion,
+        fidgeting (``config.child_fidgets_per_min``), sway and tracker noise (the config's
+        jitter, gaps and swaps). The session generator renders whole sessions with it; a live
+        console can render each response window."""
+        cfg = self.config
+        motions = [
+            (r.motion_start_s, r.motion)
+            for r in responses
+            if r.motion is not None and r.motion_start_s is not None
+        ]
+        return render_stream(
+            self.body,
+            motions,
+            start_s=start_s,
+            end_s=end_s,
+            rate_hz=cfg.child_rate_hz or cfg.rate_hz,
+            jitter_m=cfg.tracker_jitter_m,
+            config=cfg,
+            rng=rng,
+            fidget=(lambda: self.fidget_frames(rng)) if fidget else None,
+            fidgets_per_min=cfg.child_fidgets_per_min,
+        )
 
     def _say(
         self, text: str, start_s: float, rng: np.random.Generator

@@ -18,7 +18,7 @@ from backend.demonstrations.bundle import (
     write_bundle,
 )
 from backend.simulation.config import NAO_ARM_M, SimulationConfig, response_kind
-from backend.simulation.motion import Body, MotionStyle, add_sway, add_tracker_noise, gesture_frames
+from backend.simulation.motion import Body, MotionStyle, gesture_frames
 from backend.simulation.participant import (
     TARGET_GESTURE,
     ParticipantResponse,
@@ -26,6 +26,7 @@ from backend.simulation.participant import (
     person_rng,
 )
 from backend.simulation.speech import WizardVoice, recognise
+from backend.simulation.streams import render_stream
 
 
 @dataclass(frozen=True)
@@ -253,7 +254,7 @@ def _simulate(
     end_s = t + float(rng.uniform(0.5, 1.5))
 
     robot = _robot_stream(wiz, performed, end_s=end_s, rng=rng)
-    child_stream = _child_stream(child, responses, end_s=end_s, rng=rng)
+    child_stream = child.track(responses, start_s=0.0, end_s=end_s, rng=rng)
     robot_phrases = _robot_phrases(performed, cfg, rng)
     child_phrases = sorted(
         (p for r in responses for p in r.phrases), key=lambda p: (p.start, p.end)
@@ -287,108 +288,32 @@ def _simulate(
 # --------------------------------------------------------------------------- streams
 
 
-def _paste(
-    frames: np.ndarray, motion: np.ndarray, start_s: float, rate_hz: float, busy: np.ndarray
-) -> bool:
-    """Write ``motion`` into ``frames`` from ``start_s`` unless that overlaps earlier motion."""
-    i0 = round(start_s * rate_hz)
-    i1 = min(len(frames), i0 + len(motion))
-    if i0 >= i1 or i0 < 0 or busy[i0:i1].any():
-        return False
-    frames[i0:i1] = motion[: i1 - i0]
-    busy[i0:i1] = True
-    return True
-
-
-def _finish(
-    frames: np.ndarray,
-    *,
-    style: MotionStyle,
-    rate_hz: float,
-    jitter_m: float,
-    cfg: SimulationConfig,
-    rng: np.random.Generator,
-) -> JointStream:
-    add_sway(frames, style=style, rate_hz=rate_hz, rng=rng)
-    lost = add_tracker_noise(
-        frames,
-        rate_hz=rate_hz,
-        jitter_m=jitter_m,
-        dropout_rate=cfg.dropout_rate,
-        partial_null_rate=cfg.partial_null_rate,
-        dropout_burst_s=cfg.dropout_burst_s,
-        swaps_per_min=cfg.swaps_per_min,
-        rng=rng,
-    )
-    frames = np.round(frames, 4)  # 0.1 mm is far below tracker noise; keeps bundles small
-    return JointStream(0.0, rate_hz, frames, lost)
-
-
-def _scatter_fidgets(
-    frames: np.ndarray,
-    busy: np.ndarray,
-    make,
-    *,
-    per_min: float,
-    rate_hz: float,
-    rng: np.random.Generator,
-) -> None:
-    n = len(frames)
-    for _ in range(rng.poisson(per_min * n / rate_hz / 60.0)):
-        motion = make()
-        start_s = float(rng.uniform(0.0, max(0.0, n / rate_hz - len(motion) / rate_hz)))
-        _paste(frames, motion, start_s, rate_hz, busy)
-
-
 def _robot_stream(
     wiz: SimulatedWizard, performed: list[_Performed], *, end_s: float, rng: np.random.Generator
 ) -> JointStream:
     cfg = wiz.config
     rate = cfg.rate_hz
-    n = int(np.ceil(end_s * rate))
-    frames = wiz.body.rest_frames(1).repeat(n, axis=0)
-    busy = np.zeros(n, dtype=bool)
-    for a in performed:
-        i0, i1 = int(a.start_s * rate) - 10, int(np.ceil(a.end_s * rate)) + 10
-        busy[max(0, i0) : i1] = True  # keep stray wizard motion away from true actions
-    for a in performed:
-        if a.frames is not None and a.gesture_start_s is not None:
-            i0 = round(a.gesture_start_s * rate)
-            i1 = min(n, i0 + len(a.frames))
-            frames[i0:i1] = a.frames[: i1 - i0]
-    _scatter_fidgets(
-        frames, busy, lambda: gesture_frames(wiz.body, str(rng.choice(("scratch", "touch_nose", "beat"))), rate_hz=rate, rng=rng),
-        per_min=cfg.wizard_fidgets_per_min, rate_hz=rate, rng=rng,
-    )  # fmt: skip
+    motions = [
+        (a.gesture_start_s, a.frames)
+        for a in performed
+        if a.frames is not None and a.gesture_start_s is not None
+    ]
+    # Stray wizard motion (scratching, a nose touch, a beat) only well away from true actions.
+    reserved = [(a.start_s - 0.5, a.end_s + 0.5) for a in performed]
+    strays = ("scratch", "touch_nose", "beat")
     jitter = cfg.tracker_jitter_m * (wiz.style.arm_m / cfg.wizard_arm_m if cfg.robot_scale else 1.0)
-    return _finish(frames, style=wiz.style, rate_hz=rate, jitter_m=jitter, cfg=cfg, rng=rng)
-
-
-def _child_stream(
-    child: SimulatedParticipant,
-    responses: list[ParticipantResponse],
-    *,
-    end_s: float,
-    rng: np.random.Generator,
-) -> JointStream:
-    cfg = child.config
-    rate = cfg.child_rate_hz or cfg.rate_hz
-    n = int(np.ceil(end_s * rate))
-    frames = child.body.rest_frames(1).repeat(n, axis=0)
-    busy = np.zeros(n, dtype=bool)
-    for r in responses:
-        if r.motion is not None and r.motion_start_s is not None:
-            _paste(frames, r.motion, r.motion_start_s, rate, busy)
-    _scatter_fidgets(
-        frames,
-        busy,
-        lambda: child.fidget_frames(rng),
-        per_min=cfg.child_fidgets_per_min,
+    return render_stream(
+        wiz.body,
+        motions,
+        start_s=0.0,
+        end_s=end_s,
         rate_hz=rate,
+        jitter_m=jitter,
+        config=cfg,
         rng=rng,
-    )
-    return _finish(
-        frames, style=child.style, rate_hz=rate, jitter_m=cfg.tracker_jitter_m, cfg=cfg, rng=rng
+        reserved=reserved,
+        fidget=lambda: gesture_frames(wiz.body, str(rng.choice(strays)), rate_hz=rate, rng=rng),
+        fidgets_per_min=cfg.wizard_fidgets_per_min,
     )
 
 
