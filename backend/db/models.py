@@ -268,7 +268,34 @@ class ModelAction(Base):
     )
 
 
+class ModelDraft(Base):
+    """A therapist's repair in progress on one model version, kept server-side.
+
+    The draft is the base version plus ``ops[:applied]`` (an operation log): undo and redo move
+    ``applied``; a new operation drops the undone tail. ``revision`` increases with every
+    change, so a client editing a draft it last saw at an older revision is refused. Saving
+    materialises a new :class:`ModelVersion` whose parent is ``base_version_id``.
+    """
+
+    __tablename__ = "model_drafts"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    base_version_id: Mapped[int] = mapped_column(
+        ForeignKey("model_versions.id", ondelete="CASCADE"), index=True
+    )
+    status: Mapped[str] = mapped_column(String(16), default="open", doc="open|saved|discarded")
+    revision: Mapped[int] = mapped_column(Integer, default=0)
+    ops: Mapped[list[Any]] = mapped_column(JSON, default=list)
+    applied: Mapped[int] = mapped_column(Integer, default=0)
+    saved_version_id: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    created_by: Mapped[str] = mapped_column(String(64), default="")
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    updated_at: Mapped[datetime] = mapped_column(
+        DateTime(timezone=True), default=utcnow, onupdate=utcnow
+    )
+
+
 __all__ = [
+    "ModelDraft",
     "Annotation",
     "AuditEntry",
     "Base",
