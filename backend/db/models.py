@@ -294,7 +294,84 @@ class ModelDraft(Base):
     )
 
 
+class SuggestionRecord(Base):
+    """A suggestion the policy made (paper §IV-E), kept with its evidence so a decision can cite it."""
+
+    __tablename__ = "suggestions"
+    id: Mapped[str] = mapped_column(String(64), primary_key=True)
+    version_id: Mapped[int] = mapped_column(
+        ForeignKey("model_versions.id", ondelete="CASCADE"), index=True
+    )
+    live_session_id: Mapped[int | None] = mapped_column(Integer, nullable=True, index=True)
+    skill: Mapped[int] = mapped_column(Integer)
+    history: Mapped[list[Any]] = mapped_column(JSON, default=list)
+    behavior: Mapped[int] = mapped_column(Integer, doc="suggested behavior id; -2 = End")
+    certain: Mapped[bool] = mapped_column(Boolean)
+    distance: Mapped[float] = mapped_column(Float)
+    threshold: Mapped[float] = mapped_column(Float)
+    history_match: Mapped[str] = mapped_column(String(16))
+    payload: Mapped[dict[str, Any]] = mapped_column(
+        JSON, doc="the suggestion as served (neighbors, alternatives)"
+    )
+    state: Mapped[dict[str, Any]] = mapped_column(
+        JSON, doc="the child state it answered, with its data"
+    )
+    created_by: Mapped[str] = mapped_column(String(64), default="")
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+
+class Decision(Base):
+    """The wizard's answer to a suggestion: accepted, or overridden with another behavior.
+
+    A decision logged by mistake is corrected by a later decision that ``supersedes`` it;
+    nothing is overwritten.
+    """
+
+    __tablename__ = "decisions"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    suggestion_id: Mapped[str] = mapped_column(
+        ForeignKey("suggestions.id", ondelete="CASCADE"), index=True
+    )
+    behavior: Mapped[int] = mapped_column(Integer)
+    accepted: Mapped[bool] = mapped_column(Boolean)
+    how: Mapped[str] = mapped_column(String(16), doc="accept|alternative|search|auto")
+    supersedes_id: Mapped[int | None] = mapped_column(
+        ForeignKey("decisions.id", ondelete="SET NULL"), nullable=True
+    )
+    online_entry_id: Mapped[str | None] = mapped_column(String(64), nullable=True)
+    created_by: Mapped[str] = mapped_column(String(64), default="")
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+
+class OnlineEntry(Base):
+    """An accepted suggestion taught to the policy live: an append-only layer over a version.
+
+    Undoing marks ``undone_at``; folding into the next version sets ``folded_into_version_id``.
+    """
+
+    __tablename__ = "online_entries"
+    id: Mapped[str] = mapped_column(String(64), primary_key=True)
+    version_id: Mapped[int] = mapped_column(
+        ForeignKey("model_versions.id", ondelete="CASCADE"), index=True
+    )
+    suggestion_id: Mapped[str | None] = mapped_column(String(64), nullable=True)
+    decision_id: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    skill: Mapped[int] = mapped_column(Integer)
+    behavior: Mapped[int] = mapped_column(Integer)
+    entry: Mapped[dict[str, Any]] = mapped_column(
+        JSON, doc="the policy's TableEntry with its state"
+    )
+    created_by: Mapped[str] = mapped_column(String(64), default="")
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    undone_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
+    undone_by: Mapped[str | None] = mapped_column(String(64), nullable=True)
+    folded_into_version_id: Mapped[int | None] = mapped_column(Integer, nullable=True)
+
+
 __all__ = [
+    "Decision",
+    "OnlineEntry",
+    "SuggestionRecord",
     "ModelDraft",
     "Annotation",
     "AuditEntry",
