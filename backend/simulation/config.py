@@ -35,11 +35,12 @@ class SimulationConfig:
     child_arm_m: float = 0.57  # the paper's "children" were adults imitating children
     arm_spread: float = 0.06  # relative per-person spread of arm length
     robot_scale: bool = False  # robot stream as NAO-sized motion (~0.21 m arms)
-    tracker_jitter_m: float = 0.005
+    tracker_jitter_m: float = 0.006  # per-axis sd; idle MSR Action3D hands jitter about so
     dropout_rate: float = 0.02  # share of frames lost whole (in bursts)
     partial_null_rate: float = 0.01  # share of frames with one joint lost
     dropout_burst_s: float = 0.5  # mean length of a lost run
     swaps_per_min: float = 0.4  # left/right or hand/elbow swap glitches
+    outliers_per_min: float = 2.0  # one-joint jumps of 5-15 cm for a frame or two
     stt_error_rate: float = 0.1  # share of phrases with word errors (paper: ~10% hidden)
     stt_drop_rate: float = 0.01  # share of utterances the recogniser misses entirely
     stt_split_rate: float = 0.02  # share of utterances recognised as two phrases
@@ -53,7 +54,7 @@ class SimulationConfig:
     response_window_s: tuple[float, float] = (3.0, 6.0)
     praise_gesture_rate: float = 0.3  # praise with a clap or thumbs-up
     talk_gesture_rate: float = 0.2  # speech-only actions with a small beat gesture
-    wizard_fidgets_per_min: float = 0.4  # stray wizard motion between actions (not actions)
+    wizard_fidgets_per_min: float = 0.8  # stray wizard motion between actions (not actions)
     child_fidgets_per_min: float = 2.0
     max_corrections: int = 3  # prompts / error corrections before the trial is given up
     population_seed: int | None = None  # None: 0 in simulate_session, the seed in simulate_dataset

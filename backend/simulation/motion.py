@@ -33,7 +33,7 @@ POSES: dict[str, ArmPose] = {
     "head_top": ((0.06, 0.04, 0.47), (1.0, 0.3, 0.2)),
     "arms_up": ((0.4, 0.1, 0.93), (1.0, 0.0, 0.0)),
     "clap_in": ((0.03, 0.5, -0.22), (1.0, 0.0, -0.6)),
-    "clap_out": ((0.17, 0.48, -0.2), (1.0, 0.0, -0.6)),
+    "clap_out": ((0.24, 0.46, -0.2), (1.0, 0.0, -0.6)),
     "thumb_up": ((0.3, 0.55, -0.05), (0.6, 0.0, -1.0)),
     "face": ((0.07, 0.3, 0.18), (0.6, 0.3, -1.0)),
     "slump": ((0.16, 0.22, -0.86), (0.3, 0.1, 0.0)),
@@ -51,6 +51,8 @@ POSES: dict[str, ArmPose] = {
     "arm_side": ((0.6, 0.05, -0.75), (1.0, -0.2, 0.0)),
     "one_up": ((0.35, 0.2, 0.9), (1.0, 0.0, 0.0)),
     "nose": ((0.02, 0.3, 0.1), (0.8, 0.2, -1.0)),
+    "clasp": ((0.04, 0.3, -0.62), (0.8, -0.2, -0.3)),
+    "hip": ((0.42, -0.04, -0.6), (1.0, -0.4, 0.0)),
 }
 
 
@@ -172,7 +174,7 @@ GESTURES = (
     "wave", "touch_head", "raise_arms", "clap", "thumbs_up",
     "sad_face", "sad_slump", "happy", "angry_cross", "angry_hips", "angry_fists",
     "palms_up", "offer", "point", "beat", "scratch", "hand_to_mouth", "swing", "raise_one",
-    "touch_nose", "partial_wave", "partial_touch_head",
+    "touch_nose", "partial_wave", "partial_touch_head", "clasp", "hand_on_hip",
 )  # fmt: skip
 
 
@@ -240,7 +242,7 @@ def gesture_keyframes(
             base = shift(base, 0.0, 0.0, -0.35)
         add(dur(0.45, 0.75), *one(base))
         oscillate(
-            base, both=False, axis=0, size=0.12, n=int(rng.integers(2, 5)), half_s=(0.17, 0.28)
+            base, both=False, axis=0, size=0.16, n=int(rng.integers(2, 5)), half_s=(0.15, 0.25)
         )
         add(dur(0.15, 0.3), *one(base))
     elif name in ("touch_head", "partial_touch_head"):
@@ -331,6 +333,14 @@ def gesture_keyframes(
                 p, both=False, axis=0, size=0.02, n=int(rng.integers(2, 4)), half_s=(0.08, 0.14)
             )
         add(dur(0.3, 1.2), *one(p))
+    elif name == "clasp":  # waiting with the hands clasped in front
+        c = P("clasp", 0.03)
+        add(dur(0.7, 1.1), c, c)
+        add(dur(1.0, 3.5), shift(c, 0.0, 0.01, 0.01), shift(c, 0.0, 0.01, 0.01))
+    elif name == "hand_on_hip":
+        h = P("hip", 0.03)
+        add(dur(0.6, 1.0), *one(h))
+        add(dur(1.0, 3.0), *one(h))
     elif name == "swing":  # both arms swing a little (fidgeting)
         for _ in range(int(rng.integers(2, 5))):
             f = float(rng.uniform(0.08, 0.2)) * amp
@@ -380,6 +390,7 @@ def add_tracker_noise(
     partial_null_rate: float,
     dropout_burst_s: float,
     swaps_per_min: float,
+    outliers_per_min: float = 0.0,
     rng: np.random.Generator,
 ) -> np.ndarray:
     """Degrade clean frames as an RGB-D skeleton tracker does; returns the ``lost`` mask.
@@ -387,7 +398,8 @@ def add_tracker_noise(
     Jitter is white noise plus a smoothed component; lost frames come in bursts (whole
     frames NaN, about ``dropout_rate`` of all frames); partial nulls blank one joint (three
     channels) for a burst; swap glitches exchange the left and right arm (or a hand and its
-    elbow) for a few frames, as trackers do when limbs cross.
+    elbow) for a few frames, as trackers do when limbs cross; outliers make one joint jump
+    for a frame or two.
     """
     n = len(frames)
     if n == 0:
@@ -396,7 +408,7 @@ def add_tracker_noise(
     slow = rng.normal(0.0, jitter_m, frames.shape)
     kernel = np.ones(5) / np.sqrt(5)
     slow = np.apply_along_axis(lambda c: np.convolve(c, kernel, mode="same"), 0, slow)
-    frames += 0.7 * white + 0.5 * slow
+    frames += np.sqrt(0.6) * white + np.sqrt(0.4) * slow  # total per-axis sd = jitter_m
 
     mean_burst = max(1.0, dropout_burst_s * rate_hz)
     n_swaps = rng.poisson(swaps_per_min * n / rate_hz / 60.0)
@@ -410,6 +422,14 @@ def add_tracker_noise(
             frames[i:j, c : c + 6] = np.concatenate(
                 [frames[i:j, c + 3 : c + 6], frames[i:j, c : c + 3]], axis=1
             )
+
+    # Outliers: one joint jumps 5-15 cm for a frame or two (a limb mistaken for background).
+    for _ in range(rng.poisson(outliers_per_min * n / rate_hz / 60.0)):
+        i = int(rng.integers(0, n))
+        joint = int(rng.integers(0, 4))
+        jump = rng.normal(0.0, 1.0, 3)
+        jump *= rng.uniform(0.05, 0.15) / max(np.linalg.norm(jump), 1e-9)
+        frames[i : i + int(rng.integers(1, 3)), joint * 3 : joint * 3 + 3] += jump
 
     lost = _bursts(n, dropout_rate, mean_burst, rng)
     partial = _bursts(n, partial_null_rate, max(1.0, mean_burst / 2), rng) & ~lost

@@ -300,7 +300,7 @@ def _robot_stream(
     ]
     # Stray wizard motion (scratching, a nose touch, a beat) only well away from true actions.
     reserved = [(a.start_s - 0.5, a.end_s + 0.5) for a in performed]
-    strays = ("scratch", "touch_nose", "beat")
+    strays = ("scratch", "touch_nose", "beat", "clasp", "hand_on_hip")
     jitter = cfg.tracker_jitter_m * (wiz.style.arm_m / cfg.wizard_arm_m if cfg.robot_scale else 1.0)
     return render_stream(
         wiz.body,

@@ -53,7 +53,9 @@ def render_stream(
     if fidget is not None and n:
         for _ in range(rng.poisson(fidgets_per_min * n / rate_hz / 60.0)):
             motion = fidget()
-            paste(frames, busy, motion, int(rng.integers(0, max(1, n - len(motion)))))
+            for _ in range(10):  # look for a free place; give up on a crowded stream
+                if paste(frames, busy, motion, int(rng.integers(0, max(1, n - len(motion))))):
+                    break
     add_sway(frames, style=body.style, rate_hz=rate_hz, rng=rng)
     lost = add_tracker_noise(
         frames,
@@ -63,6 +65,7 @@ def render_stream(
         partial_null_rate=config.partial_null_rate,
         dropout_burst_s=config.dropout_burst_s,
         swaps_per_min=config.swaps_per_min,
+        outliers_per_min=config.outliers_per_min,
         rng=rng,
     )
     frames = np.round(frames, 4)  # 0.1 mm is far below tracker noise; keeps bundles small
