@@ -303,6 +303,50 @@ def cmd_models(args: argparse.Namespace, settings: Settings) -> int:
     return EXIT_OK
 
 
+def _read_bundles(files: Sequence[str], settings: Settings) -> list[Any]:
+    from backend.demonstrations import BundleError, read_bundle
+
+    out = []
+    for f in files:
+        try:
+            out.append(read_bundle(f, max_bytes=settings.max_upload_bytes))
+        except FileNotFoundError:
+            raise CliError(f"{f}: no such file") from None
+        except BundleError as exc:
+            raise CliError(f"{f}: {exc}") from None
+    return out
+
+
+def cmd_evaluate(args: argparse.Namespace, settings: Settings) -> int:
+    from backend.learning.evaluation import format_table
+    from backend.services.evaluation import run_evaluation
+
+    train, test = _read_bundles(args.train, settings), _read_bundles(args.test, settings)
+    if args.model is not None:
+        _migrate(settings)
+    sink = open(args.decisions, "w") if args.decisions else None  # noqa: SIM115 - closed below
+    bars = _StageBars()
+    try:
+        result = run_evaluation(
+            settings,
+            train=train,
+            test=test,
+            preset=args.preset,
+            k=args.k,
+            threshold=args.threshold,
+            learning_overrides=_parse_overrides(args.set),
+            model_id=args.model,
+            decisions=(lambda d: sink.write(json.dumps(d, default=str) + "\n")) if sink else None,
+            progress=bars,
+        )
+    finally:
+        bars.close()
+        if sink:
+            sink.close()
+    _out(args, result, lambda: format_table(result))
+    return EXIT_OK
+
+
 # --------------------------------------------------------------------------- service
 
 

@@ -78,6 +78,7 @@ def learn_model(
 ) -> LearnedVersion:
     """Learn a model from stored sessions (all of them by default) and store it as version 1 of a new line."""
     from backend.learning.pipeline import LearningParams, learn_behavior_model
+    from backend.learning.policy import PolicyParams
 
     with session_scope(settings) as db:
         keys = list(session_keys) if session_keys else session_ids(db)
@@ -107,6 +108,7 @@ def learn_model(
             warnings=list(result.warnings),
             timing_s=dict(result.timing_s),
             actor=actor,
+            policy_params={"params": PolicyParams(preset=learning_params.preset).to_dict()},
         )
         model = result.model
         return LearnedVersion(
@@ -162,6 +164,7 @@ def store_model(
     deleted: np.ndarray | None = None,
     skill_names: dict[str, str] | None = None,
     behavior_names: dict[str, str] | None = None,
+    policy_params: dict[str, Any] | None = None,
 ) -> ModelVersion:
     """Write a model version and all its actions (inside the caller's transaction)."""
     default_skills, default_behaviors = default_names(model)
@@ -170,6 +173,7 @@ def store_model(
         kind=kind,
         preset=preset,
         learning_params=learning_params,
+        policy_params=policy_params or {},
         session_keys=sorted(session_hashes),
         session_hashes=session_hashes,
         distance_state=distance_state,

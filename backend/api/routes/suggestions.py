@@ -1,0 +1,199 @@
+"""Live suggestions with their evidence, the wizard's decisions, and the online-learning layer."""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from fastapi import APIRouter, Request, status
+from pydantic import BaseModel, Field
+
+from backend.api.deps import ActorDep, DbDep
+from backend.api.errors import http_error
+from backend.api.schemas import ErrorOut
+from backend.services import policy as service
+
+router = APIRouter(prefix="/api/v1/models/{model_id}", tags=["suggestions"])
+
+ERRORS: dict[int | str, dict[str, Any]] = {
+    404: {"model": ErrorOut},
+    409: {"model": ErrorOut},
+    422: {"model": ErrorOut},
+}
+
+
+class ChildPhraseIn(BaseModel):
+    text: str = Field(min_length=1, max_length=500)
+    start: float | None = None
+    end: float | None = None
+    embedding: list[float] | None = Field(
+        default=None, description="Unit vector, if the caller embedded it already."
+    )
+
+
+class ChildStateIn(BaseModel):
+    """The participant's state since the previous robot action began (bundle frame layout)."""
+
+    rate_hz: float = Field(20.0, gt=0, le=1000)
+    frames: list[list[float | None] | None] = Field(
+        default_factory=list,
+        max_length=20_000,
+        description="12-number frames (metres), null where lost.",
+    )
+    phrases: list[ChildPhraseIn] = Field(default_factory=list, max_length=200)
+    start_s: float | None = None
+    end_s: float | None = None
+
+    def payload(self) -> dict[str, Any]:
+        frames = [[None] * 12 if f is None else f for f in self.frames]
+        for i, f in enumerate(frames):
+            if len(f) != 12:
+                from backend.learning.policy import PolicyInputError
+
+                raise PolicyInputError(f"child.frames[{i}]: expected 12 numbers, got {len(f)}")
+        return {**self.model_dump(exclude={"frames"}), "frames": frames}
+
+
+class SuggestRequest(BaseModel):
+    skill: int = Field(description="The trial's target skill (a skill id of this model).")
+    history: list[int] = Field(
+        min_length=1,
+        max_length=200,
+        description="Behavior ids performed so far in the trial (starts with the S^D).",
+    )
+    child: ChildStateIn = Field(default_factory=ChildStateIn)
+    live_session_id: int | None = None
+
+
+class DecisionRequest(BaseModel):
+    suggestion_id: str = Field(min_length=1, max_length=64)
+    behavior: int | Literal["End"] | None = Field(
+        default=None, description="The behavior performed; omit to accept the suggestion."
+    )
+    how: Literal["accept", "alternative", "search", "auto"] = "accept"
+    supersedes: int | None = Field(default=None, description="The decision this one corrects.")
+
+
+def _behavior_id(b: int | str | None) -> int | None:
+    from backend.learning.policy import END
+
+    return END if b == "End" else b  # type: ignore[return-value]
+
+
+@router.post(
+    "/suggest",
+    responses=ERRORS,
+    summary="Suggest the next behavior, with its neighbors and alternatives",
+)
+def suggest(
+    model_id: int, body: SuggestRequest, request: Request, db: DbDep, actor: ActorDep
+) -> dict[str, Any]:
+    try:
+        out = service.suggest(
+            db,
+            request.app.state.policies,
+            model_id,
+            skill=body.skill,
+            history=body.history,
+            child=body.child.payload(),
+            actor=actor,
+            live_session_id=body.live_session_id,
+        )
+        db.commit()
+    except Exception as exc:
+        db.rollback()
+        raise http_error(exc) from exc
+    return out
+
+
+@router.post(
+    "/decisions",
+    status_code=status.HTTP_201_CREATED,
+    responses=ERRORS,
+    summary="Accept or override a suggestion",
+)
+def decide(
+    model_id: int, body: DecisionRequest, request: Request, db: DbDep, actor: ActorDep
+) -> dict[str, Any]:
+    try:
+        out = service.decide(
+            db,
+            request.app.state.policies,
+            model_id,
+            suggestion_id=body.suggestion_id,
+            behavior=_behavior_id(body.behavior),
+            how=body.how,
+            actor=actor,
+            supersedes=body.supersedes,
+        )
+        db.commit()
+    except Exception as exc:
+        db.rollback()
+        raise http_error(exc) from exc
+    return out
+
+
+@router.get("/decisions", responses=ERRORS, summary="Decisions on this model's suggestions")
+def list_decisions(
+    model_id: int, db: DbDep, live_session_id: int | None = None
+) -> list[dict[str, Any]]:
+    try:
+        return service.list_decisions(db, model_id, live_session_id=live_session_id)
+    except Exception as exc:
+        raise http_error(exc) from exc
+
+
+@router.get(
+    "/online-entries",
+    responses=ERRORS,
+    summary="What was taught live (the online layer), with provenance",
+)
+def list_online_entries(model_id: int, db: DbDep) -> list[dict[str, Any]]:
+    try:
+        return service.list_online_entries(db, model_id)
+    except Exception as exc:
+        raise http_error(exc) from exc
+
+
+@router.delete(
+    "/online-entries/{entry_id}",
+    status_code=status.HTTP_204_NO_CONTENT,
+    responses=ERRORS,
+    summary="Undo an online entry",
+)
+def undo_online_entry(
+    model_id: int, entry_id: str, request: Request, db: DbDep, actor: ActorDep
+) -> None:
+    try:
+        service.undo_online_entry(db, request.app.state.policies, model_id, entry_id, actor=actor)
+        db.commit()
+    except Exception as exc:
+        db.rollback()
+        raise http_error(exc) from exc
+
+
+@router.post(
+    "/fold",
+    status_code=status.HTTP_201_CREATED,
+    responses=ERRORS,
+    summary="Fold the online layer into a new model version",
+)
+def fold(model_id: int, request: Request, db: DbDep, actor: ActorDep) -> dict[str, int]:
+    try:
+        new_id = service.fold_online_entries(db, request.app.state.policies, model_id, actor=actor)
+        db.commit()
+    except Exception as exc:
+        db.rollback()
+        raise http_error(exc) from exc
+    return {"model_id": new_id}
+
+
+@router.get(
+    "/behaviors/{behavior_id}/next-action",
+    responses=ERRORS,
+    summary="The action to perform for a behavior (typical, rotating)",
+)
+def next_action(model_id: int, behavior_id: int, request: Request, db: DbDep) -> dict[str, Any]:
+    try:
+        return service.action_to_perform(db, request.app.state.policies, model_id, behavior_id)
+    except Exception as exc:
+        raise http_error(exc) from exc
