@@ -159,7 +159,8 @@ def test_participant_responses_fit_the_skill() -> None:
     mand = child.respond(skill="manding", behavior="sd", after_s=0.0, rng=rng, outcome="correct")
     assert mand.reward in ("game", "video", "song")
     # Gestures scale with the person: the hand sweeps further than rest by a good margin.
-    reach = np.linalg.norm(wave.motion[:, 6:9] - wave.motion[0, 6:9], axis=1).max()
+    hands = wave.motion[:, [0, 1, 2, 6, 7, 8]].reshape(-1, 2, 3)  # either arm may wave
+    reach = np.linalg.norm(hands - hands[0], axis=2).max()
     assert reach > 0.3 * child.style.arm_m
 
 
@@ -345,24 +346,31 @@ def test_robot_scale_shrinks_the_arm_reach() -> None:
 
 
 def test_rest_pose_and_gestures_look_human(dataset: list[Demonstration]) -> None:
-    demo = dataset[0]
-    f = demo.robot_joints.frames
+    f = dataset[0].robot_joints.frames
     # At rest the hands hang about half a metre below the shoulders.
     assert -0.7 < np.nanmedian(f[:, 2]) < -0.45 and -0.7 < np.nanmedian(f[:, 8]) < -0.45
     assert np.nanmedian(f[:, 0]) > 0 > np.nanmedian(f[:, 6])  # left arm at +x
-    # Imitation S^Ds carry the modelled gesture: the robot's hand moves well above rest.
-    for d in dataset:
+    # Gesture content, checked without tracker gaps and glitches (those are tested above).
+    clean_cfg = SimulationConfig(
+        dropout_rate=0.0, partial_null_rate=0.0, swaps_per_min=0.0, outliers_per_min=0.0
+    )
+    clean = simulate_dataset(n_participants=2, n_sessions=4, config=clean_cfg)
+    n_checked = Counter()
+    for d in clean:
         for a in d.annotations["actions"]:
-            if a["skill"] == "imitation_raise_arms" and a["behavior"] == "sd":
-                w = d.robot_joints.window(a["start"], a["end"])
-                assert np.nanmax(w[:, [2, 8]]) > 0.2
-    # Instructions are words only: little motion.
-    for d in dataset:
-        for a in d.annotations["actions"]:
+            hands_z = d.robot_joints.window(a["start"], a["end"])[:, [2, 8]]
+            if a["skill"] == "imitation_raise_arms" and a["behavior"] in ("sd", "prompt"):
+                # The modelled gesture: both hands well above the shoulders.
+                assert hands_z.min(axis=1).max() > 0.15
+                n_checked["raise"] += 1
             if a["skill"].startswith("instruction_") and a["behavior"] == "sd":
-                w = d.robot_joints.window(a["start"], a["end"])[:, [2, 8]]
-                if not np.isnan(w).all():  # an action can fall in a tracking gap whole
-                    assert np.nanmax(w) < -0.2
+                # Words only (at most a small beat gesture): hands stay below the chest.
+                assert hands_z.max() < -0.2
+                n_checked["instruction"] += 1
+            if a["skill"] == "emotion_happy" and a["behavior"] == "sd":
+                assert hands_z.min(axis=1).max() > 0.1  # arms up
+                n_checked["happy"] += 1
+    assert min(n_checked.values()) >= 3 and len(n_checked) == 3
 
 
 def test_write_dataset_and_cli(tmp_path) -> None:
@@ -432,4 +440,4 @@ def test_participant_renders_a_live_response_window() -> None:
     onset = stream.index_at(resp.start_s)
     # Still at rest before the answer; both hands well above the shoulders during it.
     assert z[: max(1, onset - 1)].max() < -0.3 * child.style.arm_m
-    assert z[onset:].max() > 0.6 * child.style.arm_m
+    assert z[onset:].max() > 0.4 * child.style.arm_m

@@ -47,7 +47,7 @@ class SimulationConfig:
     share_correct: float = 0.5  # first responses that are correct (paper: half)
     share_incorrect_of_rest: float = 0.6  # of the non-correct: incorrect vs no response
     share_correct_after_prompt: float = 0.65
-    participant_spread: float = 0.08  # per-participant spread of share_correct
+    participant_spread: float = 0.05  # per-participant spread (the paper's actors kept to ~half)
     wording: str = "standard"  # "standard", "alternative" (different words), or "mixed"
     skills: tuple[str, ...] = SKILLS
     n_wizards: int = 1  # the paper had one wizard; more gives W1, W2, ... over participants

@@ -52,6 +52,12 @@ POSES: dict[str, ArmPose] = {
     "one_up": ((0.35, 0.2, 0.9), (1.0, 0.0, 0.0)),
     "nose": ((0.02, 0.3, 0.1), (0.8, 0.2, -1.0)),
     "clasp": ((0.04, 0.3, -0.62), (0.8, -0.2, -0.3)),
+    "wave_high": ((0.45, 0.12, 0.85), (1.0, 0.0, 0.0)),
+    "wave_low": ((0.35, 0.4, 0.0), (1.0, -0.2, -0.6)),
+    "head_side": ((0.2, 0.03, 0.3), (1.0, 0.2, 0.0)),
+    "forehead": ((0.05, 0.2, 0.3), (1.0, 0.4, -0.2)),
+    "arms_v": ((0.68, 0.1, 0.75), (1.0, -0.1, 0.0)),
+    "arms_fwd_up": ((0.35, 0.5, 0.75), (1.0, 0.0, -0.3)),
     "hip": ((0.42, -0.04, -0.6), (1.0, -0.4, 0.0)),
 }
 
@@ -69,6 +75,8 @@ class MotionStyle:
     rest_offset: Vec = (0.0, 0.0, 0.0)
     sway_m: float = 0.008
     sway_period_s: float = 6.0
+    tilt_deg: tuple[float, float] = (0.0, 0.0)  # (yaw, pitch) of the tracker's body frame
+    variant_seed: int = 0  # which versions of a gesture this person favours
 
     @classmethod
     def draw(cls, rng: np.random.Generator, *, arm_m: float, arm_spread: float) -> MotionStyle:
@@ -83,7 +91,16 @@ class MotionStyle:
             rest_offset=tuple(float(v) for v in rng.normal(0.0, [0.03, 0.04, 0.02])),
             sway_m=float(rng.uniform(0.004, 0.014)),
             sway_period_s=float(rng.uniform(4.0, 9.0)),
+            tilt_deg=(float(rng.normal(0.0, 4.0)), float(rng.normal(3.0, 4.0))),
+            variant_seed=int(rng.integers(0, 2**31)),
         )
+
+    def variant(self, gesture: str, variants: tuple[str, ...], rng: np.random.Generator) -> str:
+        """One version of ``gesture``, drawn from this person's fixed (Dirichlet) preferences:
+        most people have a favourite way to wave, but not everyone the same one."""
+        seed = [self.variant_seed, *gesture.encode()]
+        weights = np.random.default_rng(seed).dirichlet(np.full(len(variants), 0.7))
+        return variants[int(rng.choice(len(variants), p=weights))]
 
 
 # A keyframe: time since the gesture start (s) and both arms' poses (None = rest).
@@ -99,6 +116,13 @@ class Body:
         self.upper_m = style.arm_m * style.upper_arm_share
         self.fore_m = style.arm_m - self.upper_m
         half = style.shoulder_half_width_share * style.arm_m
+        yaw, pitch = np.radians(style.tilt_deg)
+        rz = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
+        # Positive pitch leans forward: points below the shoulders swing back (-y), above forward.
+        rx = np.array(
+            [[1, 0, 0], [0, np.cos(pitch), -np.sin(pitch)], [0, np.sin(pitch), np.cos(pitch)]]
+        )
+        self._tilt = rz @ rx
         self.shoulders = {LEFT: np.array([half, 0.0, 0.0]), RIGHT: np.array([-half, 0.0, 0.0])}
 
     # -- poses -------------------------------------------------------------------------
@@ -136,7 +160,8 @@ class Body:
             hand, elbow = self._ik(self.shoulders[side], tgt, hnt)
             out[:, col : col + 3] = hand
             out[:, col + 3 : col + 6] = elbow
-        return out
+        # The tracker's body frame is never quite the person's: a fixed yaw and forward lean.
+        return (out.reshape(-1, 4, 3) @ self._tilt.T).reshape(-1, N_CHANNELS)
 
     def _ik(
         self, shoulder: np.ndarray, target: np.ndarray, hint: np.ndarray
@@ -237,19 +262,34 @@ def gesture_keyframes(
             add(dur(*half_s), *((pose, pose) if both else one(pose)))
 
     if name in ("wave", "partial_wave"):
-        base = P("wave_up")
+        how = style.variant("wave", ("forearm", "high", "low", "flap"), rng)
+        base = P(
+            {"forearm": "wave_up", "high": "wave_high", "low": "wave_low", "flap": "wave_up"}[how]
+        )
         if name == "partial_wave":
             base = shift(base, 0.0, 0.0, -0.35)
         add(dur(0.45, 0.75), *one(base))
-        oscillate(
-            base, both=False, axis=0, size=0.16, n=int(rng.integers(2, 5)), half_s=(0.15, 0.25)
-        )
+        if how == "flap":  # the hand flaps at the wrist: the tracked hand barely moves
+            oscillate(
+                base, both=False, axis=2, size=0.04, n=int(rng.integers(3, 6)), half_s=(0.1, 0.16)
+            )
+        else:
+            size = {"forearm": 0.16, "high": 0.2, "low": 0.09}[how]
+            oscillate(
+                base, both=False, axis=0, size=size, n=int(rng.integers(2, 5)), half_s=(0.15, 0.25)
+            )
         add(dur(0.15, 0.3), *one(base))
     elif name in ("touch_head", "partial_touch_head"):
-        top = P("head_top", 0.02)
+        how = style.variant("touch_head", ("top", "side", "forehead", "both"), rng)
+        top = P(
+            {"top": "head_top", "side": "head_side", "forehead": "forehead", "both": "head_top"}[
+                how
+            ],
+            0.02,
+        )
         if name == "partial_touch_head":
             top = shift(top, 0.15, 0.1, -0.35)
-        both = rng.random() < 0.15
+        both = how == "both"
         add(dur(0.55, 0.9), *((top, top) if both else one(top)))
         if rng.random() < 0.4:  # a couple of pats
             oscillate(
@@ -257,7 +297,8 @@ def gesture_keyframes(
             )
         add(dur(0.3, 1.0), *((top, top) if both else one(top)))
     elif name == "raise_arms":
-        up = P("arms_up", 0.03)
+        how = style.variant("raise_arms", ("arms_up", "arms_v", "arms_fwd_up"), rng)
+        up = P(how, 0.03)
         add(dur(0.6, 1.0), up, shift(up, float(rng.normal(0, 0.03))))
         add(dur(0.4, 1.3), up, up)
     elif name == "raise_one":

@@ -89,9 +89,14 @@ class SimulatedParticipant:
         self.name = name
         self.config = config or SimulationConfig()
         cfg = self.config
-        rng = person_rng(f"participant/{name}", population_seed)
-        self.style = MotionStyle.draw(rng, arm_m=cfg.child_arm_m, arm_spread=cfg.arm_spread)
+        # Separate streams for body and behavior, so a change to one leaves the other alone.
+        self.style = MotionStyle.draw(
+            person_rng(f"participant/{name}/body", population_seed),
+            arm_m=cfg.child_arm_m,
+            arm_spread=cfg.arm_spread,
+        )
         self.body = Body(self.style)
+        rng = person_rng(f"participant/{name}/behavior", population_seed)
         self.p_correct = float(
             np.clip(rng.normal(cfg.share_correct, cfg.participant_spread), 0.0, 1.0)
         )

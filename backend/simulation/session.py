@@ -50,8 +50,12 @@ class SimulatedWizard:
     def __init__(self, name: str, *, config: SimulationConfig, population_seed: int = 0) -> None:
         self.name = name
         self.config = config
-        rng = person_rng(f"wizard/{name}", population_seed)
-        style = MotionStyle.draw(rng, arm_m=config.wizard_arm_m, arm_spread=config.arm_spread)
+        style = MotionStyle.draw(
+            person_rng(f"wizard/{name}/body", population_seed),
+            arm_m=config.wizard_arm_m,
+            arm_spread=config.arm_spread,
+        )
+        rng = person_rng(f"wizard/{name}/behavior", population_seed)
         if config.robot_scale:
             # The NAO's own joints: a small, smooth copy of the wizard's motion.
             style = replace(style, arm_m=NAO_ARM_M * style.arm_m / config.wizard_arm_m)
