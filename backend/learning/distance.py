@@ -42,36 +42,45 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
+from backend.learning.segmentation import gestural_activity
+
 Segment = tuple[np.ndarray, np.ndarray | None]
 
 
 # --------------------------------------------------------------------------- DTW kernels
 
 
-@numba.njit(cache=True, fastmath=False, nogil=True)
-def _dtw_pair(x: np.ndarray, y: np.ndarray, buf: np.ndarray) -> float:
-    """tslearn's dtw: sqrt of the min-cost path of squared Euclidean frame distances."""
-    n, m = x.shape[0], y.shape[0]
-    d = x.shape[1]
-    inf = np.inf
+@numba.njit(cache=True, nogil=True)
+def _dtw_pair(
+    xt: np.ndarray, x0: int, x1: int, yt: np.ndarray, y0: int, y1: int, buf: np.ndarray
+) -> float:
+    """tslearn's dtw of frames ``xt[:, x0:x1]`` and ``yt[:, y0:y1]`` (channels-first layout):
+    sqrt of the min-cost warping path of squared Euclidean frame distances."""
+    n, m = x1 - x0, y1 - y0
+    d = xt.shape[0]
     prev = buf[0]
     cur = buf[1]
+    cost = buf[2]
     for j in range(m + 1):
-        prev[j] = inf
+        prev[j] = np.inf
     prev[0] = 0.0
     for i in range(n):
-        cur[0] = inf
+        # One cost row first (contiguous over j, so it vectorises), then the DP recursion.
         for j in range(m):
-            s = 0.0
-            for k in range(d):
-                diff = x[i, k] - y[j, k]
-                s += diff * diff
+            cost[j] = 0.0
+        for k in range(d):
+            xv = xt[k, x0 + i]
+            for j in range(m):
+                diff = xv - yt[k, y0 + j]
+                cost[j] += diff * diff
+        cur[0] = np.inf
+        for j in range(m):
             best = prev[j]
             if prev[j + 1] < best:
                 best = prev[j + 1]
             if cur[j] < best:
                 best = cur[j]
-            cur[j + 1] = s + best
+            cur[j + 1] = cost[j] + best
         prev, cur = cur, prev
     return math.sqrt(prev[m])
 
@@ -90,25 +99,23 @@ def _dtw_pairs(
     out = np.empty(n_pairs)
     chunk = (n_pairs + n_chunks - 1) // n_chunks
     for c in numba.prange(n_chunks):
-        buf = np.empty((2, max_len + 1))
+        buf = np.empty((3, max_len + 1))
         for p in range(c * chunk, min((c + 1) * chunk, n_pairs)):
             i, j = pairs[p, 0], pairs[p, 1]
-            x = data_a[off_a[i] : off_a[i + 1]]
-            y = data_b[off_b[j] : off_b[j + 1]]
-            out[p] = _dtw_pair(x, y, buf)
+            out[p] = _dtw_pair(data_a, off_a[i], off_a[i + 1], data_b, off_b[j], off_b[j + 1], buf)
     return out
 
 
 def _pack(segments: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Stack segments channels-first: ``data[:, offsets[i]:offsets[i + 1]]`` is segment ``i``."""
     lengths = np.array([len(s) for s in segments], dtype=np.int64)
     offsets = np.zeros(len(segments) + 1, dtype=np.int64)
     np.cumsum(lengths, out=offsets[1:])
-    dim = segments[0].shape[1] if segments else 12
-    data = (
-        np.ascontiguousarray(np.concatenate(segments), dtype=np.float64)
-        if len(segments) and offsets[-1]
-        else np.zeros((0, dim))
-    )
+    dim = segments[0].shape[1] if len(segments) else 12
+    if len(segments) and offsets[-1]:
+        data = np.ascontiguousarray(np.concatenate(segments).T, dtype=np.float64)
+    else:
+        data = np.zeros((dim, 0))
     return data, offsets
 
 
@@ -121,6 +128,14 @@ def dtw_pairs(
         return np.zeros(0)
     da, oa = _pack(segments_a)
     db, ob = _pack(segments_b)
+    return _dtw_packed(da, oa, db, ob, pairs)
+
+
+def _dtw_packed(
+    da: np.ndarray, oa: np.ndarray, db: np.ndarray, ob: np.ndarray, pairs: np.ndarray
+) -> np.ndarray:
+    if len(pairs) == 0:
+        return np.zeros(0)
     max_len = int(max(np.diff(ob).max(initial=0), 1))
     # A few chunks per thread balance the uneven pair costs across cores.
     n_chunks = max(1, min(len(pairs), numba.get_num_threads() * 8))
@@ -150,17 +165,17 @@ def warm_up() -> None:
     """Compile (or load from numba's cache) the DTW kernels, once per process."""
     x = np.zeros((3, 12))
     dtw_matrix([x, x])
+    dtw_matrix([x], [x, x])
 
 
 # --------------------------------------------------------------------------- actions
 
 
 def mean_activity(joints: np.ndarray, *, rate_hz: float) -> float:
-    """Mean gestural activity avg(g) of a segment: L2 norm of the joints' time derivative (units/s)."""
+    """avg(g) of eq. 4 over a segment: the mean of the gestural activity g (joint units per second)."""
     if len(joints) < 2:
         return 0.0
-    speed = np.linalg.norm(np.diff(joints, axis=0), axis=1) * rate_hz
-    return float(speed.mean())
+    return float(gestural_activity(joints, rate_hz=rate_hz).mean())
 
 
 @dataclass(frozen=True)
@@ -168,6 +183,8 @@ class ActionSet:
     """Actions packed for fast D_a queries (build with :meth:`ActionDistance.prepare`)."""
 
     segments: tuple[np.ndarray, ...]
+    data: np.ndarray  # all segments stacked channels-first, (d, sum of lengths)
+    offsets: np.ndarray  # segment i is data[:, offsets[i]:offsets[i + 1]]
     lengths: np.ndarray
     has_joints: np.ndarray
     embeddings: np.ndarray
@@ -179,8 +196,12 @@ class ActionSet:
 
     def subset(self, index: Sequence[int] | np.ndarray) -> ActionSet:
         idx = np.asarray(index, dtype=np.int64)
+        segments = tuple(self.segments[i] for i in idx)
+        data, offsets = _pack(segments)
         return ActionSet(
-            segments=tuple(self.segments[i] for i in idx),
+            segments=segments,
+            data=data,
+            offsets=offsets,
             lengths=self.lengths[idx],
             has_joints=self.has_joints[idx],
             embeddings=self.embeddings[idx],
@@ -264,7 +285,10 @@ class ActionDistance:
                 emb[i] = e
                 has_phrase[i] = True
         activity = np.array([mean_activity(s, rate_hz=self.rate_hz) for s in segs])
-        return ActionSet(tuple(segs), lengths, lengths > 0, emb, has_phrase, activity)
+        data, offsets = _pack(segs)
+        return ActionSet(
+            tuple(segs), data, offsets, lengths, lengths > 0, emb, has_phrase, activity
+        )
 
     def _as_set(self, actions: ActionSet | Sequence[Segment]) -> ActionSet:
         if isinstance(actions, ActionSet):
@@ -300,7 +324,7 @@ class ActionDistance:
         """dtw(j1, j2) / min(|j1|, |j2|) for each pair (eq. 3, first term without alpha)."""
         if len(pairs) == 0:
             return np.zeros(0)
-        raw = dtw_pairs(a.segments, b.segments, pairs)
+        raw = _dtw_packed(a.data, a.offsets, b.data, b.offsets, pairs)
         shorter = np.minimum(a.lengths[pairs[:, 0]], b.lengths[pairs[:, 1]])
         return raw / np.maximum(shorter, 1)
 
@@ -331,8 +355,16 @@ class ActionDistance:
 
         pa, pb = sa.has_phrase[:, None], sb.has_phrase[None, :]
         # ||psi1 - psi2|| for unit vectors, from the Gram matrix (clipped for rounding).
-        gram = sa.embeddings @ sb.embeddings.T
-        verbal = np.sqrt(np.clip(2.0 - 2.0 * gram, 0.0, 4.0))
+        ea, eb = sa.embeddings, sb.embeddings
+        if ea.shape[1] != eb.shape[1]:  # a side without any phrase has placeholder width
+            if not sa.has_phrase.any():
+                ea = np.zeros((na, eb.shape[1]))
+            else:
+                eb = np.zeros((nb, ea.shape[1]))
+        gram = ea @ eb.T
+        arg = 2.0 - 2.0 * gram
+        arg[arg < 1e-12] = 0.0  # identical phrases: rounding, not distance
+        verbal = np.sqrt(np.minimum(arg, 4.0))
         verbal = np.where(pa & pb, verbal, np.where(pa | pb, self.missing_phrase_distance, 0.0))
         if symmetric:
             np.fill_diagonal(verbal, 0.0)

@@ -65,7 +65,7 @@ class PhraseEmbedder:
     model:
         Installed model package name, local path, or an offline hub id.
     cache:
-        Optional dict ``text -> (dim,) float32 unit vector`` to share between embedders (for
+        Optional dict ``text -> (dim,) float64 unit vector`` to share between embedders (for
         example one held by a service across learning runs). Created empty if not given.
     """
 
@@ -90,7 +90,8 @@ class PhraseEmbedder:
         return self._dim
 
     def embed(self, texts: Sequence[str]) -> np.ndarray:
-        """``(len(texts), dim)`` float64 unit vectors; texts not seen before are encoded in one batch."""
+        """``(len(texts), dim)`` float64 unit vectors (renormalised in float64); texts not seen before
+        are encoded in one batch."""
         texts = [str(t) for t in texts]
         missing = sorted({t for t in texts if t not in self.cache})
         if missing:
@@ -102,11 +103,11 @@ class PhraseEmbedder:
                 convert_to_numpy=True,
                 show_progress_bar=False,
             )
-            for text, vec in zip(missing, np.asarray(vectors, dtype=np.float32), strict=True):
+            for text, vec in zip(missing, np.asarray(vectors, dtype=np.float64), strict=True):
                 self.cache[text] = _unit(vec)
         if not texts:
             return np.zeros((0, self.dim))
-        return np.stack([self.cache[t] for t in texts]).astype(np.float64)
+        return np.stack([np.asarray(self.cache[t], dtype=np.float64) for t in texts])
 
 
 def _unit(vec: np.ndarray) -> np.ndarray:

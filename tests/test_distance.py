@@ -1,0 +1,132 @@
+"""The action distance D_a (eq. 3-4) and its DTW kernel."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import pytest
+import tslearn.metrics
+from dtaidistance import dtw_ndim
+
+from backend.learning.distance import ActionDistance, dtw_matrix, dtw_pairs
+
+pytest_plugins = ("tests.learning_fixtures",)
+
+
+def _random_segments(n: int, seed: int = 0) -> list[np.ndarray]:
+    rng = np.random.default_rng(seed)
+    return [
+        np.cumsum(rng.normal(size=(int(rng.integers(5, 60)), 12)), axis=0) * 0.01 for _ in range(n)
+    ]
+
+
+def test_dtw_equals_tslearn_on_random_and_real_pairs(msr_gestures) -> None:
+    segs = _random_segments(30) + [g["frames"] for g in msr_gestures[::25]]
+    rng = np.random.default_rng(1)
+    pairs = rng.integers(0, len(segs), size=(60, 2))
+    ours = dtw_pairs(segs, segs, pairs)
+    ref = np.array([tslearn.metrics.dtw(segs[i], segs[j]) for i, j in pairs])
+    np.testing.assert_allclose(ours, ref, rtol=1e-10, atol=1e-12)
+
+
+def test_dtw_matrix_equals_dtaidistance_and_is_symmetric() -> None:
+    segs = _random_segments(25, seed=3)
+    ours = dtw_matrix(segs)
+    ref = dtw_ndim.distance_matrix_fast(segs, ndim=12, parallel=False)
+    iu = np.triu_indices(len(segs), k=1)
+    np.testing.assert_allclose(ours[iu], ref[iu], rtol=1e-10)
+    np.testing.assert_array_equal(ours, ours.T)
+    assert np.all(np.diag(ours) == 0)
+    cross = dtw_matrix(segs[:4], segs[4:9])
+    np.testing.assert_allclose(cross, ours[:4, 4:9], rtol=1e-12)
+
+
+def test_paper_weighting_is_eq_3_and_4(embedder) -> None:
+    rng = np.random.default_rng(0)
+    j1 = np.cumsum(rng.normal(size=(30, 12)), axis=0) * 0.01
+    j2 = np.cumsum(rng.normal(size=(45, 12)), axis=0) * 0.01
+    e1, e2 = embedder.embed(["good job", "how am i feeling"])
+    metric = ActionDistance(weighting="paper", missing_phrase_distance=1.0)
+    metric.gesture_scale_, metric.verbal_scale_, metric.n_fit_actions_ = 0.5, 0.8, 2
+    d = metric.pairwise([(j1, e1)], [(j2, e2)])[0, 0]
+    from backend.learning.distance import mean_activity
+
+    g = mean_activity(j1, rate_hz=20.0) + mean_activity(j2, rate_hz=20.0)
+    alpha, beta = (1 / 0.5) * g / (g + 1), (1 / 0.8) * 1 / (g + 1)
+    expect = alpha * tslearn.metrics.dtw(j1, j2) / 30 + beta * np.linalg.norm(e1 - e2)
+    assert d == pytest.approx(expect, rel=1e-9)
+    # No phrase on either side: V = 0, so the gesture term alone with alpha = c.
+    d0 = metric.pairwise([(j1, None)], [(j2, None)])[0, 0]
+    assert d0 == pytest.approx(2.0 * tslearn.metrics.dtw(j1, j2) / 30, rel=1e-9)
+    # One phrase missing: the literal reading compares with the zero vector, distance 1.
+    d1 = metric.pairwise([(j1, None)], [(j2, e2)])[0, 0]
+    assert d1 == pytest.approx(alpha * tslearn.metrics.dtw(j1, j2) / 30 + beta * 1.0, rel=1e-9)
+
+
+def _actions(embedder, scale: float) -> list[tuple[np.ndarray, np.ndarray | None]]:
+    rng = np.random.default_rng(5)
+    texts = ["good job", "great job", "how am i feeling", None, "do this", "who flies a plane"]
+    embs = [None if t is None else embedder.embed([t])[0] for t in texts]
+    return [
+        (np.cumsum(rng.normal(size=(20 + 7 * k, 12)), axis=0) * 0.01 * scale, e)
+        for k, e in enumerate(embs)
+    ]
+
+
+def test_unit_free_weighting_does_not_depend_on_joint_units(embedder) -> None:
+    metres, millimetres = _actions(embedder, 1.0), _actions(embedder, 1000.0)
+    d_m = ActionDistance().fit(metres).pairwise(metres)
+    d_mm = ActionDistance().fit(millimetres).pairwise(millimetres)
+    np.testing.assert_allclose(d_m, d_mm, rtol=1e-9)
+    p_m = ActionDistance(weighting="paper").fit(metres).pairwise(metres)
+    p_mm = ActionDistance(weighting="paper").fit(millimetres).pairwise(millimetres)
+    assert not np.allclose(p_m, p_mm, rtol=1e-3)  # eq. 4 mixes a speed with a count
+
+
+def test_one_to_many_matches_pairwise_and_handles_missing_modalities(embedder) -> None:
+    acts = _actions(embedder, 1.0)
+    acts.append((np.zeros((0, 12)), embedder.embed(["good job"])[0]))  # tracking lost
+    metric = ActionDistance().fit(acts)
+    full = metric.pairwise(acts)
+    assert np.isfinite(full).all() and np.allclose(full, full.T) and np.all(np.diag(full) == 0)
+    table = metric.prepare([a[0] for a in acts], [a[1] for a in acts])
+    for k in range(len(acts)):
+        np.testing.assert_allclose(
+            metric.one_to_many(acts[k], table), full[k], rtol=1e-12, atol=1e-12
+        )
+    # Without joints only the verbal term remains: same phrase -> distance 0.
+    assert full[-1, 0] == pytest.approx(0.0, abs=1e-6)
+    # Default: a phrase against no phrase counts as an unrelated phrase (sqrt 2 before scaling).
+    _, v, _, _ = metric.terms(acts)
+    assert v[3, 0] == pytest.approx(math.sqrt(2.0))
+    assert metric.verbal_scale_ > 0 and metric.gesture_scale_ > 0
+
+
+def test_to_dict_round_trip(embedder) -> None:
+    acts = _actions(embedder, 1.0)
+    metric = ActionDistance(gesture_weight=2.0).fit(acts)
+    again = ActionDistance.from_dict(metric.to_dict())
+    np.testing.assert_allclose(again.pairwise(acts), metric.pairwise(acts))
+
+
+def test_one_to_many_is_fast_enough_for_the_live_policy(embedder) -> None:
+    rng = np.random.default_rng(2)
+    texts = [f"phrase number {k % 40}" for k in range(300)]
+    embs = embedder.embed(texts)
+    joints = [
+        np.cumsum(rng.normal(size=(int(rng.integers(20, 120)), 12)), axis=0) * 0.01
+        for _ in range(300)
+    ]
+    metric = ActionDistance().fit(list(zip(joints, embs, strict=True)))
+    table = metric.prepare(joints, list(embs))
+    query = (np.cumsum(rng.normal(size=(80, 12)), axis=0) * 0.01, embs[3])
+    metric.one_to_many(query, table)  # compile / warm
+    times = []
+    for _ in range(15):
+        t0 = time.perf_counter()
+        metric.one_to_many(query, table)
+        times.append(time.perf_counter() - t0)
+    # The target is 5 ms p50 (benchmarks/bench_learning.py); the bound leaves room for a busy CI box.
+    assert float(np.median(times)) < 0.05
