@@ -240,6 +240,13 @@ class ControlledRobot(Robot):
     def connect(self) -> None:
         if self._running.is_set():
             return
+        # Warm up the retargeting path (first numpy/scipy calls are slow) so the first command
+        # is as prompt as every later one.
+        warm = np.tile(
+            [0.2, 0.1, -0.5, 0.2, 0.0, -0.25, -0.2, 0.1, -0.5, -0.2, 0.0, -0.25], (40, 1)
+        )
+        retarget_trajectory(warm, rate_hz=20.0)
+        StreamRetargeter().update(warm[0], t_s=0.0)
         q = np.asarray(self._open(), dtype=np.float64)
         with self._lock:
             self._measured = q.copy()
