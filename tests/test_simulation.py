@@ -156,6 +156,14 @@ def test_participant_responses_fit_the_skill() -> None:
     assert wrong.gesture != "wave"
     silent = child.respond(skill="wh_cow", behavior="prompt", after_s=0.0, rng=rng, outcome="none")
     assert silent.phrases == () and silent.start_s is None
+    thanks = [
+        child.respond(skill="wh_cow", behavior="praise", after_s=0.0, rng=rng) for _ in range(50)
+    ]
+    assert all(r.outcome == "none" and r.motion is None for r in thanks)
+    with pytest.raises(ValueError):
+        child.decide(skill="wh_cow", behavior="reward_song", rng=rng)
+    with pytest.raises(ValueError):
+        child.respond(skill="wh_dog", behavior="sd", after_s=0.0, rng=rng)
     mand = child.respond(skill="manding", behavior="sd", after_s=0.0, rng=rng, outcome="correct")
     assert mand.reward in ("game", "video", "song")
     # Gestures scale with the person: the hand sweeps further than rest by a good margin.

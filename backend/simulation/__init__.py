@@ -24,8 +24,11 @@ console can talk to. It follows the paper's protocol (§III-A):
   metres): rest with arms hanging, postural sway, minimum-jerk gestures through two-link IK,
   per-person style (arm length, amplitude, speed, handedness) and per-repetition variation;
   ``robot_scale`` gives NAO-sized motion (0.21 m arms). Child = the participant's upper body
-  (its own scale): gestural answers, wrong gestures, fidgeting. Both get tracker jitter,
-  bursts of lost frames (``dropout_rate``), partial nulls and left/right swap glitches.
+  (its own scale): gestural answers, wrong gestures, fidgeting. Each person favours their
+  own versions of a gesture (a forearm, overhead, low or wrist wave; top, side or forehead
+  head touch) and is seen through a slightly tilted tracker frame. Both streams get jitter
+  (``tracker_jitter_m``), bursts of lost frames (``dropout_rate``), partial nulls,
+  left/right swap glitches and one-joint outliers.
 * **Speech.** Lower-case speech-to-text with word errors (``stt_error_rate``), missed
   utterances and split phrases; the wizard's wording varies per repetition and per wizard
   (``wording="alternative"`` = a wizard who words everything differently).

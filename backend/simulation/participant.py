@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from backend.demonstrations.bundle import JointStream, Phrase
-from backend.simulation.config import SimulationConfig, response_kind
+from backend.simulation.config import SKILLS, SimulationConfig, response_kind
 from backend.simulation.motion import Body, MotionStyle, gesture_frames
 from backend.simulation.speech import REWARDS, child_answer, recognise, speech_duration_s
 from backend.simulation.streams import render_stream
@@ -41,6 +41,17 @@ _WRONG_GESTURES = {
     "raise_arms": ("wave", "touch_head", "raise_one", "clap", "point"),
 }
 FIDGETS = ("scratch", "hand_to_mouth", "swing", "touch_nose")
+
+
+def behavior_kind(behavior: str) -> str:
+    """``sd``, ``prompt`` or ``reward`` for a behavior label as the console may name it
+    (``sd``, ``sd_2``, ``prompt``, ``prompt_verbal``, ``error_correction``, ``praise``, ...)."""
+    b = behavior.lower()
+    if b.startswith(("sd", "s^d", "discriminative")):
+        return "sd"
+    if b.startswith(("prompt", "error_correction", "correction")):
+        return "prompt"
+    return "reward"
 
 
 def person_rng(name: str, population_seed: int) -> np.random.Generator:
@@ -117,7 +128,10 @@ class SimulatedParticipant:
     def decide(self, *, skill: str, behavior: str, rng: np.random.Generator) -> str:
         """The outcome of the answer to ``behavior``: after an S^D the child's first try,
         after a prompt (or error correction) a likelier-correct retry."""
-        p = self.p_correct_after_prompt if behavior == "prompt" else self.p_correct
+        kind = behavior_kind(behavior)
+        if kind == "reward":
+            raise ValueError(f"{behavior!r} asks for no answer; decide() is for sd and prompts")
+        p = self.p_correct_after_prompt if kind == "prompt" else self.p_correct
         if rng.random() < p:
             return "correct"
         return "incorrect" if rng.random() < self.p_incorrect_of_rest else "none"
@@ -133,12 +147,15 @@ class SimulatedParticipant:
     ) -> ParticipantResponse:
         """React to the robot behavior that ended at ``after_s``.
 
-        For ``sd`` and ``prompt`` the child answers (``outcome`` forces the decision);
-        after praise or a reward the child may only say thanks (outcome ``none``).
+        For ``sd`` and ``prompt`` (see :func:`behavior_kind`) the child answers (``outcome``
+        forces the decision); after praise or a reward the child may only say thanks
+        (outcome ``none``). ``skill`` is one of :data:`~backend.simulation.config.SKILLS`.
         """
         cfg = self.config
         rate = cfg.child_rate_hz or cfg.rate_hz
-        if behavior not in ("sd", "prompt"):
+        if skill not in SKILLS:
+            raise ValueError(f"unknown skill {skill!r}; known: {', '.join(SKILLS)}")
+        if behavior_kind(behavior) == "reward":
             if rng.random() < self.thanks_rate:
                 text = str(rng.choice(("yay", "thank you", "yes", "cool", "thanks")))
                 t0 = after_s + float(rng.uniform(0.3, 1.0))

@@ -164,6 +164,8 @@ def simulate_session(
     their names and ``config.population_seed`` (0 when unset); everything else from
     ``random_state``.
     """
+    if n_trials < 1:
+        raise ValueError(f"n_trials must be at least 1, got {n_trials}")
     cfg = config or SimulationConfig()
     rng = _rng(random_state)
     skills = _draw_skills(cfg.skills, n_trials, rng)
@@ -377,6 +379,8 @@ def simulate_dataset(
     assigned round-robin over participants). Skills are balanced over the dataset (each
     session a varied mix, every skill about equally often). Deterministic for a seed.
     """
+    if min(n_participants, n_sessions, n_trials) < 1:
+        raise ValueError("n_participants, n_sessions and n_trials must be at least 1")
     cfg = config or SimulationConfig()
     if cfg.population_seed is None:
         cfg = replace(cfg, population_seed=random_state)
