@@ -381,6 +381,12 @@ def cmd_serve(args: argparse.Namespace, settings: Settings) -> int:
 
 
 def cmd_demo(args: argparse.Namespace, settings: Settings) -> int:
+    from backend.services.robot import (
+        RobotUnavailableError,
+        start_bridge_process,
+        stop_bridge_process,
+    )
+
     settings = settings.model_copy(
         update={"host": args.host or settings.host, "port": args.port or settings.port}
     )
@@ -388,8 +394,31 @@ def cmd_demo(args: argparse.Namespace, settings: Settings) -> int:
     n = ensure_bundled_dataset(settings)
     if n:
         _note(f"imported {n} simulated sessions into {settings.resolved_database_url}")
+    bridge = None
+    if not args.no_robot:
+        try:
+            bridge = start_bridge_process(settings)
+            _note(f"simulated NAO: 3D view at http://127.0.0.1:{settings.viser_port}/")
+        except RobotUnavailableError as exc:
+            _note(f"warning: {exc}; the console runs without a robot")
     print(f"Transparent LfD Console: http://{settings.host}:{settings.port}/", flush=True)
-    _serve(settings)
+    try:
+        _serve(settings)
+    finally:
+        if bridge is not None:
+            stop_bridge_process(bridge)
+    return EXIT_OK
+
+
+def cmd_bridge(args: argparse.Namespace, settings: Settings) -> int:
+    from robot_bridge.server import serve_bridge
+
+    serve_bridge(
+        port=args.port or settings.bridge_port,
+        viser_port=args.viser_port or settings.viser_port,
+        robot=args.robot or settings.robot,
+        nao_url=args.nao_url,
+    )
     return EXIT_OK
 
 
@@ -458,7 +487,20 @@ def build_parser() -> argparse.ArgumentParser:
         s = sub.add_parser(name, parents=[common], help=text)
         s.add_argument("--host", help="interface to listen on (default 127.0.0.1)")
         s.add_argument("--port", type=int, help="port (default 8000)")
+        if name == "demo":
+            s.add_argument(
+                "--no-robot", action="store_true", help="do not start the simulated NAO bridge"
+            )
         s.set_defaults(func=func)
+
+    s = sub.add_parser(
+        "bridge", parents=[common], help="run the robot bridge (simulated NAO, or a real one)"
+    )
+    s.add_argument("--port", type=int, help="WebSocket port (default 8765)")
+    s.add_argument("--viser-port", type=int, help="3D view port (default 8081)")
+    s.add_argument("--robot", choices=["sim", "nao"], help="default: sim")
+    s.add_argument("--nao-url", help="NAOqi URL for --robot nao, e.g. tcp://nao.local:9559")
+    s.set_defaults(func=cmd_bridge)
     return p
 
 
