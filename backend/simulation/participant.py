@@ -122,6 +122,7 @@ class SimulatedParticipant:
         self.words_per_s = float(rng.uniform(1.8, 3.0))
         self.reward_weights = rng.dirichlet(np.full(len(REWARDS), 1.5))
         self.thanks_rate = float(rng.uniform(0.05, 0.3))
+        self.early_rate = float(rng.uniform(0.0, 0.12))
 
     # -- decisions ---------------------------------------------------------------------
 
@@ -172,6 +173,8 @@ class SimulatedParticipant:
                 rng.lognormal(np.log(self.latency_s), 0.35), 0.3, cfg.response_window_s[0] - 0.4
             )
         )
+        if rng.random() < self.early_rate:  # answers before the robot has quite finished
+            onset = after_s - float(rng.uniform(0.1, 0.4))
 
         if outcome == "none":
             if rng.random() < 0.3:  # not answering is not sitting still

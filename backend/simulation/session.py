@@ -222,6 +222,11 @@ def _simulate(
             window_s = float(rng.uniform(*cfg.response_window_s))
             if resp.outcome == "none":
                 t = t + window_s  # waited the whole response window for nothing
+            elif resp.outcome == "correct" and resp.motion is not None and resp.end_s is not None:
+                # A right gesture is praised as soon as it is clearly right, not once it ends.
+                assert resp.start_s is not None
+                done = resp.start_s + float(rng.uniform(0.55, 0.95)) * (resp.end_s - resp.start_s)
+                t = max(t, done) + wiz.reaction_s * float(rng.uniform(0.3, 0.8))
             else:
                 t = max(resp.last_s or t, t) + wiz.reaction_s * float(rng.uniform(0.6, 1.5))
             if resp.outcome == "correct":
