@@ -59,7 +59,7 @@ def person_rng(name: str, population_seed: int) -> np.random.Generator:
     return np.random.default_rng([population_seed, zlib.crc32(name.encode())])
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # holds arrays: identity, not value, equality
 class ParticipantResponse:
     """What the child did after one robot behavior; times in seconds on the session clock.
 

@@ -29,7 +29,7 @@ from backend.simulation.speech import WizardVoice, recognise
 from backend.simulation.streams import render_stream
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # holds arrays: identity, not value, equality
 class _Performed:
     """One robot action as the wizard performed it (true spans, before recognition)."""
 
@@ -57,7 +57,7 @@ class SimulatedWizard:
         )
         rng = person_rng(f"wizard/{name}/behavior", population_seed)
         if config.robot_scale:
-            # The NAO's own joints: a small, smooth copy of the wizard's motion.
+            # The NAO's own joints: the wizard's motion scaled to its 0.21 m arms.
             style = replace(style, arm_m=NAO_ARM_M * style.arm_m / config.wizard_arm_m)
         self.style = style
         self.body = Body(style)
