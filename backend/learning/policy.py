@@ -1,0 +1,1328 @@
+"""The transparent KNN policy (paper §IV-E): which behavior the robot should perform next, and why.
+
+For every target skill the policy keeps a **state-behavior table**: one entry per demonstrated
+robot action after the trial's first (the S^D), holding the state that preceded it and the
+behavior it belongs to, plus one ``End`` entry after each trial's last action. A state (eq. 2)
+is the participant's joints and phrases from the start of the previous action to the moment
+the next one began (capped at a response window, as the live console sees it), and the
+trial's behavior history ``{b_1, ..., b_{t-1}}``.
+
+To suggest, the policy looks the history up in the skill's table. Among the entries with the
+same **full** history it takes the nearest child state(s) by the action metric D_a of eq. 3-4
+(:class:`~backend.learning.distance.ActionDistance`, applied to the child's joints and
+phrases). The suggestion is **certain** when that distance is below a threshold calibrated on
+the training data (see :meth:`KNNPolicy.fit`). Otherwise, or when no entry has the full
+history, the history is **softened** to the last behavior ``{b_{t-1}}``; a history never seen
+at all still yields the nearest state of the skill. Every suggestion names the neighbors that
+decided it and ranks the skill's other behaviors with their own best neighbor, so a therapist
+can see why the robot proposes what it proposes.
+
+Two presets:
+
+``paper``
+    the policy as published: K=1, the child's raw joints at their own rate, the D_a the
+    behaviors were clustered with, softening to ``{b_{t-1}}`` only.
+``default``
+    the same table and the same metric family, with what the simulated data showed to matter:
+    child joints in units of the child's own forearm (a child is smaller than the wizard) and
+    mirrored-arm invariance (handedness), the D_a scales re-fitted on child states so that the
+    response (right answer, wrong answer, nothing) dominates, K=3 distance-weighted votes, and a
+    softened history that first keeps the number of actions so far (the DQN paper's prompt
+    count p_t) before dropping it.
+
+Accepted suggestions can be taught live: :meth:`KNNPolicy.add_online_entry` appends an entry
+with provenance to an online layer over the fitted tables (listed, undone, and folded into the
+next model version by refitting with ``extra_entries``).
+
+Behavior ids are the model's; :data:`END` (-2) is the ``End`` behavior, rendered ``"End"``.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import uuid
+from collections.abc import Iterable, Sequence
+from dataclasses import asdict, dataclass, field, fields, replace
+from datetime import UTC, datetime
+from typing import Any, Literal
+
+import numpy as np
+
+from backend.learning.distance import ActionDistance, ActionSet
+from backend.learning.recordings import PRUNED, Action, BehaviorModel, TrialRecording
+from backend.learning.segmentation import interpolate_lost
+
+END = -2
+"""Behavior id of ``End``: the trial is over, the console moves on to the next skill."""
+
+N_CHANNELS = 12
+_EPS = 1e-9
+
+HistoryMatch = Literal["full", "softened", "none"]
+"""Which history a neighbor matched: the full ``{b_1..b_{t-1}}``, the softened ``{b_{t-1}}``,
+or none (the skill had no entry with the same last behavior either)."""
+
+
+class PolicyInputError(ValueError):
+    """A state the policy cannot answer (unknown skill, malformed joints, empty history, ...)."""
+
+
+def behavior_name(behavior: int) -> str | int:
+    """JSON rendering of a behavior id: ``"End"`` for :data:`END`, the id otherwise."""
+    return "End" if behavior == END else int(behavior)
+
+
+# --------------------------------------------------------------------------- parameters
+
+_PRESETS: dict[str, dict[str, Any]] = {
+    "paper": {
+        "k": 1,
+        "weighting": "uniform",
+        "soften_with_count": False,
+        "scale_joints": False,
+        "mirror_invariant": False,
+        "refit_state_metric": False,
+        "state_rate_hz": 0.0,
+        "state_weighting": "paper",
+        "gesture_weight": 1.0,
+        "verbal_weight": 1.0,
+        "center_joints": False,
+        "soften_when_far": True,
+    },
+    "default": {
+        "k": 3,
+        "weighting": "distance",
+        "soften_with_count": True,
+        "scale_joints": True,
+        "mirror_invariant": True,
+        "refit_state_metric": True,
+        "state_rate_hz": 10.0,
+        "state_weighting": "unit_free",
+        "gesture_weight": 1.0,
+        "verbal_weight": 1.0,
+        "center_joints": False,
+        "soften_when_far": True,
+    },
+}
+PRESETS = tuple(_PRESETS)
+
+
+@dataclass
+class PolicyParams:
+    """Options of :class:`KNNPolicy`. Fields left ``None`` take the preset's value.
+
+    Parameters
+    ----------
+    preset:
+        ``"default"`` or ``"paper"`` (the published policy).
+    k:
+        Neighbors that vote among the entries of the matched history (paper: 1).
+    threshold:
+        D_a below which a full-history suggestion is certain; ``None`` calibrates it in
+        :meth:`KNNPolicy.fit`.
+    weighting:
+        ``"uniform"`` votes or ``"distance"`` (inverse-distance) votes among the K neighbors.
+    soften_with_count:
+        Soften the history first to ``({b_{t-1}}, t)`` (last behavior and number of actions
+        so far), then to ``{b_{t-1}}``.
+    scale_joints:
+        Measure the child's joints in units of the child's median forearm length.
+    mirror_invariant:
+        Compare child gestures also with the arms mirrored (left-handed children), keeping the
+        nearer.
+    refit_state_metric:
+        Re-fit D_a's unit-median scales on the table's child states instead of using the
+        robot actions' scales.
+    state_rate_hz:
+        Resample the child's joints to this rate for the state distance (0: keep their rate).
+    state_weighting, gesture_weight, verbal_weight:
+        ``weighting``, ``gesture_weight`` (c) and ``verbal_weight`` (d) of the re-fitted state
+        metric (see :class:`~backend.learning.distance.ActionDistance`).
+    center_joints:
+        Measure the child's joints relative to the window's first posture (so a child's own
+        way of standing does not count as a response).
+    soften_when_far:
+        When the nearest full-history entry is beyond the threshold, answer from the softened
+        history (the paper) rather than from the full-history vote.
+    response_window_s:
+        A state lasts at most this long after the previous action's end (the console's
+        response window).
+    min_certain_fraction:
+        Calibration keeps at least this share of calibration decisions certain.
+    n_neighbors_shown:
+        Neighbors listed in a suggestion (at least ``k``).
+    """
+
+    preset: str = "default"
+    k: int | None = None
+    threshold: float | None = None
+    weighting: str | None = None
+    soften_with_count: bool | None = None
+    scale_joints: bool | None = None
+    mirror_invariant: bool | None = None
+    refit_state_metric: bool | None = None
+    state_rate_hz: float | None = None
+    state_weighting: str | None = None
+    gesture_weight: float | None = None
+    verbal_weight: float | None = None
+    center_joints: bool | None = None
+    soften_when_far: bool | None = None
+    response_window_s: float = 6.0
+    min_certain_fraction: float = 1.0 / 3.0
+    n_neighbors_shown: int = 3
+
+    def __post_init__(self) -> None:
+        if self.preset not in _PRESETS:
+            raise ValueError(f"unknown policy preset {self.preset!r}; known: {', '.join(PRESETS)}")
+        for name, value in _PRESETS[self.preset].items():
+            if getattr(self, name) is None:
+                setattr(self, name, value)
+        if not isinstance(self.k, int) or self.k < 1:
+            raise ValueError(f"k must be a positive integer, got {self.k!r}")
+        if self.weighting not in ("uniform", "distance"):
+            raise ValueError(f"weighting must be 'uniform' or 'distance', got {self.weighting!r}")
+        if self.threshold is not None and not (
+            math.isfinite(self.threshold) and self.threshold >= 0
+        ):
+            raise ValueError(
+                f"threshold must be a non-negative number or None, got {self.threshold!r}"
+            )
+        if self.state_rate_hz < 0:
+            raise ValueError(
+                f"state_rate_hz must be positive (or 0 to keep), got {self.state_rate_hz!r}"
+            )
+        if self.state_weighting not in ("unit_free", "paper"):
+            raise ValueError(
+                f"state_weighting must be 'unit_free' or 'paper', got {self.state_weighting!r}"
+            )
+        if self.response_window_s <= 0:
+            raise ValueError(f"response_window_s must be positive, got {self.response_window_s!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any] | None) -> PolicyParams:
+        """Build from a dict (unknown keys refused, so a typo in a request is not ignored)."""
+        data = dict(data or {})
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"unknown policy parameters: {', '.join(unknown)}")
+        return cls(**data)
+
+
+# --------------------------------------------------------------------------- states
+
+
+def _as_embedding(vec: Any, where: str) -> np.ndarray:
+    e = np.asarray(vec, dtype=np.float64)
+    if e.ndim != 1 or e.size == 0:
+        raise PolicyInputError(f"{where}: embedding must be a 1-D vector, got shape {e.shape}")
+    if not np.isfinite(e).all():
+        raise PolicyInputError(f"{where}: embedding holds non-finite values")
+    n = float(np.linalg.norm(e))
+    if n < 1e-6:
+        raise PolicyInputError(f"{where}: embedding is the zero vector")
+    return e / n
+
+
+@dataclass(frozen=True)
+class ChildState:
+    """What the participant did since the previous robot action began.
+
+    ``joints`` is the participant's tracked upper body over the window, ``(n, 12)`` float64
+    in metres (NaN where tracking was lost, ``n`` may be 0), sampled at ``rate_hz``.
+    ``phrases`` are ``(text, unit embedding)`` pairs, embedded by the caller as each phrase
+    arrives so that a suggestion costs no sentence-transformer call. ``start_s``/``end_s``
+    locate the window (session seconds) for provenance.
+    """
+
+    joints: np.ndarray
+    rate_hz: float
+    phrases: tuple[tuple[str, np.ndarray], ...] = ()
+    start_s: float | None = None
+    end_s: float | None = None
+
+    def __post_init__(self) -> None:
+        try:
+            j = np.asarray(self.joints, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise PolicyInputError(f"child joints are not numeric: {exc}") from None
+        if j.ndim == 1 and j.size == 0:
+            j = j.reshape(0, N_CHANNELS)
+        if j.ndim != 2 or j.shape[1] != N_CHANNELS:
+            raise PolicyInputError(
+                f"child joints must have shape (frames, {N_CHANNELS}), got {j.shape}"
+            )
+        if np.isinf(j).any():
+            raise PolicyInputError("child joints hold infinite values (use NaN for lost tracking)")
+        if not (
+            isinstance(self.rate_hz, (int, float))
+            and math.isfinite(self.rate_hz)
+            and self.rate_hz > 0
+        ):
+            raise PolicyInputError(
+                f"child joint rate_hz must be a positive number, got {self.rate_hz!r}"
+            )
+        phrases = []
+        for i, p in enumerate(self.phrases):
+            if not (isinstance(p, (tuple, list)) and len(p) == 2 and isinstance(p[0], str)):
+                raise PolicyInputError(f"child phrase {i} must be a (text, embedding) pair")
+            phrases.append((p[0], _as_embedding(p[1], f"child phrase {i} ({p[0]!r})")))
+        object.__setattr__(self, "joints", j)
+        object.__setattr__(self, "phrases", tuple(phrases))
+
+    @property
+    def texts(self) -> tuple[str, ...]:
+        return tuple(t for t, _ in self.phrases)
+
+    def embedding(self) -> np.ndarray | None:
+        """The phrases' meaning as one unit vector (their normalised mean), None if silent."""
+        if not self.phrases:
+            return None
+        m = np.mean([e for _, e in self.phrases], axis=0)
+        n = float(np.linalg.norm(m))
+        return m / n if n > 1e-9 else self.phrases[-1][1]
+
+    def joint_summary(self) -> dict[str, float | int]:
+        """A few numbers a therapist can read: duration, tracking loss, how much the hands moved."""
+        j = self.joints
+        n = len(j)
+        lost = float(np.isnan(j).any(axis=1).mean()) if n else 1.0
+        out: dict[str, float | int] = {
+            "frames": n,
+            "duration_s": round(n / self.rate_hz, 3),
+            "lost_fraction": round(lost, 3),
+        }
+        filled = _fill_gaps(j)
+        if len(filled) >= 2:
+            hands = filled[:, [0, 1, 2, 6, 7, 8]].reshape(-1, 2, 3)
+            speed = np.linalg.norm(np.diff(hands, axis=0), axis=2).max(axis=1) * self.rate_hz
+            rise = (hands[:, :, 2] - hands[0, :, 2]).max()
+            reach = np.linalg.norm(hands - hands[0], axis=2).max()
+            out |= {
+                "mean_hand_speed_m_s": round(float(speed.mean()), 4),
+                "max_hand_rise_m": round(float(rise), 4),
+                "max_hand_travel_m": round(float(reach), 4),
+            }
+        return out
+
+    def to_dict(self, *, include_data: bool = False) -> dict[str, Any]:
+        out: dict[str, Any] = {
+            "start_s": self.start_s,
+            "end_s": self.end_s,
+            "rate_hz": self.rate_hz,
+            "phrases": list(self.texts),
+            "joint_summary": self.joint_summary(),
+        }
+        if include_data:
+            out["frames"] = [[None if v != v else v for v in row] for row in self.joints.tolist()]
+            out["embeddings"] = [e.tolist() for _, e in self.phrases]
+        return out
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> ChildState:
+        """Inverse of ``to_dict(include_data=True)``."""
+        frames = np.array(
+            [[np.nan if v is None else v for v in row] for row in data.get("frames", [])],
+            dtype=np.float64,
+        ).reshape(-1, N_CHANNELS)
+        texts, embs = data.get("phrases", []), data.get("embeddings", [])
+        if len(texts) != len(embs):
+            raise PolicyInputError(f"{len(texts)} phrases but {len(embs)} embeddings")
+        return cls(
+            joints=frames,
+            rate_hz=float(data["rate_hz"]),
+            phrases=tuple(
+                (t, np.asarray(e, dtype=np.float64)) for t, e in zip(texts, embs, strict=True)
+            ),
+            start_s=data.get("start_s"),
+            end_s=data.get("end_s"),
+        )
+
+
+@dataclass(frozen=True)
+class PolicyState:
+    """The state of eq. 2: the trial's skill, its behavior history so far, the child's window."""
+
+    skill: int
+    history: tuple[int, ...]
+    child: ChildState
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "history", tuple(int(b) for b in self.history))
+
+
+# --------------------------------------------------------------------------- results
+
+
+@dataclass
+class TableEntry:
+    """One row of a skill's state-behavior table: the state before a behavior, and the behavior.
+
+    ``source`` is ``"demonstration"`` (from a training trial) or ``"online"`` (an accepted
+    suggestion taught live); ``session_id``/``trial_index``/``start_s``/``end_s`` say where
+    the state was observed, ``created_at`` when the entry was made (ISO 8601, UTC), and
+    ``suggestion_id`` which suggestion it confirms (online entries).
+    """
+
+    entry_id: str
+    skill: int
+    history: tuple[int, ...]
+    behavior: int
+    child: ChildState = field(repr=False)
+    source: str = "demonstration"
+    session_id: str | None = None
+    trial_index: int | None = None
+    start_s: float | None = None
+    end_s: float | None = None
+    created_at: str | None = None
+    suggestion_id: str | None = None
+
+    def to_dict(self, *, include_state: bool = False) -> dict[str, Any]:
+        """JSON form; ``include_state`` adds the child's frames and embeddings (to persist it)."""
+        return {
+            "entry_id": self.entry_id,
+            "skill": self.skill,
+            "history": [behavior_name(b) for b in self.history],
+            "behavior": behavior_name(self.behavior),
+            "source": self.source,
+            "session_id": self.session_id,
+            "trial_index": self.trial_index,
+            "start_s": self.start_s,
+            "end_s": self.end_s,
+            "created_at": self.created_at,
+            "suggestion_id": self.suggestion_id,
+            "child": self.child.to_dict(include_data=include_state),
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TableEntry:
+        """Inverse of ``to_dict(include_state=True)``."""
+
+        def bid(v: Any) -> int:
+            return END if v == "End" else int(v)
+
+        return cls(
+            entry_id=str(data["entry_id"]),
+            skill=int(data["skill"]),
+            history=tuple(bid(b) for b in data["history"]),
+            behavior=bid(data["behavior"]),
+            child=ChildState.from_dict(data["child"]),
+            source=str(data.get("source", "online")),
+            session_id=data.get("session_id"),
+            trial_index=data.get("trial_index"),
+            start_s=data.get("start_s"),
+            end_s=data.get("end_s"),
+            created_at=data.get("created_at"),
+            suggestion_id=data.get("suggestion_id"),
+        )
+
+
+@dataclass
+class Neighbor:
+    """A table entry that decided (or supports) a suggestion, as the console shows it."""
+
+    entry_id: str
+    session_id: str | None
+    trial_index: int | None
+    start_s: float | None
+    end_s: float | None
+    phrases: tuple[str, ...]
+    joint_summary: dict[str, float | int]
+    behavior: int
+    distance: float
+    history_match: HistoryMatch
+    source: str = "demonstration"
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "entry_id": self.entry_id,
+            "session_id": self.session_id,
+            "trial_index": self.trial_index,
+            "start_s": self.start_s,
+            "end_s": self.end_s,
+            "phrases": list(self.phrases),
+            "joint_summary": self.joint_summary,
+            "behavior": behavior_name(self.behavior),
+            "distance": _round(self.distance),
+            "history_match": self.history_match,
+            "source": self.source,
+        }
+
+
+@dataclass
+class Alternative:
+    """Another behavior of the skill, ranked (1 = the next best), with its own best neighbor."""
+
+    behavior: int
+    rank: int
+    distance: float | None
+    history_match: HistoryMatch | None
+    neighbor: Neighbor | None
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "behavior": behavior_name(self.behavior),
+            "rank": self.rank,
+            "distance": None if self.distance is None else _round(self.distance),
+            "history_match": self.history_match,
+            "neighbor": None if self.neighbor is None else self.neighbor.to_dict(),
+        }
+
+
+@dataclass
+class Suggestion:
+    """The policy's answer: what to do next, how sure it is, and the evidence."""
+
+    suggestion_id: str
+    skill: int
+    history: tuple[int, ...]
+    behavior: int
+    certain: bool
+    distance: float
+    threshold: float
+    history_match: HistoryMatch
+    neighbors: list[Neighbor]
+    alternatives: list[Alternative]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "suggestion_id": self.suggestion_id,
+            "skill": self.skill,
+            "history": [behavior_name(b) for b in self.history],
+            "behavior": behavior_name(self.behavior),
+            "certain": self.certain,
+            "distance": _round(self.distance),
+            "threshold": _round(self.threshold),
+            "history_match": self.history_match,
+            "neighbors": [n.to_dict() for n in self.neighbors],
+            "alternatives": [a.to_dict() for a in self.alternatives],
+        }
+
+
+def _round(x: float) -> float | None:
+    return None if not math.isfinite(x) else round(float(x), 6)
+
+
+# --------------------------------------------------------------------------- joint handling
+
+
+def _fill_gaps(frames: np.ndarray) -> np.ndarray:
+    """Linear interpolation of NaNs per channel (edges held); ``(0, 12)`` if nothing was tracked."""
+    j = np.asarray(frames, dtype=np.float64)
+    if len(j) == 0:
+        return j.reshape(0, j.shape[1] if j.ndim == 2 else N_CHANNELS)
+    bad = np.isnan(j)
+    if not bad.any():
+        return j
+    valid_rows = ~bad.all(axis=1)
+    if not valid_rows.any():
+        return np.zeros((0, j.shape[1]))
+    out = j.copy()
+    t = np.arange(len(j))
+    for c in range(j.shape[1]):
+        ok = ~bad[:, c]
+        if ok.all():
+            continue
+        # A channel lost for the whole window gets the mean of the tracked channels' last value
+        # would be arbitrary; zero (the body origin) keeps it finite and equal across states.
+        out[:, c] = np.interp(t, t[ok], j[ok, c]) if ok.any() else 0.0
+    return out
+
+
+def _resample(frames: np.ndarray, rate_hz: float, target_hz: float | None) -> np.ndarray:
+    if target_hz is None or len(frames) < 2 or abs(target_hz - rate_hz) < 1e-9:
+        return frames
+    n_out = max(1, round(len(frames) * target_hz / rate_hz))
+    t_in = np.arange(len(frames)) / rate_hz
+    t_out = np.arange(n_out) / target_hz
+    return np.column_stack([np.interp(t_out, t_in, frames[:, c]) for c in range(frames.shape[1])])
+
+
+def _forearm_m(frames: np.ndarray) -> float:
+    """Median hand-elbow distance over both arms: the person's own length unit."""
+    left = np.linalg.norm(frames[:, 0:3] - frames[:, 3:6], axis=1)
+    right = np.linalg.norm(frames[:, 6:9] - frames[:, 9:12], axis=1)
+    med = float(np.median(np.concatenate([left, right])))
+    return med if med > 1e-3 else 1.0
+
+
+def _mirror(frames: np.ndarray) -> np.ndarray:
+    """Swap the arms and flip x: the same gesture made with the other hand."""
+    m = np.concatenate([frames[:, 6:12], frames[:, 0:6]], axis=1).copy()
+    m[:, 0::3] *= -1.0
+    return m
+
+
+# --------------------------------------------------------------------------- the state metric
+
+
+class _StateMetric:
+    """D_a (eq. 3-4) on child states, with the preset's state-specific features."""
+
+    def __init__(
+        self,
+        distance: ActionDistance,
+        params: PolicyParams,
+        states: Sequence[ChildState],
+        *,
+        dim: int | None,
+    ) -> None:
+        self.params = params
+        self.rate_hz = params.state_rate_hz or None
+        self.dim = dim
+        if params.refit_state_metric:
+            cfg = distance.get_params() | {
+                "rate_hz": self.rate_hz or distance.rate_hz,
+                "weighting": params.state_weighting,
+                "gesture_weight": params.gesture_weight,
+                "verbal_weight": params.verbal_weight,
+            }
+            self.metric = ActionDistance(**cfg)
+            self.metric.fit(self.prepare(states))
+        else:
+            self.metric = distance
+
+    def _joints(self, child: ChildState, *, mirrored: bool = False) -> np.ndarray:
+        j = _fill_gaps(child.joints)
+        if len(j) == 0:
+            return np.zeros((0, N_CHANNELS))
+        scale = _forearm_m(j) if self.params.scale_joints else 1.0
+        if self.params.center_joints:
+            j = j - np.median(j[: max(1, round(0.5 * child.rate_hz))], axis=0)
+        j = j / scale
+        if mirrored:
+            j = _mirror(j)
+        return np.ascontiguousarray(_resample(j, child.rate_hz, self.rate_hz))
+
+    def prepare(self, states: Sequence[ChildState], *, mirrored: bool = False) -> ActionSet:
+        """Pack states for D_a, every set with the same embedding width (silent sets included)."""
+        embs = [s.embedding() for s in states]
+        for e in embs:
+            if e is None:
+                continue
+            if self.dim is None:
+                self.dim = int(e.shape[0])
+            elif e.shape[0] != self.dim:
+                raise PolicyInputError(
+                    f"phrase embedding has {e.shape[0]} dimensions, the policy's have {self.dim}"
+                )
+        out = self.metric_for_packing().prepare(
+            [self._joints(s, mirrored=mirrored) for s in states], embs
+        )
+        dim = self.dim or 1
+        if out.embeddings.shape[1] != dim:
+            out = replace(out, embeddings=np.zeros((len(states), dim)))
+        return out
+
+    def metric_for_packing(self) -> ActionDistance:
+        # prepare() only needs rate_hz (for the activity G); before the refit the class is enough.
+        return getattr(self, "metric", None) or ActionDistance(rate_hz=self.rate_hz or 20.0)
+
+    def query(self, child: ChildState) -> tuple[ActionSet, ActionSet | None]:
+        q = self.prepare([child])
+        m = self.prepare([child], mirrored=True) if self.params.mirror_invariant else None
+        return q, m
+
+    def matrix(self, query: tuple[ActionSet, ActionSet | None], table: ActionSet) -> np.ndarray:
+        """D_a from each query state to each table state, the nearer of plain and mirrored."""
+        if len(table) == 0 or len(query[0]) == 0:
+            return np.zeros((len(query[0]), len(table)))
+        d = self.metric.pairwise(query[0], table)
+        if query[1] is not None:
+            d = np.minimum(d, self.metric.pairwise(query[1], table))
+        return d
+
+
+# --------------------------------------------------------------------------- state windows
+
+
+def state_window_s(
+    *,
+    previous_start_s: float,
+    previous_end_s: float,
+    next_start_s: float,
+    response_window_s: float = 6.0,
+) -> tuple[float, float]:
+    """The span of the state before a behavior (spec, "Scripted evaluation").
+
+    From the start of the previous action to the earlier of the next action's start (the
+    trial's end, for ``End``) and ``response_window_s`` after the previous action's end.
+    """
+    end = min(next_start_s, previous_end_s + response_window_s)
+    return previous_start_s, max(end, previous_start_s)
+
+
+def child_state_from_trial(
+    trial: TrialRecording, *, start_s: float, end_s: float, embeddings: dict[str, np.ndarray]
+) -> ChildState:
+    """The participant's joints and phrases over ``[start_s, end_s)`` of a recorded trial.
+
+    Phrases are those that start inside the window; ``embeddings`` maps their text to a unit
+    vector (as :class:`~backend.learning.embedding.PhraseEmbedder` returns them).
+    """
+    rate = trial.child_rate_hz
+
+    def index(t: float) -> int:
+        return int(
+            min(max(math.ceil((t - trial.child_t0_s) * rate - 1e-9), 0), len(trial.child_joints))
+        )
+
+    frames = trial.child_joints[index(start_s) : index(end_s)]
+    phrases = tuple(
+        (p.text, embeddings[p.text]) for p in trial.child_phrases if start_s <= p.start < end_s
+    )
+    return ChildState(joints=frames, rate_hz=rate, phrases=phrases, start_s=start_s, end_s=end_s)
+
+
+def _window_texts(trial: TrialRecording, start_s: float, end_s: float) -> list[str]:
+    return [p.text for p in trial.child_phrases if start_s <= p.start < end_s]
+
+
+# --------------------------------------------------------------------------- executed actions
+
+
+def action_from_span(trial: TrialRecording, *, start_s: float, end_s: float) -> Action:
+    """The robot action over ``[start_s, end_s)`` of a trial, cut as segmentation cuts actions.
+
+    Lost frames are interpolated over the whole trial first; the phrase is the robot phrase
+    that overlaps the span most (None if none does).
+    """
+    joints, tracked = interpolate_lost(trial.robot_joints)
+    rate = trial.robot_rate_hz
+    if tracked and len(joints):
+        i0 = int(np.clip(np.ceil((start_s - trial.robot_t0_s) * rate - 1e-9), 0, len(joints) - 1))
+        i1 = int(np.clip(np.ceil((end_s - trial.robot_t0_s) * rate - 1e-9), i0 + 1, len(joints)))
+        seg = joints[i0:i1].copy()
+    else:
+        seg = np.zeros((0, N_CHANNELS))
+
+    def overlap(p: Any) -> float:
+        return max(0.0, min(p.end, end_s) - max(p.start, start_s))
+
+    inside = [p for p in trial.robot_phrases if p.text.strip() and overlap(p) > 0]
+    phrase = max(inside, key=overlap).text if inside else None
+    return Action(
+        trial.session_id, trial.trial_index, float(start_s), float(end_s), phrase, seg, rate
+    )
+
+
+class ExecutedActionMatcher:
+    """Which learned behavior an executed robot action was: that of its nearest learned action.
+
+    The nearest member of the skill (not the nearest behavior by mean distance): a behavior
+    such as praise holds many wordings, and an executed action is one of them. Pruned actions
+    are left out, hidden ones kept (hiding only stops the robot from performing them).
+    """
+
+    def __init__(self, model: BehaviorModel, *, distance: ActionDistance, embedder: Any) -> None:
+        self.model = model
+        self.distance = distance
+        self.embedder = embedder
+        self._sets: dict[int, tuple[np.ndarray, ActionSet]] = {}
+
+    def _skill_set(self, skill: int) -> tuple[np.ndarray, ActionSet]:
+        if skill not in self._sets:
+            m = self.model
+            idx = np.flatnonzero((m.skill_of_action == skill) & (m.behavior_of_action != PRUNED))
+            if len(idx) == 0:
+                raise PolicyInputError(
+                    f"skill {skill} is not in the model (it has no learned actions)"
+                )
+            acts = [m.actions[i] for i in idx]
+            texts = sorted({a.phrase for a in acts if a.phrase})
+            vecs = dict(zip(texts, self.embedder.embed(texts), strict=True)) if texts else {}
+            self._sets[skill] = (
+                idx,
+                self.distance.prepare([a.joints for a in acts], [vecs.get(a.phrase) for a in acts]),
+            )
+        return self._sets[skill]
+
+    def nearest(
+        self, skill: int, joints: np.ndarray, phrase_embedding: np.ndarray | None
+    ) -> tuple[int, float]:
+        """(index into ``model.actions``, D_a) of the nearest learned action of ``skill``."""
+        idx, table = self._skill_set(skill)
+        j = np.asarray(joints, dtype=np.float64)
+        if j.ndim != 2 or (len(j) and j.shape[1] != N_CHANNELS):
+            raise PolicyInputError(
+                f"executed action joints must have shape (frames, {N_CHANNELS}), got {j.shape}"
+            )
+        j = _fill_gaps(j) if len(j) else np.zeros((0, N_CHANNELS))
+        e = None if phrase_embedding is None else _as_embedding(phrase_embedding, "executed action")
+        dim = table.embeddings.shape[1]
+        if e is not None and dim != e.shape[0]:
+            if table.has_phrase.any():
+                raise PolicyInputError(
+                    f"phrase embedding has {e.shape[0]} dimensions, the model's {dim}"
+                )
+            dim = e.shape[0]
+            table = _with_width(table, dim)
+        d = self.distance.pairwise(_with_width(self.distance.prepare([j], [e]), dim), table)[0]
+        k = int(np.argmin(d))
+        return int(idx[k]), float(d[k])
+
+    def behavior_of(self, skill: int, action: Action, phrase_embedding: np.ndarray | None) -> int:
+        """The behavior of the learned action nearest to an executed :class:`Action`."""
+        i, _ = self.nearest(skill, action.joints, phrase_embedding)
+        return int(self.model.behavior_of_action[i])
+
+
+def behavior_of_executed_action(
+    model: BehaviorModel,
+    *,
+    skill: int,
+    joints: np.ndarray,
+    phrase_embedding: np.ndarray | None,
+    distance: ActionDistance,
+    embedder: Any,
+    matcher: ExecutedActionMatcher | None = None,
+) -> int:
+    """Map an executed or observed robot action (joints ``(n, 12)``, phrase embedding or None)
+    to the behavior of its nearest learned action within ``skill``.
+
+    Pass a ``matcher`` (:class:`ExecutedActionMatcher`) to reuse the packed actions across
+    calls; otherwise they are packed for this call.
+    """
+    m = matcher or ExecutedActionMatcher(model, distance=distance, embedder=embedder)
+    i, _ = m.nearest(skill, joints, phrase_embedding)
+    return int(model.behavior_of_action[i])
+
+
+# --------------------------------------------------------------------------- performing behaviors
+
+
+def typical_actions(
+    model: BehaviorModel, behavior: int, *, distance: ActionDistance, embedder: Any, n: int = 1
+) -> list[int]:
+    """The ``n`` most typical performable actions of a behavior, medoid first.
+
+    Typical = lowest mean D_a to the behavior's other actions (highest average similarity).
+    Hidden and pruned actions are never performed, so they are left out. Returns indices into
+    ``model.actions``; empty if the behavior has no performable action.
+    """
+    if n < 1:
+        raise PolicyInputError(f"n must be at least 1, got {n}")
+    idx = np.flatnonzero((model.behavior_of_action == behavior) & ~model.hidden)
+    if len(idx) == 0:
+        return []
+    if len(idx) == 1:
+        return [int(idx[0])]
+    acts = [model.actions[i] for i in idx]
+    texts = sorted({a.phrase for a in acts if a.phrase})
+    vecs = dict(zip(texts, embedder.embed(texts), strict=True)) if texts else {}
+    d = distance.pairwise(
+        distance.prepare([a.joints for a in acts], [vecs.get(a.phrase) for a in acts])
+    )
+    mean = d.sum(axis=1) / (len(idx) - 1)
+    order = np.argsort(mean, kind="stable")[:n]
+    return [int(idx[o]) for o in order]
+
+
+class ActionRotation:
+    """Rotate among a behavior's typical actions so that praise doesn't repeat word for word.
+
+    ``next(behavior)`` returns the medoid first, then the next most typical, and so on,
+    cycling through the ``n`` most typical actions.
+    """
+
+    def __init__(
+        self, model: BehaviorModel, *, distance: ActionDistance, embedder: Any, n: int = 3
+    ) -> None:
+        self.model = model
+        self.distance = distance
+        self.embedder = embedder
+        self.n = n
+        self._cycles: dict[int, Any] = {}
+
+    def next(self, behavior: int) -> int | None:
+        """Index into ``model.actions`` of the action to perform, None if none is performable."""
+        if behavior not in self._cycles:
+            pool = typical_actions(
+                self.model, behavior, distance=self.distance, embedder=self.embedder, n=self.n
+            )
+            self._cycles[behavior] = itertools.cycle(pool) if pool else None
+        cycle = self._cycles[behavior]
+        return None if cycle is None else int(next(cycle))
+
+    def reset(self) -> None:
+        self._cycles.clear()
+
+
+# --------------------------------------------------------------------------- the policy
+
+
+@dataclass
+class _SkillTable:
+    entries: list[TableEntry]
+    states: ActionSet
+
+
+def _now() -> str:
+    return datetime.now(UTC).isoformat(timespec="seconds").replace("+00:00", "Z")
+
+
+class KNNPolicy:
+    """The state-behavior tables of every skill, and the KNN look-up over them.
+
+    Fitted attributes
+    -----------------
+    params_:
+        The resolved :class:`PolicyParams`.
+    threshold_:
+        The certainty threshold in D_a units (given, or calibrated).
+    calibration_:
+        How the threshold was found and how well it separated right from wrong calibration
+        decisions (see :meth:`fit`).
+    skills_:
+        Skill ids with a table.
+    behaviors_of_skill_:
+        The model's behaviors of each skill (the alternatives a suggestion ranks), plus ``END``.
+    n_entries_:
+        Demonstration entries per skill.
+    """
+
+    def __init__(self) -> None:
+        self._online: dict[str, TableEntry] = {}
+
+    # ------------------------------------------------------------------ fitting
+
+    def fit(
+        self,
+        model: BehaviorModel,
+        trials: Sequence[TrialRecording],
+        *,
+        distance: ActionDistance,
+        embedder: Any,
+        params: PolicyParams | None = None,
+        extra_entries: Iterable[TableEntry] = (),
+    ) -> KNNPolicy:
+        """Build each skill's state-behavior table (with ``End``) and calibrate the threshold.
+
+        ``model`` supplies the actions (their spans) and their behaviors, ``trials`` the
+        recordings the actions came from (for the child's states), ``distance`` the fitted D_a,
+        ``embedder`` the phrase embedder (anything with ``embed(texts) -> (n, dim)`` unit
+        vectors). ``extra_entries`` folds earlier online entries into the tables (they keep
+        their provenance).
+
+        Calibration (``params.threshold is None``): every demonstration entry is asked of the
+        policy with the entries of its own participant left out (its own session when the
+        skill holds one participant, its own trial when it holds one session). Each answer
+        on a full history gives a pair (nearest distance, right or wrong). The threshold is
+        the distance that best separates right from wrong answers (Youden's J: share of right
+        answers below it minus share of wrong answers below it), among thresholds that keep
+        at least ``min_certain_fraction`` of the answers certain. With no wrong answer it is
+        the 90th percentile of the distances; with no answer at all it is 0 (nothing is
+        certain without evidence).
+        """
+        self.params_ = params if params is not None else PolicyParams()
+        self._distance = distance
+        self._model = model
+        self._embedder = embedder
+        self._matcher: ExecutedActionMatcher | None = None
+        by_key = {t.key: t for t in trials}
+        entries: list[TableEntry] = []
+        pending: list[tuple[TrialRecording, int, tuple[int, ...], int, float, float]] = []
+        for key, skill in sorted(model.trial_skill.items()):
+            if skill == PRUNED:
+                continue
+            idx = [i for i in model.actions_of_trial(key) if model.behavior_of_action[i] != PRUNED]
+            if not idx:
+                continue
+            if key not in by_key:
+                raise ValueError(
+                    f"the model has actions of trial {key} but no recording of it was given"
+                )
+            trial = by_key[key]
+            acts = [model.actions[i] for i in idx]
+            behaviors = [int(model.behavior_of_action[i]) for i in idx]
+            for t in range(1, len(acts) + 1):
+                nxt = acts[t].start_s if t < len(acts) else trial.end_s
+                start, end = state_window_s(
+                    previous_start_s=acts[t - 1].start_s,
+                    previous_end_s=acts[t - 1].end_s,
+                    next_start_s=nxt,
+                    response_window_s=self.params_.response_window_s,
+                )
+                behavior = behaviors[t] if t < len(acts) else END
+                pending.append((trial, int(skill), tuple(behaviors[:t]), behavior, start, end))
+        texts = sorted({x for p in pending for x in _window_texts(p[0], p[4], p[5])})
+        vectors = embedder.embed(texts) if texts else np.zeros((0, 1))
+        emb = {t: np.asarray(v, dtype=np.float64) for t, v in zip(texts, vectors, strict=True)}
+        for n, (trial, skill, history, behavior, start, end) in enumerate(pending):
+            entries.append(
+                TableEntry(
+                    entry_id=f"d{n}",
+                    skill=skill,
+                    history=history,
+                    behavior=behavior,
+                    child=child_state_from_trial(trial, start_s=start, end_s=end, embeddings=emb),
+                    source="demonstration",
+                    session_id=trial.session_id,
+                    trial_index=trial.trial_index,
+                    start_s=start,
+                    end_s=end,
+                )
+            )
+        self._participant = {t.key: t.participant for t in trials}
+        self._demo_entries = entries
+        self._online = {}
+        folded = list(extra_entries)
+        dim = next((e.shape[0] for e in emb.values()), None) or getattr(embedder, "dim", None)
+        self._metric = _StateMetric(distance, self.params_, [e.child for e in entries], dim=dim)
+
+        skills = model.skills()
+        self.skills_ = skills
+        self.behaviors_of_skill_ = {s: [*model.behaviors_of_skill(s), END] for s in skills}
+        self._tables: dict[int, _SkillTable] = {}
+        for s in skills:
+            rows = [e for e in entries if e.skill == s]
+            self._tables[s] = _SkillTable(rows, self._metric.prepare([e.child for e in rows]))
+        self.n_entries_ = {s: len(self._tables[s].entries) for s in skills}
+        self._all_behaviors = {
+            b for bs in self.behaviors_of_skill_.values() for b in bs if b != END
+        }
+        for e in folded:
+            self._insert(e)
+        if self.params_.threshold is not None:
+            self.threshold_ = float(self.params_.threshold)
+            self.calibration_ = {"method": "given", "threshold": self.threshold_}
+        else:
+            self.threshold_, self.calibration_ = self._calibrate()
+        return self
+
+    def _check_fitted(self) -> None:
+        if not hasattr(self, "threshold_"):
+            raise RuntimeError("KNNPolicy is not fitted: call fit() first")
+
+    # ------------------------------------------------------------------ calibration
+
+    def _calibrate(self) -> tuple[float, dict[str, Any]]:
+        dists, right = [], []
+        groups_used: set[str] = set()
+        for table in self._tables.values():
+            rows = [e for e in table.entries if e.source == "demonstration"]
+            if len(rows) < 2:
+                continue
+            how, g = self._calibration_groups(table.entries)
+            groups_used.add(how)
+            children = [e.child for e in table.entries]
+            mirrored = (
+                self._metric.prepare(children, mirrored=True)
+                if self.params_.mirror_invariant
+                else None
+            )
+            dmat = self._metric.matrix((table.states, mirrored), table.states)
+            for i, e in enumerate(table.entries):
+                if e.source != "demonstration":
+                    continue
+                cand = [
+                    j
+                    for j, o in enumerate(table.entries)
+                    if o.history == e.history and g[j] != g[i]
+                ]
+                if not cand:
+                    continue
+                behavior, dist, _ = self._vote(table, np.array(cand), dmat[i, cand])
+                dists.append(dist)
+                right.append(behavior == e.behavior)
+        d = np.asarray(dists)
+        r = np.asarray(right, dtype=bool)
+        info: dict[str, Any] = {
+            "method": "leave-one-" + "/".join(sorted(groups_used)) + "-out"
+            if groups_used
+            else "none",
+            "n": len(d),
+            "n_right": int(r.sum()),
+        }
+        if len(d) == 0:
+            info |= {"threshold": 0.0, "rule": "no calibration decisions: nothing is certain"}
+            return 0.0, info
+        if r.all() or not r.any():
+            thr = float(np.quantile(d, 0.9))
+            info["rule"] = (
+                "all calibration decisions "
+                + ("right" if r.all() else "wrong")
+                + ": 90th percentile"
+            )
+        else:
+            cands = np.unique(d)
+            best, thr = -np.inf, float(cands[-1])
+            min_frac = self.params_.min_certain_fraction
+            for c in cands:
+                below = d <= c
+                if below.mean() + 1e-12 < min_frac:
+                    continue
+                j = below[r].mean() - below[~r].mean()
+                if j > best + 1e-12:
+                    best, thr = j, float(c)
+            info["rule"] = "Youden's J over calibration decisions"
+            info["youden_j"] = round(float(best), 4)
+        below = d <= thr
+        info |= {
+            "threshold": thr,
+            "certain_fraction": round(float(below.mean()), 4),
+            "accuracy_certain": round(float(r[below].mean()), 4) if below.any() else None,
+            "accuracy_uncertain": round(float(r[~below].mean()), 4) if (~below).any() else None,
+        }
+        return thr, info
+
+    def _calibration_groups(self, entries: Sequence[TableEntry]) -> tuple[str, list[Any]]:
+        """Leave out the entry's participant; its session or trial if the table has only one."""
+        parts = [
+            self._participant.get((e.session_id, e.trial_index), e.session_id) for e in entries
+        ]
+        if len(set(parts)) >= 2:
+            return "participant", parts
+        sessions = [e.session_id for e in entries]
+        if len(set(sessions)) >= 2:
+            return "session", sessions
+        return "trial", [(e.session_id, e.trial_index) for e in entries]
+
+    # ------------------------------------------------------------------ voting
+
+    def _vote(
+        self, table: _SkillTable, idx: np.ndarray, dist: np.ndarray
+    ) -> tuple[int, float, np.ndarray]:
+        """Behavior of the K nearest of ``idx``; returns (behavior, its nearest distance, order used)."""
+        order = np.argsort(dist, kind="stable")[: self.params_.k]
+        if self.params_.k == 1 or len(order) == 1:
+            return table.entries[idx[order[0]]].behavior, float(dist[order[0]]), order
+        scores: dict[int, float] = {}
+        nearest: dict[int, float] = {}
+        for o in order:
+            b = table.entries[idx[o]].behavior
+            w = 1.0 if self.params_.weighting == "uniform" else 1.0 / (float(dist[o]) + _EPS)
+            scores[b] = scores.get(b, 0.0) + w
+            nearest.setdefault(b, float(dist[o]))
+        # Ties go to the behavior of the nearest neighbor.
+        best = max(scores, key=lambda b: (scores[b], -nearest[b]))
+        return best, nearest[best], order
+
+    # ------------------------------------------------------------------ suggesting
+
+    def _validate(self, state: PolicyState) -> _SkillTable:
+        self._check_fitted()
+        if not isinstance(state, PolicyState):
+            raise PolicyInputError(f"expected a PolicyState, got {type(state).__name__}")
+        if state.skill not in self._tables:
+            known = ", ".join(str(s) for s in self.skills_) or "none"
+            raise PolicyInputError(f"skill {state.skill} is not in the model (skills: {known})")
+        if not state.history:
+            raise PolicyInputError(
+                "empty behavior history: the trial's first action (the S^D) is chosen with the skill, "
+                "so a suggestion needs at least one executed behavior"
+            )
+        bad = [b for b in state.history if b not in self._all_behaviors]
+        if bad:
+            raise PolicyInputError(f"history holds behaviors that are not in the model: {bad}")
+        return self._tables[state.skill]
+
+    def _levels(
+        self, table: _SkillTable, history: tuple[int, ...]
+    ) -> list[tuple[HistoryMatch, np.ndarray]]:
+        """Candidate entries per softening level, most specific first (empty levels skipped)."""
+        hist = [e.history for e in table.entries]
+        last, t = history[-1], len(history)
+        levels: list[tuple[HistoryMatch, list[int]]] = [
+            ("full", [i for i, h in enumerate(hist) if h == history])
+        ]
+        if self.params_.soften_with_count:
+            levels.append(
+                ("softened", [i for i, h in enumerate(hist) if h[-1] == last and len(h) == t])
+            )
+        levels.append(("softened", [i for i, h in enumerate(hist) if h[-1] == last]))
+        levels.append(("none", list(range(len(hist)))))
+        return [(name, np.asarray(ix, dtype=np.int64)) for name, ix in levels if ix]
+
+    def _neighbor(self, entry: TableEntry, dist: float, match: HistoryMatch) -> Neighbor:
+        return Neighbor(
+            entry_id=entry.entry_id,
+            session_id=entry.session_id,
+            trial_index=entry.trial_index,
+            start_s=entry.start_s,
+            end_s=entry.end_s,
+            phrases=entry.child.texts,
+            joint_summary=entry.child.joint_summary(),
+            behavior=entry.behavior,
+            distance=dist,
+            history_match=match,
+            source=entry.source,
+        )
+
+    def suggest(self, state: PolicyState) -> Suggestion:
+        """The behavior to perform in ``state`` (or ``END``), with certainty, neighbors and alternatives."""
+        table = self._validate(state)
+        if not table.entries:
+            raise PolicyInputError(
+                f"skill {state.skill} has no table entries (no demonstrated trial)"
+            )
+        dist_all = self._metric.matrix(self._metric.query(state.child), table.states)[0]
+        levels = self._levels(table, state.history)
+        match, idx = levels[0]
+        behavior, dist, _ = self._vote(table, idx, dist_all[idx])
+        certain = match == "full" and dist <= self.threshold_
+        if not certain and match == "full" and len(levels) > 1 and self.params_.soften_when_far:
+            # Too far for the full history: soften, as the paper does (the suggestion stays uncertain).
+            match, idx = levels[1]
+            behavior, dist, _ = self._vote(table, idx, dist_all[idx])
+        n_show = max(self.params_.n_neighbors_shown, self.params_.k)
+        shown = np.argsort(dist_all[idx], kind="stable")[:n_show]
+        neighbors = [
+            self._neighbor(table.entries[idx[o]], float(dist_all[idx[o]]), match) for o in shown
+        ]
+        alternatives = self._alternatives(table, state, behavior, dist_all, levels)
+        return Suggestion(
+            suggestion_id=uuid.uuid4().hex,
+            skill=state.skill,
+            history=state.history,
+            behavior=behavior,
+            certain=bool(certain),
+            distance=dist,
+            threshold=self.threshold_,
+            history_match=match,
+            neighbors=neighbors,
+            alternatives=alternatives,
+        )
+
+    def _alternatives(
+        self,
+        table: _SkillTable,
+        state: PolicyState,
+        chosen: int,
+        dist_all: np.ndarray,
+        levels: list[tuple[HistoryMatch, np.ndarray]],
+    ) -> list[Alternative]:
+        rank_of_level = {"full": 0, "softened": 1, "none": 2}
+        best: dict[int, tuple[int, float, int, HistoryMatch]] = {}
+        for name, idx in levels:
+            for i in idx:
+                b = table.entries[i].behavior
+                key = (rank_of_level[name], float(dist_all[i]))
+                if b != chosen and (b not in best or key < best[b][:2]):
+                    best[b] = (key[0], key[1], int(i), name)
+        found = sorted(best.items(), key=lambda kv: kv[1][:2])
+        out = [
+            Alternative(
+                behavior=b,
+                rank=r + 1,
+                distance=d,
+                history_match=m,
+                neighbor=self._neighbor(table.entries[i], d, m),
+            )
+            for r, (b, (_, d, i, m)) in enumerate(found)
+        ]
+        rest = [b for b in self.behaviors_of_skill_[state.skill] if b != chosen and b not in best]
+        out += [Alternative(b, len(out) + 1 + n, None, None, None) for n, b in enumerate(rest)]
+        return out
+
+    # ------------------------------------------------------------------ online learning
+
+    def _insert(self, entry: TableEntry) -> None:
+        table = self._tables[entry.skill]
+        table.entries.append(entry)
+        added = self._metric.prepare([entry.child])
+        table.states = _concat_sets(table.states, added)
+        if entry.source == "online":
+            self._online[entry.entry_id] = entry
+
+    def add_online_entry(
+        self,
+        state: PolicyState,
+        behavior: int,
+        *,
+        suggestion_id: str | None = None,
+        session_id: str | None = None,
+        trial_index: int | None = None,
+        created_at: str | None = None,
+    ) -> TableEntry:
+        """Teach the policy that ``behavior`` was right in ``state`` (an accepted suggestion).
+
+        The entry lands in an append-only online layer over the fitted tables; it takes part
+        in every later suggestion, can be listed (:meth:`online_entries`) and undone
+        (:meth:`remove_online_entry`), and is folded into the next model version by passing
+        it to :meth:`fit` as ``extra_entries``.
+        """
+        self._validate(state)
+        if behavior not in self.behaviors_of_skill_[state.skill]:
+            raise PolicyInputError(f"behavior {behavior} is not a behavior of skill {state.skill}")
+        entry = TableEntry(
+            entry_id=f"o{uuid.uuid4().hex[:12]}",
+            skill=state.skill,
+            history=state.history,
+            behavior=int(behavior),
+            child=state.child,
+            source="online",
+            session_id=session_id,
+            trial_index=trial_index,
+            start_s=state.child.start_s,
+            end_s=state.child.end_s,
+            created_at=created_at or _now(),
+            suggestion_id=suggestion_id,
+        )
+        self._insert(entry)
+        return entry
+
+    def remove_online_entry(self, entry_id: str) -> TableEntry:
+        """Undo an online entry; demonstration entries cannot be removed (refit a repaired model)."""
+        self._check_fitted()
+        if entry_id not in self._online:
+            raise PolicyInputError(f"no online entry {entry_id!r}")
+        entry = self._online.pop(entry_id)
+        table = self._tables[entry.skill]
+        keep = [i for i, e in enumerate(table.entries) if e.entry_id != entry_id]
+        table.entries = [table.entries[i] for i in keep]
+        table.states = table.states.subset(keep)
+        return entry
+
+    def executed_action_matcher(self) -> ExecutedActionMatcher:
+        """The matcher of executed actions to behaviors for the fitted model (cached)."""
+        self._check_fitted()
+        if self._matcher is None:
+            self._matcher = ExecutedActionMatcher(
+                self._model, distance=self._distance, embedder=self._embedder
+            )
+        return self._matcher
+
+    def online_entries(self) -> list[TableEntry]:
+        """The online layer, oldest first."""
+        return list(self._online.values())
+
+    def table(self, skill: int) -> list[TableEntry]:
+        """A skill's table (demonstration entries, then online ones), for display."""
+        self._check_fitted()
+        if skill not in self._tables:
+            raise PolicyInputError(f"skill {skill} is not in the model")
+        return list(self._tables[skill].entries)
+
+
+def _with_width(s: ActionSet, dim: int) -> ActionSet:
+    """The set with embeddings ``dim`` wide; only a set without phrases may change width."""
+    if s.embeddings.shape[1] == dim:
+        return s
+    if s.has_phrase.any():
+        raise PolicyInputError(
+            f"phrase embeddings have {s.embeddings.shape[1]} dimensions, expected {dim}"
+        )
+    return replace(s, embeddings=np.zeros((len(s), dim)))
+
+
+def _concat_sets(a: ActionSet, b: ActionSet) -> ActionSet:
+    if len(a) == 0:
+        return b
+    dim = max(a.embeddings.shape[1], b.embeddings.shape[1])
+
+    def pad(e: np.ndarray) -> np.ndarray:
+        return e if e.shape[1] == dim else np.zeros((len(e), dim))
+
+    return ActionSet(
+        segments=a.segments + b.segments,
+        lengths=np.concatenate([a.lengths, b.lengths]),
+        has_joints=np.concatenate([a.has_joints, b.has_joints]),
+        embeddings=np.concatenate([pad(a.embeddings), pad(b.embeddings)]),
+        has_phrase=np.concatenate([a.has_phrase, b.has_phrase]),
+        activity=np.concatenate([a.activity, b.activity]),
+    )
