@@ -167,6 +167,40 @@ def arm_forward_kinematics(
     return elbow, hand
 
 
+def arm_jacobians(
+    arm: ArmGeometry, q_rad: np.ndarray, *, wrist_yaw_rad: float = 0.0
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Elbow, hand ``(n, 3)`` and their Jacobians ``(n, 3, 4)`` w.r.t. the four arm joints.
+
+    Geometric Jacobian of revolute joints: column ``j`` is ``axis_j × (point - origin_j)``.
+    """
+    q_rad = np.asarray(q_rad, dtype=np.float64)
+    ry = _rot_y(q_rad[:, 0])
+    r_shoulder = ry @ _rot_z(q_rad[:, 1])
+    shoulder = arm.shoulder_torso_m
+    elbow = shoulder + r_shoulder @ arm.elbow_offset_m
+    r_yaw = r_shoulder @ _rot_x(q_rad[:, 2])
+    r_forearm = r_yaw @ _rot_z(q_rad[:, 3])
+    forearm = np.array([LOWER_ARM_LENGTH_M, 0.0, 0.0]) + _rot_x(np.array(wrist_yaw_rad)) @ np.array(
+        [HAND_OFFSET_X_M, 0.0, -HAND_OFFSET_Z_M]
+    )
+    hand = elbow + r_forearm @ forearm
+    axes = (
+        np.broadcast_to(np.array([0.0, 1.0, 0.0]), elbow.shape),
+        ry[:, :, 2],
+        r_shoulder[:, :, 0],
+        r_yaw[:, :, 2],
+    )
+    origins = (shoulder, shoulder, elbow, elbow)
+    jac_h = np.stack([np.cross(a, hand - o) for a, o in zip(axes, origins, strict=True)], axis=2)
+    jac_e = np.stack(
+        [np.cross(axes[0], elbow - shoulder), np.cross(axes[1], elbow - shoulder)]
+        + [np.zeros_like(elbow)] * 2,
+        axis=2,
+    )
+    return elbow, hand, jac_e, jac_h
+
+
 # ---------------------------------------------------------------------------------------------
 # URDF: our own primitive-shape NAO, generated from the constants above so the simulation, the
 # 3D view and the inverse kinematics share one geometry.

@@ -212,6 +212,11 @@ def _analytic_seed(
         # Keep the unwrapped branch nearest the joint's range (centred on zero).
         unwrapped -= 2 * np.pi * np.round(np.median(unwrapped) / (2 * np.pi))
         out_yaw = np.interp(np.arange(len(yaw)), idx, unwrapped)
+        # Where unwrapping drifted outside the joint range, the wrapped angle may be inside it.
+        lo, hi = arm.lower_rad[2], arm.upper_rad[2]
+        wrapped = np.angle(np.exp(1j * out_yaw))
+        outside = (out_yaw < lo) | (out_yaw > hi)
+        out_yaw = np.where(outside & (wrapped >= lo) & (wrapped <= hi), wrapped, out_yaw)
     q = np.stack([pitch, roll, out_yaw, elbow_roll], axis=1)
     return np.clip(q, arm.lower_rad, arm.upper_rad)
 
@@ -235,22 +240,6 @@ def _priority_step(
     resid = r_elbow - (jac_elbow @ dq1[:, :, None])[:, :, 0]
     dq2 = (null @ _damped_pinv(je_n, 5 * _DLS_DAMPING) @ resid[:, :, None])[:, :, 0]
     return dq1 + dq2
-
-
-def _jacobians(
-    arm: kin.ArmGeometry, q: np.ndarray, elbow: np.ndarray, hand: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    eps = 1e-6
-    n = len(q)
-    jac_h = np.empty((n, 3, 4))
-    jac_e = np.empty((n, 3, 4))
-    for j in range(4):
-        dq = q.copy()
-        dq[:, j] += eps
-        e2, h2 = kin.arm_forward_kinematics(arm, dq)
-        jac_h[:, :, j] = (h2 - hand) / eps
-        jac_e[:, :, j] = (e2 - elbow) / eps
-    return jac_h, jac_e
 
 
 def solve_arm_ik(
@@ -279,10 +268,9 @@ def solve_arm_ik(
         return q
     tol = 1e-6
     for _ in range(iterations):
-        elbow, hand = kin.arm_forward_kinematics(arm, q)
+        elbow, hand, jac_e, jac_h = kin.arm_jacobians(arm, q)
         r_h = targets.hand_m - hand
         r_e = targets.elbow_m - elbow
-        jac_h, jac_e = _jacobians(arm, q, elbow, hand)
         step = _priority_step(jac_h, r_h, jac_e, r_e)
         # Active set: a joint on its limit that the step pushes outward is frozen and the step
         # re-solved, so the other joints take up the motion instead of stalling.
@@ -389,6 +377,8 @@ def retarget_trajectory(
         fill[fill < 0] = idx[0]
         filled = arm_frames[fill]
         smoothed = _smooth_zero_phase(filled, rate_hz, smoothing_cutoff_hz)
+        # The smoothing must not leak motion into a gap: a lost frame holds exactly.
+        smoothed = smoothed[np.where(ok, np.arange(n), fill)]
         full = np.full((n, N_CHANNELS), np.nan)
         full[:, cols] = smoothed
         targets = arm_targets(full, scale, side)

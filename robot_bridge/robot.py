@@ -31,6 +31,7 @@ from robot_bridge.retarget import (
     BodyScale,
     RetargetReport,
     StreamRetargeter,
+    estimate_body_scale,
     retarget_trajectory,
 )
 
@@ -178,6 +179,8 @@ class ControlledRobot(Robot):
         self._behavior: Behavior | None = None
         self._pending_speech: list[Utterance] = []
         self._speech_origin_s = 0.0
+        self._perform_token = 0
+        self._preparing = False  # a perform is retargeting: not done yet
         self._speaking: str | None = None
         self._speaking_until_s = 0.0
         self._stopped_reason: str | None = None
@@ -282,23 +285,47 @@ class ControlledRobot(Robot):
         frames = np.asarray(behavior.frames, dtype=np.float64).reshape(-1, N_CHANNELS)
         if behavior.rate_hz <= 0:
             raise RobotError("bad_request", "rate_hz must be positive")
-        positions, report = retarget_trajectory(frames, rate_hz=behavior.rate_hz)
+        scale = estimate_body_scale(frames)
+        # Start moving towards the first pose at once; the whole trajectory (tens to hundreds
+        # of ms for a long trial) is retargeted while the robot is already on its way.
+        first_pose = None
+        tracked = np.flatnonzero(np.isfinite(frames).any(axis=1))
+        if tracked.size:
+            first_pose, _ = retarget_trajectory(
+                frames[tracked[0] : tracked[0] + 1], rate_hz=behavior.rate_hz, scale=scale
+            )
         with self._lock:
             self._require_active()
             if self._mode is RobotMode.PERFORMING and self._behavior is not None:
                 self._emit(RobotEvent("done", self._behavior.name, "interrupted"))
-            lead = 0.0
-            traj: JointTrajectory | None = None
-            if len(positions):
-                lead = lead_in_s(self._limiter.positions_rad, positions[0], limits=self.limits)
-                traj = JointTrajectory(positions, behavior.rate_hz, start_s=self._clock_s + lead)
-            self._trajectory = traj
+            self._perform_token += 1
+            token = self._perform_token
+            self._trajectory = None
             self._behavior = behavior
-            self._pending_speech = sorted(behavior.speech, key=lambda u: u.start_s)
-            self._speech_origin_s = self._clock_s + lead
+            self._pending_speech = []
+            self._preparing = True
             self._mode = RobotMode.PERFORMING
+            lead = 0.0
+            if first_pose is not None:
+                self._target = first_pose[0]
+                self._target_velocity = np.zeros(kin.N_JOINTS)
+                lead = lead_in_s(self._limiter.positions_rad, first_pose[0], limits=self.limits)
+            origin = self._clock_s + lead
             self._start_probe(received)
-            starts_at = self._clock_s + lead
+        positions, report = retarget_trajectory(frames, rate_hz=behavior.rate_hz, scale=scale)
+        with self._lock:
+            if token != self._perform_token or self._mode is not RobotMode.PERFORMING:
+                raise RobotError("interrupted", "behavior was replaced or stopped while starting")
+            origin = max(origin, self._clock_s)
+            traj = (
+                JointTrajectory(positions, behavior.rate_hz, start_s=origin)
+                if len(positions)
+                else None
+            )
+            self._trajectory = traj
+            self._pending_speech = sorted(behavior.speech, key=lambda u: u.start_s)
+            self._speech_origin_s = origin
+            self._preparing = False
         if report.n_reach_clamped or report.n_lost_frames:
             self._emit(
                 RobotEvent(
@@ -315,7 +342,7 @@ class ControlledRobot(Robot):
             duration_s=traj.duration_s if traj is not None else 0.0,
             lead_in_s=lead,
             retarget=report,
-            starts_at_s=starts_at,
+            starts_at_s=origin,
             positions_rad=positions,
         )
 
@@ -330,6 +357,7 @@ class ControlledRobot(Robot):
                         RobotEvent("done", self._behavior.name, "interrupted by teleoperation")
                     )
                 self._stream.reset()
+                self._preparing = False
                 self._trajectory = None
                 self._behavior = None
                 self._mode = RobotMode.FOLLOWING
@@ -364,6 +392,7 @@ class ControlledRobot(Robot):
                 return
             behavior = self._behavior.name if self._behavior is not None else None
             self._mode = RobotMode.STOPPING
+            self._preparing = False
             self._stopped_reason = reason
             self._trajectory = None
             self._behavior = None
@@ -440,7 +469,7 @@ class ControlledRobot(Robot):
         with self._lock:
             t = self._clock_s
             target, ff = self._target, self._target_velocity
-            if self._mode is RobotMode.PERFORMING:
+            if self._mode is RobotMode.PERFORMING and not self._preparing:
                 assert self._behavior is not None
                 if self._trajectory is not None:
                     target, ff = self._trajectory.sample(t)

@@ -42,6 +42,9 @@ class SceneView:
             host=host, port=port, label="tlfd robot bridge", verbose=False
         )
         self.port = self.server.get_port()
+        # Frame the robot and the participant's spot from the front-left, at a child's eye level.
+        self.server.initial_camera.position = (1.25, -0.85, 0.75)
+        self.server.initial_camera.look_at = (0.35, 0.0, 0.35)
         scene = self.server.scene
         scene.add_grid("/ground", width=2.0, height=2.0, cell_size=0.1, position=(0.3, 0.0, 0.0))
         self._root = scene.add_frame(
