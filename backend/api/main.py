@@ -12,7 +12,7 @@ from fastapi.staticfiles import StaticFiles
 
 from backend import __version__
 from backend.api.errors import ApiError, api_error_handler
-from backend.api.routes import health, jobs, models, sessions
+from backend.api.routes import health, jobs, models, repairs, sessions
 from backend.config import Settings, get_settings
 from backend.db.session import session_scope
 from backend.services.jobs import JobRunner, fail_interrupted_jobs
@@ -43,7 +43,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.settings = settings
     app.add_exception_handler(ApiError, api_error_handler)
     app.include_router(health.router, prefix="/api/v1")
-    for module in (sessions, models, jobs):
+    for module in (sessions, models, repairs, jobs):
         app.include_router(module.router)
 
     app.mount("/static", StaticFiles(directory=FRONTEND_DIR), name="static")
