@@ -59,7 +59,14 @@ class MotionLimiter:
         )
         err = target - self.positions_rad
         mag = np.abs(err)
-        closing = np.sign(err) * np.minimum(mag / dt_s, np.sqrt(2.0 * self._a_max * mag))
+        # Discrete-time braking speed: the fastest speed from which k whole steps of a·dt
+        # deceleration (plus one partial step) stop exactly on the target; the continuous
+        # sqrt(2 a |e|) overshoots by up to a step and then jerks.
+        a_dt = self._a_max * dt_s
+        k = np.floor((np.sqrt(1.0 + 8.0 * mag / (a_dt * dt_s)) - 1.0) / 2.0)
+        rem = mag - a_dt * dt_s * k * (k + 1) / 2.0
+        v_brake = k * a_dt + rem / ((k + 1) * dt_s)
+        closing = np.sign(err) * v_brake
         v_des = np.clip(ff + closing, -self._v_max, self._v_max)
         dv = np.clip(v_des - self.velocities_rad_s, -self._a_max * dt_s, self._a_max * dt_s)
         self.saturated = bool(

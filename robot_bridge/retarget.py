@@ -44,7 +44,7 @@ _BODY_TO_TORSO = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
 # Prior for half the shoulder width relative to the elbow-to-hand distance (adult skeleton
 # trackers: biacromial breadth ~0.39 m, elbow-to-hand-centre ~0.35 m).
 _HALF_SHOULDER_PER_FOREARM = 0.55
-_DLS_DAMPING = 0.01
+_DLS_DAMPING = 0.03
 _REACH_REPORT_TOLERANCE_M = 0.01
 
 
@@ -203,7 +203,7 @@ def _analytic_seed(
     yaw = np.arctan2(-arm.side * v[:, 2], -arm.side * v[:, 1])
     # Below ~10° of bend the yaw only spins the forearm about itself: it is interpolated from
     # the neighbouring well-defined frames; over time it is unwrapped so it does not flip by 2π.
-    defined = bend > math.radians(10.0)
+    defined = bend > math.radians(20.0)
     idx = np.flatnonzero(defined)
     if idx.size == 0:
         out_yaw = np.full_like(yaw, fallback_yaw_rad)
@@ -328,7 +328,7 @@ def _repair_jumps(
         warm = solve_arm_ik(arm, one, q_seed_rad=q[i - 1 : i], iterations=10)
         err_old = hand_errors_m(arm, q[i : i + 1], one, clamped_targets=True)[0]
         err_new = hand_errors_m(arm, warm, one, clamped_targets=True)[0]
-        if err_new <= err_old + 0.01:
+        if err_new <= err_old + 0.02:
             q[i] = warm[0]
     return q
 

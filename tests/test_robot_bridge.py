@@ -1,0 +1,361 @@
+"""The simulated NAO and the bridge: real pybullet stepping, the protocol over a real WebSocket to a
+bridge child process, safety (limits, stop, watchdog), bad input, crash and reconnect."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import socket
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+from websockets.asyncio.client import connect
+
+from robot_bridge import kinematics as kin
+from robot_bridge import protocol as p
+from robot_bridge.client import BridgeClient, BridgeCommandError, BridgeUnavailable
+from robot_bridge.motion import JointTrajectory, MotionLimiter, MotionLimits
+from robot_bridge.process import BridgeProcess, start_bridge_process
+from robot_bridge.retarget import retarget_trajectory
+from robot_bridge.robot import Behavior, RobotError, RobotMode, Utterance
+from robot_bridge.sim import SimulatedNao
+
+REPO = Path(__file__).resolve().parents[1]
+MSR_PATH = Path("/work/shared/data/msr-action3d-arm-gestures.json")
+
+
+def _gesture(label: str) -> np.ndarray:
+    doc = json.loads(MSR_PATH.read_text())
+    return np.array(
+        next(g["frames"] for g in doc["gestures"] if g["label"] == label), dtype=np.float64
+    )
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.fixture(scope="module")
+def bridge() -> Iterator[BridgeProcess]:
+    bp = start_bridge_process(port=0, viser_port=None, audio=False, watchdog_s=1.0, cwd=str(REPO))
+    try:
+        yield bp
+    finally:
+        bp.stop()
+
+
+# --- motion limiting -------------------------------------------------------------------------
+def test_limiter_bounds_velocity_and_acceleration_and_settles() -> None:
+    limits = MotionLimits(max_velocity_rad_s=2.0, max_acceleration_rad_s2=10.0)
+    lim = MotionLimiter(kin.REST_POSITIONS_RAD, limits=limits)
+    target = np.clip(kin.REST_POSITIONS_RAD + 1.0, kin.LOWER_RAD, kin.UPPER_RAD)
+    dt = 0.01
+    pos = [lim.positions_rad.copy()]
+    for _ in range(300):
+        pos.append(lim.step(target, dt_s=dt))
+    v = np.diff(np.array(pos), axis=0) / dt
+    a = np.diff(v, axis=0) / dt
+    assert np.abs(v).max() <= 2.0 + 1e-9
+    assert np.abs(a).max() <= 10.0 + 1e-6
+    np.testing.assert_allclose(pos[-1], target, atol=1e-6)  # reached, no overshoot left
+
+
+# --- the simulator, in process ---------------------------------------------------------------
+def _smooth_wave(n: int = 80) -> np.ndarray:
+    """A demonstrator's right-hand wave (elbow forward-out, forearm up, swinging), body frame;
+    NAO can do it within its joint limits."""
+    t = np.arange(n) / 20.0
+    frames = np.empty((n, 12))
+    frames[:, 0:6] = [0.22, 0.05, -0.6, 0.23, 0.0, -0.27]  # left arm hanging
+    swing = 0.4 * np.sin(2 * np.pi * 0.8 * t) * np.clip(t, 0, 1)
+    elbow = np.array([-0.34, 0.2, -0.05])
+    frames[:, 9:12] = elbow
+    frames[:, 6] = elbow[0] - 0.34 * np.sin(swing)
+    frames[:, 7] = elbow[1] + 0.15
+    frames[:, 8] = elbow[2] + 0.34 * np.cos(swing)
+    return frames
+
+
+def test_simulated_nao_performs_a_gesture_as_the_trajectory_says() -> None:
+    frames = _smooth_wave()
+    robot = SimulatedNao(speak_aloud=False)
+    events: list[tuple[str, str]] = []
+    robot.add_listener(lambda e: events.append((e.kind, e.detail)))
+    robot.connect()
+    try:
+        report = robot.perform(Behavior("wave", frames, 20.0, (Utterance("look at me"),)))
+        traj = JointTrajectory(report.positions_rad, 20.0, start_s=report.starts_at_s)
+        # The trajectory is within the joint speed limit, so it can be followed closely.
+        assert (
+            np.abs(np.diff(report.positions_rad, axis=0)) * 20
+        ).max() < MotionLimits().max_velocity_rad_s
+        log: list[tuple[float, np.ndarray]] = []
+        deadline = time.monotonic() + report.lead_in_s + report.duration_s + 3.0
+        while time.monotonic() < deadline and robot.state().mode is RobotMode.PERFORMING:
+            s = robot.state()
+            log.append((s.t_s, s.positions_rad))
+            time.sleep(0.01)
+        state = robot.state()
+    finally:
+        robot.disconnect()
+    assert state.mode is RobotMode.IDLE
+    assert ("done", "completed") in events
+    assert ("speech", "start") in events
+    assert robot.physics_steps > 0
+    inside = [(t, q) for t, q in log if traj.start_s <= t <= traj.end_s]
+    assert len(inside) > 100
+    err = np.array([np.abs(q - traj.sample(t)[0]) for t, q in inside])
+    arm = np.r_[2:6, 7:11]
+    travel = np.ptp(np.array([q for _, q in inside])[:, arm], axis=0).max()
+    assert travel > 0.5  # the arm really moved
+    # The simulated joints follow the retargeted trajectory (motor lag only).
+    assert np.median(err[:, arm]) < 0.02
+    assert err[:, arm].max() < 0.1
+
+
+def test_stop_goes_to_rest_smoothly_and_latches() -> None:
+    robot = SimulatedNao(speak_aloud=False)
+    robot.connect()
+    try:
+        pose = np.array([0.3, 0.25, -0.1, 0.25, 0.2, -0.05, -0.3, 0.25, -0.1, -0.25, 0.2, -0.05])
+        for i in range(30):
+            robot.follow(pose, t_s=i / 20)
+            time.sleep(0.02)
+        time.sleep(0.5)
+        raised = robot.state().positions_rad
+        assert np.abs(raised - kin.REST_POSITIONS_RAD).max() > 0.5
+        robot.stop(reason="test")
+        commanded = []
+        for _ in range(300):
+            s = robot.state()
+            commanded.append((s.t_s, s.commanded_rad))
+            if s.mode is RobotMode.STOPPED:
+                break
+            time.sleep(0.01)
+        assert robot.state().mode is RobotMode.STOPPED
+        np.testing.assert_allclose(robot.state().positions_rad, kin.REST_POSITIONS_RAD, atol=0.02)
+        t = np.array([c[0] for c in commanded])
+        q = np.array([c[1] for c in commanded])
+        v = np.abs(np.diff(q, axis=0)) / np.maximum(np.diff(t), 1e-3)[:, None]
+        assert v.max() <= MotionLimits().max_velocity_rad_s * 1.05
+        with pytest.raises(RobotError) as exc:
+            robot.follow(pose, t_s=10.0)
+        assert exc.value.code == "stopped"
+        robot.resume()
+        robot.follow(pose, t_s=11.0)
+        assert robot.state().mode is RobotMode.FOLLOWING
+    finally:
+        robot.disconnect()
+
+
+# --- the bridge process over the protocol ----------------------------------------------------
+async def _client(bp: BridgeProcess, **kw: object) -> BridgeClient:
+    c = BridgeClient(bp.ws_url, timeout_s=3.0, **kw)  # type: ignore[arg-type]
+    await c.start()
+    await c.wait_connected(timeout_s=5.0)
+    return c
+
+
+@pytest.mark.skipif(not MSR_PATH.exists(), reason="shared MSR gestures not available")
+def test_bridge_performs_a_behavior_and_joint_states_follow(bridge: BridgeProcess) -> None:
+    frames = _gesture("high_arm_wave")
+    frames[10:14] = np.nan  # lost tracking inside the action: skipped, held
+    expected, _ = retarget_trajectory(frames, rate_hz=20.0)
+
+    async def run() -> tuple[p.PerformSummary, list[p.State], list[p.Event]]:
+        states: list[p.State] = []
+        events: list[p.Event] = []
+        c = await _client(bridge, on_state=states.append, on_event=events.append)
+        try:
+            assert c.welcome is not None and c.welcome.robot == "sim"
+            assert c.welcome.joint_names == list(kin.JOINT_NAMES)
+            report = await c.perform(
+                "sd/wave", frames=frames, rate_hz=20.0, speech=[("hi there", 0.2)]
+            )
+            for _ in range(200):
+                if any(e.kind == "done" and e.behavior == "sd/wave" for e in events):
+                    break
+                await asyncio.sleep(0.05)
+            return report, states, events
+        finally:
+            await c.close()
+
+    report, states, events = asyncio.run(run())
+    assert report.retarget.n_lost_frames == 4
+    assert report.retarget.n_frames == len(frames)
+    assert 0.2 < report.retarget.scale_to_nao < 0.6
+    kinds = [(e.kind, e.detail) for e in events]
+    assert ("speech", "start") in kinds and ("done", "completed") in kinds
+    traj = JointTrajectory(expected, 20.0, start_s=report.starts_at_s)
+    inside = [
+        s for s in states if traj.start_s + 0.3 <= s.t_s <= traj.end_s and s.mode == "performing"
+    ]
+    assert len(inside) > 30  # ~20 Hz of states over the action
+    err = np.array([np.abs(np.array(s.positions_rad) - traj.sample(s.t_s)[0]) for s in inside])
+    arm = np.r_[2:6, 7:11]
+    assert np.ptp(np.array([s.positions_rad for s in inside])[:, arm], axis=0).max() > 0.5
+    assert np.median(err[:, arm]) < 0.05
+    assert all(0.9 < s.realtime_factor < 1.1 for s in states[-10:])  # real time while serving
+
+
+def test_bridge_refuses_bad_input_without_hanging(bridge: BridgeProcess) -> None:
+    async def run() -> None:
+        c = await _client(bridge)
+        try:
+            with pytest.raises(BridgeCommandError) as exc:
+                await c.perform("never-sent")
+            assert exc.value.code == "unknown_behavior"
+            # A frame of 11 numbers: refused with the place named.
+            async with connect(bridge.ws_url) as ws:
+                await ws.recv()  # welcome
+                bad = {
+                    "type": "perform",
+                    "id": "x1",
+                    "behavior": "b",
+                    "joints": {"rate_hz": 20, "frames": [[0.0] * 11]},
+                }
+                await ws.send(json.dumps(bad))
+                ack = None
+                while ack is None:
+                    msg = json.loads(await asyncio.wait_for(ws.recv(), 3.0))
+                    if msg["type"] == "ack":
+                        ack = msg
+                assert ack["id"] == "x1" and not ack["ok"] and ack["error"] == "bad_request"
+                assert "frames" in ack["detail"]
+                await ws.send("{not json")
+                msg = json.loads(await asyncio.wait_for(ws.recv(), 3.0))
+                while msg["type"] != "ack":
+                    msg = json.loads(await asyncio.wait_for(ws.recv(), 3.0))
+                assert msg["error"] == "bad_request"
+            # A behavior with speech only is fine, and the name is then known for replay.
+            r = await c.perform("praise/good", speech=["good job"])
+            assert r.duration_s == 0.0
+            r2 = await c.perform("praise/good")
+            assert r2.behavior == "praise/good"
+        finally:
+            await c.close()
+
+    asyncio.run(run())
+
+
+def test_teleoperation_follows_within_latency_and_stop_resume(bridge: BridgeProcess) -> None:
+    frames = _gesture("two_hand_wave") if MSR_PATH.exists() else None
+
+    async def run() -> None:
+        states: list[p.State] = []
+        c = await _client(bridge, on_state=states.append)
+        try:
+            await c.resume()
+            latencies = []
+            stream = frames if frames is not None else np.zeros((40, 12))
+            for k in range(3):
+                # From a settled pose, one new frame: received → first joint motion.
+                await asyncio.sleep(0.8)
+                await c.follow(stream[0] if k % 2 == 0 else stream[len(stream) // 2])
+                await asyncio.sleep(0.3)
+                s = await c.state()
+                latencies.append(s.command_to_motion_ms)
+            assert all(lat is not None and lat <= 50.0 for lat in latencies), latencies
+            t0 = time.monotonic()
+            for i, f in enumerate(stream):  # a 20 Hz live stream with a tracking gap
+                await c.follow(None if 20 <= i < 26 else f)
+                await asyncio.sleep(max(0.0, t0 + (i + 1) / 20 - time.monotonic()))
+            s = await c.state()
+            assert s.mode == "following"
+            assert 0.9 < s.realtime_factor < 1.1
+            await c.stop()
+            for _ in range(60):
+                s = await c.state()
+                if s.mode == "stopped":
+                    break
+                await asyncio.sleep(0.05)
+            assert s.mode == "stopped"
+            np.testing.assert_allclose(s.positions_rad, kin.REST_POSITIONS_RAD, atol=0.02)
+            with pytest.raises(BridgeCommandError) as exc:
+                await c.perform("b", speech=["x"])
+            assert exc.value.code == "stopped"
+            await c.resume()
+            await c.perform("b", speech=["x"])
+        finally:
+            await c.close()
+
+    asyncio.run(run())
+
+
+def test_watchdog_stops_the_robot_when_the_backend_goes_silent(bridge: BridgeProcess) -> None:
+    pose = [0.3, 0.25, -0.1, 0.25, 0.2, -0.05, -0.3, 0.25, -0.1, -0.25, 0.2, -0.05]
+
+    async def run() -> None:
+        # A raw connection without heartbeats plays the backend that hangs.
+        async with connect(bridge.ws_url) as ws:
+            await ws.send(json.dumps({"type": "resume", "id": "r"}))
+            for _ in range(10):
+                await ws.send(json.dumps({"type": "follow", "frame": pose}))
+                await asyncio.sleep(0.05)
+            t_silent = time.monotonic()
+            watchdog_at = None
+            while time.monotonic() - t_silent < 4.0 and watchdog_at is None:
+                msg = json.loads(await asyncio.wait_for(ws.recv(), 3.0))
+                if msg["type"] == "event" and msg["kind"] == "watchdog":
+                    watchdog_at = time.monotonic() - t_silent
+            assert watchdog_at is not None and 0.8 <= watchdog_at <= 1.6
+            mode = None
+            deadline = time.monotonic() + 4.0
+            while mode != "stopped" and time.monotonic() < deadline:
+                msg = json.loads(await asyncio.wait_for(ws.recv(), 3.0))
+                if msg["type"] == "state":
+                    mode = msg["mode"]
+            assert mode == "stopped"
+            await ws.send(json.dumps({"type": "resume", "id": "r2"}))
+
+    asyncio.run(run())
+
+
+def test_client_survives_a_bridge_crash_and_reconnects() -> None:
+    port = _free_port()
+    first = start_bridge_process(port=port, viser_port=None, audio=False, cwd=str(REPO))
+    second: BridgeProcess | None = None
+    statuses: list[str] = []
+    try:
+
+        async def run() -> None:
+            nonlocal second
+            c = BridgeClient(
+                f"ws://127.0.0.1:{port}",
+                timeout_s=1.0,
+                backoff_max_s=0.5,
+                on_status=lambda s, d: statuses.append(s),
+            )
+            await c.start()
+            await c.wait_connected(timeout_s=5.0)
+            first.proc.kill()  # a crash, not a clean shutdown
+            first.proc.wait(timeout=5)
+            for _ in range(40):
+                if not c.connected:
+                    break
+                await asyncio.sleep(0.05)
+            assert not c.connected
+            t = time.monotonic()
+            with pytest.raises(BridgeUnavailable):
+                await c.perform("b", speech=["x"])
+            assert time.monotonic() - t < 0.5  # never a hung caller
+            second = await asyncio.to_thread(
+                start_bridge_process, port=port, viser_port=None, audio=False, cwd=str(REPO)
+            )
+            await c.wait_connected(timeout_s=5.0)
+            r = await c.perform("b", speech=["back"])
+            assert r.behavior == "b"
+            assert c.reconnects >= 1
+            await c.close()
+
+        asyncio.run(run())
+    finally:
+        first.stop()
+        if second is not None:
+            second.stop()
+    assert "disconnected" in statuses and statuses.count("connected") >= 2
