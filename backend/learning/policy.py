@@ -89,6 +89,7 @@ _PRESETS: dict[str, dict[str, Any]] = {
         "verbal_weight": 1.0,
         "center_joints": False,
         "soften_when_far": True,
+        "modality_weights": "fixed",
     },
     "default": {
         "k": 3,
@@ -103,9 +104,11 @@ _PRESETS: dict[str, dict[str, Any]] = {
         "verbal_weight": 1.0,
         "center_joints": False,
         "soften_when_far": True,
+        "modality_weights": "per_skill",
     },
 }
 PRESETS = tuple(_PRESETS)
+_WEIGHT_RATIOS = (1 / 30, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0)  # d / c candidates of per-skill attention
 
 
 @dataclass
@@ -142,6 +145,9 @@ class PolicyParams:
     center_joints:
         Measure the child's joints relative to the window's first posture (so a child's own
         way of standing does not count as a response).
+    modality_weights:
+        ``"fixed"`` (``gesture_weight``, ``verbal_weight`` everywhere) or ``"per_skill"``: each
+        skill's own weights, chosen by leave-one-participant-out accuracy on its table.
     soften_when_far:
         When the nearest full-history entry is beyond the threshold, answer from the softened
         history (the paper) rather than from the full-history vote.
@@ -168,6 +174,7 @@ class PolicyParams:
     verbal_weight: float | None = None
     center_joints: bool | None = None
     soften_when_far: bool | None = None
+    modality_weights: str | None = None
     response_window_s: float = 6.0
     min_certain_fraction: float = 1.0 / 3.0
     n_neighbors_shown: int = 3
@@ -627,14 +634,22 @@ class _StateMetric:
         m = self.prepare([child], mirrored=True) if self.params.mirror_invariant else None
         return q, m
 
-    def matrix(self, query: tuple[ActionSet, ActionSet | None], table: ActionSet) -> np.ndarray:
-        """D_a from each query state to each table state, the nearer of plain and mirrored."""
+    def parts(
+        self, query: tuple[ActionSet, ActionSet | None], table: ActionSet
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The two terms of D_a, ``alpha * gesture`` and ``beta * verbal``, query x table.
+
+        The gesture part is the nearer of the plain and the mirrored query (handedness).
+        """
+        shape = (len(query[0]), len(table))
         if len(table) == 0 or len(query[0]) == 0:
-            return np.zeros((len(query[0]), len(table)))
-        d = self.metric.pairwise(query[0], table)
+            return np.zeros(shape), np.zeros(shape)
+        gest, verbal, alpha, beta = self.metric.terms(query[0], table)
+        g = alpha * gest
         if query[1] is not None:
-            d = np.minimum(d, self.metric.pairwise(query[1], table))
-        return d
+            gest_m, _, alpha_m, _ = self.metric.terms(query[1], table)
+            g = np.minimum(g, alpha_m * gest_m)
+        return g, beta * verbal
 
 
 # --------------------------------------------------------------------------- state windows
@@ -987,6 +1002,7 @@ class KNNPolicy:
         }
         for e in folded:
             self._insert(e)
+        self._fit_weights()
         if self.params_.threshold is not None:
             self.threshold_ = float(self.params_.threshold)
             self.calibration_ = {"method": "given", "threshold": self.threshold_}
@@ -1000,35 +1016,74 @@ class KNNPolicy:
 
     # ------------------------------------------------------------------ calibration
 
+    def _table_parts(self, table: _SkillTable) -> tuple[np.ndarray, np.ndarray]:
+        children = [e.child for e in table.entries]
+        mirrored = (
+            self._metric.prepare(children, mirrored=True) if self.params_.mirror_invariant else None
+        )
+        return self._metric.parts((table.states, mirrored), table.states)
+
+    def _loo_decisions(
+        self, table: _SkillTable, dmat: np.ndarray, groups: list[Any]
+    ) -> tuple[list[float], list[bool]]:
+        """Each demonstration entry answered from the full-history entries of other groups."""
+        dists, right = [], []
+        for i, e in enumerate(table.entries):
+            if e.source != "demonstration":
+                continue
+            cand = [
+                j
+                for j, o in enumerate(table.entries)
+                if o.history == e.history and groups[j] != groups[i]
+            ]
+            if not cand:
+                continue
+            behavior, dist, _ = self._vote(table, np.array(cand), dmat[i, cand])
+            dists.append(dist)
+            right.append(behavior == e.behavior)
+        return dists, right
+
+    def _fit_weights(self) -> None:
+        """Per skill, the modality weights (c, d) with the best leave-one-group-out accuracy.
+
+        The paper tuned c and d on a small subset of the training data; here they are chosen
+        per skill from a short grid of ratios d/c (``c + d = 2``, so distances stay in the
+        same units for one pooled threshold). Ties keep the ratio nearest 1.
+        """
+        self._parts: dict[int, tuple[np.ndarray, np.ndarray, list[Any], str]] = {}
+        self.modality_weights_: dict[int, tuple[float, float]] = {}
+        base = (float(self.params_.gesture_weight), float(self.params_.verbal_weight))
+        for s, table in self._tables.items():
+            if not table.entries:
+                self.modality_weights_[s] = base
+                continue
+            gpart, vpart = self._table_parts(table)
+            how, groups = self._calibration_groups(table.entries)
+            self._parts[s] = (gpart, vpart, groups, how)
+            if self.params_.modality_weights != "per_skill":
+                self.modality_weights_[s] = base
+                continue
+            best, best_w = -1.0, (1.0, 1.0)
+            for ratio in sorted(_WEIGHT_RATIOS, key=lambda r: abs(math.log(r))):
+                w = (2.0 / (1.0 + ratio), 2.0 * ratio / (1.0 + ratio))
+                _, right = self._loo_decisions(table, w[0] * gpart + w[1] * vpart, groups)
+                acc = float(np.mean(right)) if right else 0.0
+                if acc > best + 1e-9:
+                    best, best_w = acc, w
+            self.modality_weights_[s] = best_w
+
     def _calibrate(self) -> tuple[float, dict[str, Any]]:
         dists, right = [], []
         groups_used: set[str] = set()
-        for table in self._tables.values():
-            rows = [e for e in table.entries if e.source == "demonstration"]
-            if len(rows) < 2:
+        for s, table in self._tables.items():
+            if s not in self._parts or sum(e.source == "demonstration" for e in table.entries) < 2:
                 continue
-            how, g = self._calibration_groups(table.entries)
+            gpart, vpart, groups, how = self._parts[s]
             groups_used.add(how)
-            children = [e.child for e in table.entries]
-            mirrored = (
-                self._metric.prepare(children, mirrored=True)
-                if self.params_.mirror_invariant
-                else None
-            )
-            dmat = self._metric.matrix((table.states, mirrored), table.states)
-            for i, e in enumerate(table.entries):
-                if e.source != "demonstration":
-                    continue
-                cand = [
-                    j
-                    for j, o in enumerate(table.entries)
-                    if o.history == e.history and g[j] != g[i]
-                ]
-                if not cand:
-                    continue
-                behavior, dist, _ = self._vote(table, np.array(cand), dmat[i, cand])
-                dists.append(dist)
-                right.append(behavior == e.behavior)
+            wg, wv = self.modality_weights_[s]
+            d_s, r_s = self._loo_decisions(table, wg * gpart + wv * vpart, groups)
+            dists += d_s
+            right += r_s
         d = np.asarray(dists)
         r = np.asarray(right, dtype=bool)
         info: dict[str, Any] = {
@@ -1126,13 +1181,18 @@ class KNNPolicy:
     ) -> list[tuple[HistoryMatch, np.ndarray]]:
         """Candidate entries per softening level, most specific first (empty levels skipped)."""
         hist = [e.history for e in table.entries]
-        last, t = history[-1], len(history)
+        last = history[-1]
+        count = history.count(last)
         levels: list[tuple[HistoryMatch, list[int]]] = [
             ("full", [i for i, h in enumerate(hist) if h == history])
         ]
         if self.params_.soften_with_count:
             levels.append(
-                ("softened", [i for i, h in enumerate(hist) if h[-1] == last and len(h) == t])
+                # The DQN paper's p_t: how often the last behavior (a prompt, say) was repeated.
+                (
+                    "softened",
+                    [i for i, h in enumerate(hist) if h[-1] == last and h.count(last) == count],
+                )
             )
         levels.append(("softened", [i for i, h in enumerate(hist) if h[-1] == last]))
         levels.append(("none", list(range(len(hist)))))
@@ -1160,7 +1220,9 @@ class KNNPolicy:
             raise PolicyInputError(
                 f"skill {state.skill} has no table entries (no demonstrated trial)"
             )
-        dist_all = self._metric.matrix(self._metric.query(state.child), table.states)[0]
+        gpart, vpart = self._metric.parts(self._metric.query(state.child), table.states)
+        wg, wv = self.modality_weights_[state.skill]
+        dist_all = (wg * gpart + wv * vpart)[0]
         levels = self._levels(table, state.history)
         match, idx = levels[0]
         behavior, dist, _ = self._vote(table, idx, dist_all[idx])
@@ -1224,8 +1286,9 @@ class KNNPolicy:
     def _insert(self, entry: TableEntry) -> None:
         table = self._tables[entry.skill]
         table.entries.append(entry)
-        added = self._metric.prepare([entry.child])
-        table.states = _concat_sets(table.states, added)
+        # Re-pack the skill's states (tens of entries): cheaper than it sounds, and ActionSet
+        # stays the distance module's own business.
+        table.states = self._metric.prepare([e.child for e in table.entries])
         if entry.source == "online":
             self._online[entry.entry_id] = entry
 
@@ -1308,21 +1371,3 @@ def _with_width(s: ActionSet, dim: int) -> ActionSet:
             f"phrase embeddings have {s.embeddings.shape[1]} dimensions, expected {dim}"
         )
     return replace(s, embeddings=np.zeros((len(s), dim)))
-
-
-def _concat_sets(a: ActionSet, b: ActionSet) -> ActionSet:
-    if len(a) == 0:
-        return b
-    dim = max(a.embeddings.shape[1], b.embeddings.shape[1])
-
-    def pad(e: np.ndarray) -> np.ndarray:
-        return e if e.shape[1] == dim else np.zeros((len(e), dim))
-
-    return ActionSet(
-        segments=a.segments + b.segments,
-        lengths=np.concatenate([a.lengths, b.lengths]),
-        has_joints=np.concatenate([a.has_joints, b.has_joints]),
-        embeddings=np.concatenate([pad(a.embeddings), pad(b.embeddings)]),
-        has_phrase=np.concatenate([a.has_phrase, b.has_phrase]),
-        activity=np.concatenate([a.activity, b.activity]),
-    )

@@ -1,0 +1,327 @@
+"""The KNN policy: tables, look-up, certainty, online layer, bad input, performing behaviors."""
+
+from __future__ import annotations
+
+import json
+from collections import Counter
+
+import numpy as np
+import pytest
+
+from backend.learning.metrics import majority_labels, true_action_labels
+from backend.learning.policy import (
+    END,
+    ActionRotation,
+    ChildState,
+    ExecutedActionMatcher,
+    KNNPolicy,
+    PolicyInputError,
+    PolicyParams,
+    PolicyState,
+    TableEntry,
+    action_from_span,
+    behavior_of_executed_action,
+    typical_actions,
+)
+from backend.learning.recordings import BehaviorModel
+from tests.policy_fixtures import *  # noqa: F403
+
+
+def _state_of(entry: TableEntry) -> PolicyState:
+    return PolicyState(skill=entry.skill, history=entry.history, child=entry.child)
+
+
+# --------------------------------------------------------------------------- parameters
+
+
+def test_presets_resolve_and_round_trip() -> None:
+    paper = PolicyParams(preset="paper")
+    assert paper.k == 1 and paper.weighting == "uniform" and paper.modality_weights == "fixed"
+    default = PolicyParams()
+    assert default.preset == "default" and default.k >= 1
+    assert PolicyParams.from_dict(paper.to_dict()) == paper
+    assert PolicyParams(preset="paper", k=3).k == 3  # explicit values beat the preset
+    with pytest.raises(ValueError, match="unknown policy parameters: kk"):
+        PolicyParams.from_dict({"kk": 3})
+    with pytest.raises(ValueError, match="unknown policy preset"):
+        PolicyParams(preset="best")
+    with pytest.raises(ValueError, match="k must be a positive integer"):
+        PolicyParams(k=0)
+
+
+# --------------------------------------------------------------------------- tables
+
+
+def test_tables_hold_one_entry_per_action_after_the_first_plus_end(
+    fitted_policy: KNNPolicy, oracle: BehaviorModel
+) -> None:
+    per_trial = Counter(a.trial_key for a in oracle.actions)
+    for skill in fitted_policy.skills_:
+        entries = fitted_policy.table(skill)
+        trials = {k for k, s in oracle.trial_skill.items() if s == skill and per_trial[k]}
+        # m actions give m - 1 behavior entries and one End entry.
+        assert len(entries) == sum(per_trial[k] for k in trials)
+        ends = [e for e in entries if e.behavior == END]
+        assert len(ends) == len(trials)
+        for e in ends:
+            acts = oracle.actions_of_trial((e.session_id, e.trial_index))
+            assert e.history == tuple(int(oracle.behavior_of_action[i]) for i in acts)
+        assert all(len(e.history) >= 1 and e.source == "demonstration" for e in entries)
+
+
+def test_a_demonstrated_state_gets_its_own_behavior_certainly(fitted_policy: KNNPolicy) -> None:
+    skill = max(fitted_policy.skills_, key=lambda s: len(fitted_policy.table(s)))
+    entries = fitted_policy.table(skill)
+    for entry in entries[:6]:
+        s = fitted_policy.suggest(_state_of(entry))
+        # Its own entry is at distance 0 (it may tie with a different behavior's twin state).
+        assert s.distance == pytest.approx(0.0, abs=1e-9)
+        assert s.history_match == "full" and s.certain
+        assert s.neighbors[0].distance == pytest.approx(0.0, abs=1e-9)
+        own = [n for n in s.neighbors if n.entry_id == entry.entry_id]
+        assert own, "the entry itself must be among the neighbors shown"
+        assert own[0].session_id == entry.session_id and own[0].trial_index == entry.trial_index
+
+
+def test_suggestion_lists_alternatives_of_the_skill_and_is_json(fitted_policy: KNNPolicy) -> None:
+    skill = fitted_policy.skills_[0]
+    entry = fitted_policy.table(skill)[0]
+    s = fitted_policy.suggest(_state_of(entry))
+    behaviors = set(fitted_policy.behaviors_of_skill_[skill])
+    alts = [a.behavior for a in s.alternatives]
+    assert s.behavior not in alts
+    assert set(alts) | {s.behavior} == behaviors  # every other behavior of the skill, End included
+    assert [a.rank for a in s.alternatives] == list(range(1, len(alts) + 1))
+    ranked = [a for a in s.alternatives if a.distance is not None]
+    keys = [({"full": 0, "softened": 1, "none": 2}[a.history_match], a.distance) for a in ranked]
+    assert keys == sorted(keys)
+    doc = json.loads(json.dumps(s.to_dict()))
+    assert doc["threshold"] == pytest.approx(fitted_policy.threshold_)
+    assert "End" in [a["behavior"] for a in doc["alternatives"]] + [doc["behavior"]]
+    assert {
+        "session_id",
+        "trial_index",
+        "start_s",
+        "end_s",
+        "phrases",
+        "joint_summary",
+        "behavior",
+        "distance",
+        "history_match",
+    } <= set(doc["neighbors"][0])
+
+
+def test_an_unseen_history_still_yields_an_uncertain_suggestion(fitted_policy: KNNPolicy) -> None:
+    skill = max(fitted_policy.skills_, key=lambda s: len(fitted_policy.table(s)))
+    entries = fitted_policy.table(skill)
+    seen = {e.history for e in entries}
+    sd = entries[0].history[0]
+    history = (sd,) * 7  # never demonstrated: the S^D seven times
+    assert history not in seen
+    s = fitted_policy.suggest(PolicyState(skill=skill, history=history, child=entries[0].child))
+    assert s.history_match in ("softened", "none")
+    assert not s.certain
+    assert s.behavior in fitted_policy.behaviors_of_skill_[skill]
+    assert all(n.history_match == s.history_match for n in s.neighbors)
+
+
+def test_calibration_separates_right_from_wrong(fitted_policy: KNNPolicy) -> None:
+    cal = fitted_policy.calibration_
+    assert cal["method"].startswith("leave-one-")
+    assert cal["n"] > 50
+    assert fitted_policy.threshold_ == pytest.approx(cal["threshold"])
+    assert cal["certain_fraction"] >= fitted_policy.params_.min_certain_fraction - 1e-9
+    assert cal["accuracy_certain"] > cal["accuracy_uncertain"]
+
+
+def test_given_threshold_is_used(
+    oracle: BehaviorModel, oracle_distance, train_trials, embedder
+) -> None:
+    p = KNNPolicy().fit(
+        oracle,
+        train_trials,
+        distance=oracle_distance,
+        embedder=embedder,
+        params=PolicyParams(threshold=0.0),
+    )
+    assert p.threshold_ == 0.0 and p.calibration_["method"] == "given"
+    e = next(e for e in p.table(p.skills_[0]) if e.child.phrases)
+    # With threshold 0 even an exact match is certain only at distance 0, far states never.
+    far = ChildState(joints=e.child.joints + 0.3, rate_hz=e.child.rate_hz, phrases=())
+    assert not p.suggest(PolicyState(skill=e.skill, history=e.history, child=far)).certain
+
+
+# --------------------------------------------------------------------------- bad input
+
+
+def test_bad_input_is_refused_with_a_clear_error(fitted_policy: KNNPolicy) -> None:
+    entry = fitted_policy.table(fitted_policy.skills_[0])[0]
+    with pytest.raises(PolicyInputError, match="skill 999 is not in the model"):
+        fitted_policy.suggest(PolicyState(skill=999, history=entry.history, child=entry.child))
+    with pytest.raises(PolicyInputError, match="empty behavior history"):
+        fitted_policy.suggest(PolicyState(skill=entry.skill, history=(), child=entry.child))
+    with pytest.raises(PolicyInputError, match="not in the model"):
+        fitted_policy.suggest(PolicyState(skill=entry.skill, history=(12345,), child=entry.child))
+    with pytest.raises(PolicyInputError, match=r"shape \(frames, 12\)"):
+        ChildState(joints=np.zeros((10, 11)), rate_hz=20.0)
+    with pytest.raises(PolicyInputError, match="infinite"):
+        ChildState(joints=np.full((3, 12), np.inf), rate_hz=20.0)
+    with pytest.raises(PolicyInputError, match="rate_hz"):
+        ChildState(joints=np.zeros((3, 12)), rate_hz=0.0)
+    with pytest.raises(PolicyInputError, match="not numeric"):
+        ChildState(joints=[["a"] * 12], rate_hz=20.0)
+    with pytest.raises(PolicyInputError, match="dimensions"):
+        bad = ChildState(joints=np.zeros((3, 12)), rate_hz=20.0, phrases=(("hi", np.ones(7)),))
+        fitted_policy.suggest(PolicyState(skill=entry.skill, history=entry.history, child=bad))
+    with pytest.raises(PolicyInputError, match="zero vector"):
+        ChildState(joints=np.zeros((3, 12)), rate_hz=20.0, phrases=(("hi", np.zeros(384)),))
+
+
+def test_lost_tracking_and_empty_windows_still_get_answers(fitted_policy: KNNPolicy) -> None:
+    entry = fitted_policy.table(fitted_policy.skills_[0])[0]
+    lost = ChildState(joints=np.full((40, 12), np.nan), rate_hz=20.0)
+    empty = ChildState(joints=np.zeros((0, 12)), rate_hz=20.0, phrases=entry.child.phrases)
+    for child in (lost, empty):
+        s = fitted_policy.suggest(
+            PolicyState(skill=entry.skill, history=entry.history, child=child)
+        )
+        assert s.behavior in fitted_policy.behaviors_of_skill_[entry.skill]
+        assert np.isfinite(s.distance)
+
+
+# --------------------------------------------------------------------------- online layer
+
+
+def test_online_entries_are_used_listed_undone_and_folded(
+    oracle: BehaviorModel, oracle_distance, train_trials, embedder
+) -> None:
+    policy = KNNPolicy().fit(oracle, train_trials, distance=oracle_distance, embedder=embedder)
+    skill = policy.skills_[0]
+    base = policy.table(skill)[0]
+    novel = (base.history[0],) * 6  # a history no demonstration had: the S^D six times
+    assert novel not in {e.history for e in policy.table(skill)}
+    state = PolicyState(skill=skill, history=novel, child=base.child)
+    before = policy.suggest(state)
+    assert before.history_match != "full"
+    taught = next(b for b in policy.behaviors_of_skill_[skill] if b != before.behavior)
+
+    entry = policy.add_online_entry(
+        state, taught, suggestion_id=before.suggestion_id, session_id="S-live", trial_index=4
+    )
+    assert (
+        entry.source == "online"
+        and entry.suggestion_id == before.suggestion_id
+        and entry.created_at
+    )
+    assert policy.online_entries() == [entry]
+    after = policy.suggest(state)
+    assert (
+        after.behavior == taught
+        and after.history_match == "full"
+        and after.distance == pytest.approx(0.0, abs=1e-9)
+    )
+    assert after.neighbors[0].source == "online" and after.neighbors[0].entry_id == entry.entry_id
+
+    # Persisted and folded into the next version by refitting with it.
+    restored = TableEntry.from_dict(json.loads(json.dumps(entry.to_dict(include_state=True))))
+    assert restored.history == entry.history and restored.behavior == taught
+    refit = KNNPolicy().fit(
+        oracle, train_trials, distance=oracle_distance, embedder=embedder, extra_entries=[restored]
+    )
+    assert refit.suggest(state).behavior == taught
+
+    assert policy.remove_online_entry(entry.entry_id) is entry
+    assert policy.online_entries() == []
+    again = policy.suggest(state)
+    assert (again.behavior, again.history_match) == (before.behavior, before.history_match)
+    with pytest.raises(PolicyInputError, match="no online entry"):
+        policy.remove_online_entry(entry.entry_id)
+    with pytest.raises(PolicyInputError, match="is not a behavior of skill"):
+        policy.add_online_entry(state, 10**6)
+
+
+# --------------------------------------------------------------------------- executed actions
+
+
+def test_executed_actions_map_to_their_behavior(
+    oracle: BehaviorModel, oracle_distance, embedder, test_demos, train_demos
+) -> None:
+    from backend.learning.evaluation import _trial_of
+    from backend.learning.metrics import true_actions
+    from backend.learning.recordings import trial_recordings
+
+    matcher = ExecutedActionMatcher(oracle, distance=oracle_distance, embedder=embedder)
+    # A learned action is its own nearest member.
+    for i in range(0, len(oracle.actions), 17):
+        a = oracle.actions[i]
+        e = embedder.embed([a.phrase])[0] if a.phrase else None
+        assert matcher.nearest(int(oracle.skill_of_action[i]), a.joints, e)[1] == pytest.approx(
+            0.0, abs=1e-9
+        )
+    # Held-out participant's actions, by the same wizard: nearly all map to their true label.
+    names = oracle.params["oracle"]
+    skill_id = {s: i for i, s in enumerate(names["skills"])}
+    right = total = 0
+    for demo in test_demos:
+        trials = trial_recordings(demo)
+        for ta in true_actions(demo):
+            if ta.skill not in skill_id:
+                continue
+            a = action_from_span(
+                _trial_of(trials, ta.start_s, ta.end_s), start_s=ta.start_s, end_s=ta.end_s
+            )
+            e = embedder.embed([a.phrase])[0] if a.phrase else None
+            b = behavior_of_executed_action(
+                oracle,
+                skill=skill_id[ta.skill],
+                joints=a.joints,
+                phrase_embedding=e,
+                distance=oracle_distance,
+                embedder=embedder,
+                matcher=matcher,
+            )
+            right += names["behaviors"][b] == ta.label
+            total += 1
+    assert total > 50 and right / total > 0.9
+    with pytest.raises(PolicyInputError, match="not in the model"):
+        matcher.nearest(999, np.zeros((5, 12)), None)
+    with pytest.raises(PolicyInputError, match="shape"):
+        matcher.nearest(0, np.zeros((5, 3)), None)
+
+
+def test_typical_actions_are_medoid_first_and_never_hidden(
+    oracle: BehaviorModel, oracle_distance, embedder
+) -> None:
+    behavior = Counter(oracle.behavior_of_action.tolist()).most_common(1)[0][0]
+    idx = np.flatnonzero(oracle.behavior_of_action == behavior)
+    acts = [oracle.actions[i] for i in idx]
+    vec = {a.phrase: embedder.embed([a.phrase])[0] for a in acts if a.phrase}
+    d = oracle_distance.pairwise(
+        oracle_distance.prepare([a.joints for a in acts], [vec.get(a.phrase) for a in acts])
+    )
+    medoid = int(idx[np.argmin(d.sum(axis=1))])
+    top = typical_actions(oracle, behavior, distance=oracle_distance, embedder=embedder, n=3)
+    assert top[0] == medoid and len(set(top)) == 3
+
+    hidden = BehaviorModel(
+        oracle.actions,
+        oracle.skill_of_action,
+        oracle.behavior_of_action,
+        oracle.trial_skill,
+        hidden=np.isin(np.arange(len(oracle.actions)), [medoid]),
+    )
+    top_h = typical_actions(hidden, behavior, distance=oracle_distance, embedder=embedder, n=3)
+    assert medoid not in top_h and top_h[0] != medoid
+
+    rot = ActionRotation(oracle, distance=oracle_distance, embedder=embedder, n=3)
+    picks = [rot.next(behavior) for _ in range(6)]
+    assert picks[:3] == top and picks[3:] == top  # the medoid, then the next typical ones, cycling
+    assert rot.next(10**6) is None
+
+
+def test_replay_uses_majority_labels(oracle: BehaviorModel, train_demos) -> None:
+    # On the oracle every behavior's majority label is its own label.
+    labels = true_action_labels(train_demos, oracle)
+    majority = majority_labels(oracle, labels)
+    names = oracle.params["oracle"]["behaviors"]
+    assert all(names[b] == lab for b, lab in majority.items())
