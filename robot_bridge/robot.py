@@ -478,7 +478,15 @@ class ControlledRobot(Robot):
                     and t >= self._speech_origin_s + self._pending_speech[0].start_s
                 ):
                     speak.append(self._pending_speech.pop(0).text)
-                motion_done = self._trajectory is None or t >= self._trajectory.end_s
+                # Done once the limited motion has caught up with the last frame (it lags when
+                # the recording is faster than the limits), or 2 s after the recording ends.
+                motion_done = self._trajectory is None or (
+                    t >= self._trajectory.end_s
+                    and (
+                        np.abs(self._limiter.positions_rad - target).max() < 0.01
+                        or t >= self._trajectory.end_s + 2.0
+                    )
+                )
                 if (
                     motion_done
                     and not self._pending_speech
