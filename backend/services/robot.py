@@ -9,10 +9,12 @@ message the console shows: the robot never hangs a request.
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -129,13 +131,21 @@ class RobotLink:
         )
 
 
-def start_bridge_process(settings: Settings, *, wait_s: float = 20.0) -> subprocess.Popen[str]:
+def _die_with_parent() -> None:
+    # Linux: the bridge gets SIGTERM when the service process dies, however it dies.
+    with contextlib.suppress(Exception):
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+
+
+def start_bridge_process(settings: Settings, *, wait_s: float = 30.0) -> subprocess.Popen[str]:
     """Start the simulated NAO bridge as a child process (for `tlfd demo`) and wait until it is ready."""
     cmd = [
         sys.executable, "-m", "robot_bridge", "--port", str(settings.bridge_port),
         "--viser-port", str(settings.viser_port), "--robot", settings.robot,
     ]  # fmt: skip
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, start_new_session=True)
+    proc = subprocess.Popen(
+        cmd, stdout=subprocess.PIPE, text=True, start_new_session=True, preexec_fn=_die_with_parent
+    )
     deadline = time.monotonic() + wait_s
     assert proc.stdout is not None
     while time.monotonic() < deadline:
@@ -147,6 +157,8 @@ def start_bridge_process(settings: Settings, *, wait_s: float = 20.0) -> subproc
                 )
             continue
         if line.startswith("tlfd-bridge ready"):
+            # Keep draining its output so a chatty bridge never blocks on a full pipe.
+            threading.Thread(target=proc.stdout.read, daemon=True).start()
             return proc
     stop_bridge_process(proc)
     raise RobotUnavailableError(f"the robot bridge did not start within {wait_s:g} s")
