@@ -355,6 +355,13 @@ def test_two_therapists_on_one_model(client: Any, model_id: int) -> None:
     assert "draft is kept" in res.json()["detail"]
     # ...nothing is lost: the draft is still open, and re-basing carries the move onto v2
     assert _ok(client.get(f"{M}/{model_id}/draft"))["draft"]["n_ops"] == 2
+    # a draft with changes on v2 blocks the re-base; an empty one (someone only looked) does not
+    _ok(client.post(f"{M}/{v2['id']}/drafts"), 201)
+    _op(client, v2["id"], 0, {"type": "delete", "action": c})
+    res = client.post(f"{M}/{model_id}/draft/rebase", json={"revision": 2})
+    assert res.status_code == 409 and "open draft with changes" in res.json()["detail"]
+    assert client.delete(f"{M}/{v2['id']}/draft").status_code == 204
+    _ok(client.post(f"{M}/{v2['id']}/drafts"), 201)
     rebased = _ok(client.post(f"{M}/{model_id}/draft/rebase", json={"revision": 2}))
     assert rebased["draft"]["base_version_id"] == v2["id"] and rebased["draft"]["n_ops"] == 1
     assert [s["op"]["type"] for s in rebased["skipped"]] == ["hide"]

@@ -819,10 +819,14 @@ def rebase_draft(db: Session, model_id: int, *, revision: int, actor: str) -> di
     newer = newer_version(db, row)
     if newer is None:
         raise RepairConflictError("the draft's base is the newest version: nothing to re-base onto")
-    if _open_draft(db, newer.id) is not None:
+    waiting = _open_draft(db, newer.id, lock=True)
+    if waiting is not None and waiting.ops:
         raise RepairConflictError(
-            f"version {newer.version} (model {newer.id}) already has an open draft: open it there"
+            f"version {newer.version} (model {newer.id}) already has an open draft with changes "
+            f"by {waiting.created_by or 'someone'}: open it there, or discard it first"
         )
+    if waiting is not None:  # an empty draft (opened just by looking) holds nothing to lose
+        waiting.status = "discarded"
     base = load_base(db, newer.id)
     state = DraftState.of(base)
     kept, skipped = [], []

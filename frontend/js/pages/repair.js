@@ -1,4 +1,511 @@
-// Repair page: filled in by its own issue.
+// Repair page (/repair?model=ID): a therapist reads the learned model as skills -> behaviors
+// -> actions and corrects it (paper §IV-D). Every change is an operation on a server-side
+// draft (so a reload keeps it); saving makes a new model version.
+import { repairApi } from "../repair/client.js";
+import { renderDetail } from "../repair/detail.js";
+import { h, pct, quoted } from "../repair/dom.js";
+import { pick } from "../repair/picker.js";
+import { PAGE, renderTree } from "../repair/tree.js";
+
+const t0 = performance.now();
+
+function linkStyles() {
+  if (!document.querySelector('link[href="/static/repair.css"]')) {
+    document.head.append(h("link", { rel: "stylesheet", href: "/static/repair.css" }));
+  }
+}
+
+function layout() {
+  const button = (label, focus, attrs = {}) => h("button", { type: "button", dataset: { focus }, ...attrs }, label);
+  const els = {
+    model: h("select", { id: "repair-model", "aria-label": "Model version" }),
+    undo: button("Undo", "undo", { disabled: true, "aria-keyshortcuts": "Control+Z" }),
+    redo: button("Redo", "redo", { disabled: true, "aria-keyshortcuts": "Control+Shift+Z" }),
+    changes: h("p", { class: "changes", id: "repair-changes" }),
+    measure: button("Measure accuracy", "measure"),
+    impact: h("p", { class: "impact", id: "repair-impact" }),
+    save: button("Save as new version", "save", { class: "primary", disabled: true }),
+    use: button("Use in console", "use"),
+    discard: button("Discard draft", "discard", { disabled: true }),
+    msg: h("div", { class: "msg", id: "repair-msg", role: "status", "aria-live": "polite" }),
+    stale: h("div", { class: "stale", hidden: true, role: "region", "aria-label": "Newer version" }),
+    tree: h("div", { class: "tree", id: "repair-tree", role: "region", "aria-label": "Skills, behaviors and actions" }),
+    detail: h("aside", { class: "detail", id: "repair-detail", "aria-label": "Selected action" }),
+    audit: h("ol", { class: "audit-list" }),
+    auditBox: h("details", { class: "audit", id: "repair-audit" }, h("summary", {}, "Audit trail: who changed this model, and when")),
+  };
+  els.auditBox.append(els.audit);
+  const page = h(
+    "div",
+    { class: "repair" },
+    h(
+      "div",
+      { class: "repair-bar", role: "toolbar", "aria-label": "Repair" },
+      h("label", { for: "repair-model", class: "model-label" }, "Model"),
+      els.model,
+      els.undo,
+      els.redo,
+      els.save,
+      els.use,
+      els.discard,
+    ),
+    h("div", { class: "repair-status" }, els.changes, h("div", { class: "impact-box" }, els.measure, els.impact)),
+    els.msg,
+    els.stale,
+    h("div", { class: "repair-main" }, els.tree, els.detail),
+    els.auditBox,
+    h(
+      "p",
+      { class: "keys muted" },
+      "Keyboard: Tab to an action card, Enter to open it, M to move it, N for a new behavior, H to hide or show, " +
+        "Delete to delete, R to restore, X to select it for a split, ↑/↓ for the next card; Ctrl+Z undo, Ctrl+Shift+Z redo. " +
+        "Or drag a card onto a behavior.",
+    ),
+  );
+  return { page, els };
+}
+
 export async function render(root) {
-  root.innerHTML = `<h1>Repair</h1><p class="muted">This page arrives with its issue.</p>`;
+  linkStyles();
+  const { page, els } = layout();
+  root.replaceChildren(page);
+  const ui = { selected: null, collapsed: new Set(), shown: new Map(), checked: new Set() };
+  let models = [];
+  let modelId = null;
+  let view = null;
+  let busy = false;
+  const joints = new Map();
+
+  const say = (text, kind = "info") => {
+    els.msg.className = `msg msg-${kind}`;
+    els.msg.replaceChildren(text);
+  };
+
+  // ------------------------------------------------------------------ drawing
+  function focusKey() {
+    const el = document.activeElement;
+    if (!el || !page.contains(el)) return null;
+    if (el.dataset.action) return `action:${el.dataset.action}`;
+    return el.dataset.focus ? `focus:${el.dataset.focus}` : null;
+  }
+
+  function restoreFocus(key, fallbackAction) {
+    const find = (k) => {
+      if (!k) return null;
+      const [kind, v] = k.split(":");
+      return kind === "action"
+        ? els.tree.querySelector(`[data-action="${CSS.escape(v)}"]`)
+        : page.querySelector(`[data-focus="${CSS.escape(v)}"]`);
+    };
+    const el = find(key) || (fallbackAction !== undefined ? find(`action:${fallbackAction}`) : null);
+    if (el && !el.disabled) el.focus({ preventScroll: false });
+  }
+
+  function describeChanges(c) {
+    const parts = [
+      `${c.moved} moved`,
+      `${c.hidden} hidden`,
+      `${c.deleted} deleted`,
+    ];
+    if (c.merges) parts.push(`${c.merges} merged`);
+    if (c.splits) parts.push(`${c.splits} split`);
+    if (c.renamed_behaviors + c.renamed_skills) parts.push(`${c.renamed_behaviors + c.renamed_skills} renamed`);
+    if (c.restored) parts.push(`${c.restored} restored`);
+    const agree = c.behavior_agreement === null ? "" :
+      ` · agreement with the learned clusters: skills ${pct(c.skill_agreement)}, behaviors ${pct(c.behavior_agreement)}`;
+    return `This draft: ${parts.join(", ")} (${c.operations} operation${c.operations === 1 ? "" : "s"})${agree}`;
+  }
+
+  function draw({ focus, fallbackAction } = {}) {
+    const key = focus === undefined ? focusKey() : focus;
+    const d = view.draft;
+    els.undo.disabled = !d.can_undo;
+    els.redo.disabled = !d.can_redo;
+    els.undo.textContent = "Undo";
+    els.redo.textContent = "Redo";
+    els.undo.title = d.undo_label ? `Undo: ${d.undo_label}` : "Nothing to undo";
+    els.redo.title = d.redo_label ? `Redo: ${d.redo_label}` : "Nothing to redo";
+    els.undo.setAttribute("aria-label", d.undo_label ? `Undo: ${d.undo_label}` : "Undo (nothing to undo)");
+    els.redo.setAttribute("aria-label", d.redo_label ? `Redo: ${d.redo_label}` : "Redo (nothing to redo)");
+    els.save.disabled = d.applied === 0;
+    els.discard.disabled = d.n_ops === 0;
+    const current = models.find((m) => m.id === modelId);
+    els.use.disabled = Boolean(current && current.active);
+    els.use.textContent = current && current.active ? "Used by the console ✓" : "Use in console";
+    els.changes.textContent = describeChanges(view.changes);
+    drawStale();
+    renderTree(els.tree, view, ctl);
+    renderDetail(els.detail, view, ctl);
+    restoreFocus(key, fallbackAction);
+    if (els.auditBox.open) loadAudit();
+  }
+
+  function drawStale() {
+    const d = view.draft;
+    els.stale.hidden = !d.stale;
+    if (!d.stale) return;
+    const n = d.newer_version;
+    const rebase = h("button", { type: "button", dataset: { focus: "rebase" } }, `Re-base my draft onto version ${n.version}`);
+    rebase.addEventListener("click", () => act(() => repairApi.rebase(modelId, view.draft.revision), { after: rebased }));
+    const open = h("button", { type: "button" }, `Open version ${n.version} instead`);
+    open.addEventListener("click", () => switchModel(n.id));
+    els.stale.replaceChildren(
+      h("p", {}, `A newer version ${n.version} of this model was saved by ${n.created_by || "someone"} (${n.created_at.slice(0, 16).replace("T", " ")}). ` +
+        "This draft cannot be saved on top of it as it is: re-base it (your changes are replayed onto the newer version) or discard it."),
+      rebase,
+      open,
+    );
+  }
+
+  function rebased(v) {
+    const skipped = v.skipped || [];
+    switchModel(v.draft.base_version_id, { keepMessage: true });
+    say(`Re-based onto the newer version: ${v.draft.n_ops} change(s) kept` +
+      (skipped.length ? `, ${skipped.length} no longer applied (${skipped.map((s) => s.reason).join("; ")})` : "") + ".", "ok");
+  }
+
+  // ------------------------------------------------------------------ talking to the API
+  async function refresh() {
+    try {
+      view = await repairApi.draft(modelId);
+      draw();
+    } catch {
+      // keep the message of the error that led here
+    }
+  }
+
+  async function act(call, { after, fallbackAction, done } = {}) {
+    if (busy) return;
+    busy = true;
+    const key = focusKey();
+    try {
+      const out = await call();
+      if (after) await after(out);
+      else {
+        view = out;
+        draw({ focus: key, fallbackAction });
+        if (done) say(done(out), "ok");
+      }
+    } catch (e) {
+      say(e.status === 409 || e.status === 404 || e.status === 422 ? e.message : `Could not do that: ${e.message}`, "error");
+      await refresh();
+    } finally {
+      busy = false;
+    }
+  }
+
+  const lastSummary = (v) => {
+    const h = v.history.filter((x) => x.applied);
+    return h.length ? `Done: ${h[h.length - 1].summary}.` : "Done.";
+  };
+
+  function op(o, opts = {}) {
+    return act(() => repairApi.op(modelId, view.draft.revision, o), { done: lastSummary, ...opts });
+  }
+
+  // the card to focus after an action leaves its list: the next one, else the previous
+  function neighborOf(actionId) {
+    const el = els.tree.querySelector(`[data-action="${actionId}"]`);
+    const next = el && (el.nextElementSibling || el.previousElementSibling);
+    return next ? Number(next.dataset.action) : actionId;
+  }
+
+  function behaviorOptions(exclude) {
+    const out = [];
+    for (const s of view.skills) {
+      for (const b of s.behaviors) {
+        if (b.id === exclude) continue;
+        out.push({ label: b.name, detail: `in ${quoted(s.name)} · ${b.n_actions} actions`, value: { behavior: b.id } });
+      }
+    }
+    return out;
+  }
+
+  const ctl = {
+    ui,
+    select(id) {
+      // only the highlight and the panel change: no need to rebuild the tree
+      ui.selected = id;
+      for (const el of els.tree.querySelectorAll(".card.is-selected")) {
+        el.classList.remove("is-selected");
+        el.removeAttribute("aria-current");
+      }
+      const el = els.tree.querySelector(`[data-action="${id}"]`);
+      if (el) {
+        el.classList.add("is-selected");
+        el.setAttribute("aria-current", "true");
+      }
+      renderDetail(els.detail, view, ctl);
+    },
+    toggleChecked(id) {
+      if (ui.checked.has(id)) ui.checked.delete(id);
+      else ui.checked.add(id);
+      draw({ focus: `action:${id}` });
+    },
+    toggleSkill(id) {
+      if (ui.collapsed.has(id)) ui.collapsed.delete(id);
+      else ui.collapsed.add(id);
+      draw({ focus: `focus:toggle-${id}` });
+    },
+    showMore(key) {
+      ui.shown.set(key, (ui.shown.get(key) || PAGE) + PAGE);
+      draw();
+    },
+    reassign(action, behavior) {
+      const a = view.actions[action];
+      if (a && a.behavior === behavior && !a.deleted) return;
+      return op({ type: "reassign", action, behavior }, { fallbackAction: neighborOf(action) });
+    },
+    reassignNew(action, skill) {
+      return op({ type: "reassign_new", action, skill }, { fallbackAction: neighborOf(action) });
+    },
+    async move(action) {
+      const a = view.actions[action];
+      const options = behaviorOptions(a.behavior);
+      for (const s of view.skills) {
+        options.push({ label: `New behavior in ${quoted(s.name)}`, detail: "starts a behavior of its own", value: { skill: s.id } });
+      }
+      const choice = await pick(`Move action ${action} (${quoted(a.phrase)}) to…`, options);
+      if (!choice) return restoreFocus(`action:${action}`);
+      if (choice.behavior !== undefined) return ctl.reassign(action, choice.behavior);
+      return ctl.reassignNew(action, choice.skill);
+    },
+    async newBehavior(action) {
+      const a = view.actions[action];
+      const choice = await pick(
+        `Start a new behavior with action ${action} in…`,
+        view.skills.map((s) => ({ label: s.name, detail: `${s.behaviors.length} behaviors`, value: s.id })),
+      );
+      if (choice === null) return restoreFocus(`action:${action}`);
+      return ctl.reassignNew(a.id, choice);
+    },
+    hide(action, hidden) {
+      return op({ type: "hide", action, hidden });
+    },
+    del(action) {
+      return op({ type: "delete", action }, { fallbackAction: neighborOf(action) });
+    },
+    restore(action) {
+      return op({ type: "restore", action }, { fallbackAction: neighborOf(action) });
+    },
+    rename(kind, id, name) {
+      return op(kind === "skill" ? { type: "rename_skill", skill: id, name } : { type: "rename_behavior", behavior: id, name }, {
+        fallbackAction: undefined,
+      }).then(() => restoreFocus(`focus:rename-${kind}-${id}`));
+    },
+    async merge(behavior) {
+      const into = view.skills.flatMap((s) => s.behaviors).find((b) => b.id === behavior);
+      const choice = await pick(`Merge which behavior into ${quoted(into.name)}?`, behaviorOptions(behavior));
+      if (!choice) return restoreFocus(`focus:merge-${behavior}`);
+      return op({ type: "merge", behaviors: [behavior, choice.behavior] });
+    },
+    split(behavior, actions) {
+      for (const a of actions) ui.checked.delete(a);
+      return op({ type: "split", behavior, actions });
+    },
+    loadJoints(action) {
+      const key = `${modelId}:${action}`;
+      if (!joints.has(key)) joints.set(key, repairApi.action(modelId, action).catch((e) => {
+        joints.delete(key);
+        throw e;
+      }));
+      return joints.get(key);
+    },
+    async replay(action) {
+      try {
+        await repairApi.perform(modelId, action);
+        say(`Replaying action ${action} on the robot.`, "ok");
+      } catch (e) {
+        if (e.status === 404 || e.status === 503) {
+          say("Robot view not running: start the simulated robot (python -m robot_bridge) to replay actions on it.", "error");
+        } else say(`Could not replay on the robot: ${e.message}`, "error");
+      }
+    },
+  };
+
+  // ------------------------------------------------------------------ keyboard
+  els.tree.addEventListener("keydown", (ev) => {
+    const el = ev.target.closest && ev.target.closest("[data-action]");
+    if (!el || ev.target !== el || ev.ctrlKey || ev.metaKey || ev.altKey) return;
+    const id = Number(el.dataset.action);
+    const a = view.actions[id];
+    const key = ev.key.length === 1 ? ev.key.toLowerCase() : ev.key;
+    const cards = [...els.tree.querySelectorAll("[data-action]")];
+    const handlers = {
+      Enter: () => ctl.select(id),
+      " ": () => ctl.select(id),
+      m: () => !a.deleted && ctl.move(id),
+      n: () => !a.deleted && ctl.newBehavior(id),
+      h: () => !a.deleted && ctl.hide(id, !a.hidden),
+      Delete: () => !a.deleted && ctl.del(id),
+      Backspace: () => !a.deleted && ctl.del(id),
+      r: () => a.deleted && ctl.restore(id),
+      x: () => !a.deleted && ctl.toggleChecked(id),
+      ArrowDown: () => cards[cards.indexOf(el) + 1]?.focus(),
+      ArrowUp: () => cards[cards.indexOf(el) - 1]?.focus(),
+    };
+    if (handlers[key]) {
+      ev.preventDefault();
+      handlers[key]();
+    }
+  });
+  document.addEventListener("keydown", (ev) => {
+    if (!page.isConnected || !view) return;
+    const typing = ev.target.closest && ev.target.closest("input, textarea, select, dialog");
+    if (typing || !(ev.ctrlKey || ev.metaKey) || ev.key.toLowerCase() !== "z" && ev.key.toLowerCase() !== "y") return;
+    ev.preventDefault();
+    if (ev.shiftKey || ev.key.toLowerCase() === "y") els.redo.click();
+    else els.undo.click();
+  });
+
+  // ------------------------------------------------------------------ the bar
+  els.undo.addEventListener("click", () => {
+    const label = view.draft.undo_label;
+    if (view.draft.can_undo) act(() => repairApi.undo(modelId, view.draft.revision), { done: () => `Undone: ${label}.` });
+  });
+  els.redo.addEventListener("click", () => {
+    const label = view.draft.redo_label;
+    if (view.draft.can_redo) act(() => repairApi.redo(modelId, view.draft.revision), { done: () => `Redone: ${label}.` });
+  });
+  els.save.addEventListener("click", () => act(() => repairApi.save(modelId, view.draft.revision), {
+    after: async (out) => {
+      const v = out.version;
+      await switchModel(v.id, { keepMessage: true });
+      say(`Saved as version ${v.version} (model ${v.id}). The console still uses the version it used before: press “Use in console” to switch it.`, "ok");
+      els.use.focus();
+    },
+  }));
+  els.use.addEventListener("click", () => act(() => repairApi.activate(modelId), {
+    after: async () => {
+      models = await repairApi.models();
+      fillModels();
+      draw();
+      say(`The console now uses version ${models.find((m) => m.id === modelId).version} (model ${modelId}).`, "ok");
+    },
+  }));
+  els.discard.addEventListener("click", () => {
+    if (!confirm("Discard every change of this draft? The stored model stays as it is.")) return;
+    return act(() => repairApi.discard(modelId, view.draft.revision), {
+      after: async () => {
+        await switchModel(modelId, { keepMessage: true });
+        say("Draft discarded: the model is as it was stored.", "ok");
+      },
+    });
+  });
+  els.model.addEventListener("change", () => switchModel(Number(els.model.value)));
+  els.auditBox.addEventListener("toggle", () => els.auditBox.open && loadAudit());
+  els.measure.addEventListener("click", measure);
+
+  async function loadAudit() {
+    try {
+      const entries = await repairApi.audit(modelId, 100);
+      els.audit.replaceChildren(
+        ...entries.map((e) =>
+          h("li", {}, h("time", { datetime: e.at }, e.at.slice(0, 19).replace("T", " ")), " ", h("strong", {}, e.actor), " ", e.summary,
+            h("span", { class: "muted" }, ` (model ${e.model_id}, ${e.action})`)),
+        ),
+      );
+      if (!entries.length) els.audit.append(h("li", { class: "muted" }, "Nothing recorded yet."));
+    } catch (e) {
+      els.audit.replaceChildren(h("li", {}, `Audit trail not available: ${e.message}`));
+    }
+  }
+
+  function showImpact(state) {
+    const r = state.result;
+    if (!r) {
+      els.impact.textContent = state.status === "not_measured"
+        ? "Policy accuracy before/after: not measured for this draft yet."
+        : `Measuring… ${state.stage || ""} ${Math.round((state.progress || 0) * 100)}%`;
+      return;
+    }
+    const c = r.clusters;
+    const parts = [
+      `Policy accuracy, each trial replayed with its ${r.held_out} held out, repaired clusters as truth: ` +
+        `${pct(c.before.all.accuracy)} before → ${pct(c.after.all.accuracy)} after (${c.after.all.n} decisions)`,
+    ];
+    if (r.annotations) {
+      parts.push(`against the annotations: ${pct(r.annotations.before.all.accuracy)} → ${pct(r.annotations.after.all.accuracy)}`);
+    } else parts.push(r.annotations_note || "no annotations to score against");
+    els.impact.textContent = parts.join(" · ") + (r.revision !== view.draft.revision ? " (measured before your latest changes)" : "");
+  }
+
+  async function measure() {
+    els.measure.disabled = true;
+    try {
+      const job = await repairApi.measureImpact(modelId);
+      els.impact.textContent = "Measuring… (replaying the stored demonstrations)";
+      for (;;) {
+        const j = await repairApi.job(job.job_id);
+        if (j.status === "succeeded" || j.status === "failed") {
+          if (j.status === "failed") throw new Error(j.error || "the measurement failed");
+          showImpact({ status: "succeeded", result: j.result });
+          break;
+        }
+        showImpact({ status: j.status, stage: j.stage, progress: j.progress });
+        await new Promise((r) => setTimeout(r, 500));
+      }
+    } catch (e) {
+      els.impact.textContent = `Policy accuracy before/after not available: ${e.message}`;
+    } finally {
+      els.measure.disabled = false;
+    }
+  }
+
+  // ------------------------------------------------------------------ loading a model
+  function fillModels() {
+    els.model.replaceChildren(
+      ...models.map((m) =>
+        h("option", { value: m.id, selected: m.id === modelId },
+          `${m.name || "model"} · v${m.version} · ${m.kind}${m.active ? " · in use" : ""} (#${m.id})`),
+      ),
+    );
+  }
+
+  async function switchModel(id, { keepMessage = false } = {}) {
+    modelId = id;
+    ui.selected = null;
+    ui.checked.clear();
+    ui.shown.clear();
+    const url = new URL(location.href);
+    url.searchParams.set("model", String(id));
+    history.replaceState(null, "", url);
+    if (!keepMessage) say("");
+    try {
+      models = await repairApi.models();
+      fillModels();
+      view = await repairApi.start(id);
+      draw({ focus: null });
+      const state = await repairApi.impact(id).catch(() => null);
+      if (state) showImpact(state);
+    } catch (e) {
+      say(`Could not open model ${id} for repair: ${e.message}`, "error");
+    }
+  }
+
+  // ------------------------------------------------------------------ first render
+  try {
+    models = await repairApi.models();
+  } catch (e) {
+    say(`Could not list the models: ${e.message}`, "error");
+    return;
+  }
+  if (!models.length) {
+    els.tree.replaceChildren(h("p", {}, "No model yet: learn one first (tlfd learn, or tlfd demo)."));
+    return;
+  }
+  const asked = Number(new URLSearchParams(location.search).get("model"));
+  const active = models.find((m) => m.active);
+  const start = models.find((m) => m.id === asked) || active || models[models.length - 1];
+  const tFetch = performance.now();
+  await switchModel(start.id);
+  const tDone = performance.now();
+  performance.mark("repair-first-render");
+  window.__repairTimings = {
+    first_render_ms: Math.round(tDone), // since navigation start
+    module_to_render_ms: Math.round(tDone - t0),
+    draft_fetch_and_draw_ms: Math.round(tDone - tFetch),
+    actions: view ? view.actions.length : 0,
+    cards_in_dom: els.tree.querySelectorAll("[data-action]").length,
+  };
 }

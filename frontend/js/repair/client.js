@@ -1,0 +1,26 @@
+// The Repair page's REST calls: every change names the draft revision it was made on.
+import { api } from "../api.js";
+
+const M = "/api/v1/models";
+
+export const repairApi = {
+  models: () => api(M),
+  start: (model) => api(`${M}/${model}/drafts`, { method: "POST" }),
+  draft: (model) => api(`${M}/${model}/draft`),
+  op: (model, revision, op) => api(`${M}/${model}/draft/ops`, { method: "POST", body: { revision, op } }),
+  undo: (model, revision) => api(`${M}/${model}/draft/undo`, { method: "POST", body: { revision } }),
+  redo: (model, revision) => api(`${M}/${model}/draft/redo`, { method: "POST", body: { revision } }),
+  save: (model, revision, name) =>
+    api(`${M}/${model}/draft/save`, { method: "POST", body: { revision, name: name || null } }),
+  rebase: (model, revision) => api(`${M}/${model}/draft/rebase`, { method: "POST", body: { revision } }),
+  discard: (model, revision) =>
+    api(`${M}/${model}/draft`, { method: "DELETE", headers: { "If-Match": String(revision) } }),
+  activate: (model) => api(`${M}/${model}/activate`, { method: "POST" }),
+  action: (model, action) => api(`${M}/${model}/actions/${action}`),
+  audit: (model, limit = 100) => api(`${M}/${model}/audit?limit=${limit}`),
+  measureImpact: (model) => api(`${M}/${model}/draft/impact`, { method: "POST" }),
+  impact: (model) => api(`${M}/${model}/draft/impact`),
+  job: (id) => api(`/api/v1/jobs/${id}`),
+  perform: (model, action) =>
+    api("/api/v1/robot/perform", { method: "POST", body: { model_id: model, action_id: action } }),
+};

@@ -1,0 +1,287 @@
+"""The Repair page in headless Chromium (Playwright) against a real server on 127.0.0.1:
+reassign by drag-and-drop and by keyboard, hide, delete, undo, rename, a stale edit, save,
+use in console; then what the API returns. Also the first render of a 4,000-action model."""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+
+from backend.config import Settings
+from backend.db.migrate import upgrade_to_head
+from backend.simulation import simulate_dataset
+from backend.simulation.config import SimulationConfig
+from tests.conftest import make_user
+from tests.test_repairs import store_oracle, store_synthetic
+
+pytestmark = pytest.mark.browser
+
+CHROMIUM = "/usr/bin/chromium"
+ARGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+]
+ROOT = Path(__file__).resolve().parents[1]
+M = "/api/v1/models"
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
+    """A store with an oracle model (2 simulated sessions) and a 4,000-action model, a
+    therapist, and `uvicorn` serving it on 127.0.0.1 (stopped by its own PID)."""
+    if not Path(CHROMIUM).exists():
+        pytest.skip("no Chromium at /usr/bin/chromium")
+    pytest.importorskip("playwright.sync_api")
+    tmp = tmp_path_factory.mktemp("repair-browser")
+    settings = Settings(data_dir=tmp / "data", database_url=f"sqlite:///{tmp / 'store.db'}")
+    upgrade_to_head(settings)
+    config = SimulationConfig(skills=("emotion_happy", "imitation_wave", "manding"))
+    demos = simulate_dataset(
+        n_participants=2, n_sessions=1, n_trials=4, random_state=1, config=config
+    )
+    small = store_oracle(settings, demos)
+    large = store_synthetic(settings, 4000)
+    token = make_user(settings, "ana", "therapist")
+    port = _free_port()
+    env = {
+        **os.environ,
+        "TLFD_DATA_DIR": str(settings.data_dir),
+        "DATABASE_URL": settings.database_url or "",
+        "HF_HUB_OFFLINE": "1",
+    }
+    proc = subprocess.Popen(
+        [
+            *(sys.executable, "-m", "uvicorn", "backend.api.main:create_app", "--factory"),
+            *("--host", "127.0.0.1", "--port", str(port), "--log-level", "warning"),
+        ],
+        cwd=ROOT,
+        env=env,
+    )
+    base = f"http://127.0.0.1:{port}"
+    try:
+        for _ in range(200):
+            try:
+                if httpx.get(f"{base}/api/v1/health", timeout=1).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            if proc.poll() is not None:
+                pytest.fail(f"the server exited with {proc.returncode}")
+            time.sleep(0.1)
+        api = httpx.Client(base_url=base, headers={"Authorization": f"Bearer {token}"})
+        yield {"base": base, "small": small, "large": large, "api": api}
+        api.close()
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+
+
+@pytest.fixture(scope="module")
+def browser(server: dict[str, Any]) -> Iterator[Any]:
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+        yield b
+        b.close()
+
+
+def _login(page: Any, base: str, model: int) -> None:
+    page.goto(f"{base}/login?next=/repair%3Fmodel%3D{model}")
+    page.fill("#login-user", "ana")
+    page.fill("#login-password", "password-ana")
+    page.click("button[type=submit]")
+    page.wait_for_selector("#repair-tree [data-action]")
+
+
+def _draft(api: httpx.Client, model: int) -> dict[str, Any]:
+    res = api.get(f"{M}/{model}/draft")
+    assert res.status_code == 200, res.text
+    return res.json()
+
+
+def _where(view: dict, action: int) -> int | None:
+    for s in view["skills"]:
+        for b in s["behaviors"]:
+            if action in b["actions"]:
+                return b["id"]
+    return None
+
+
+def _msg(page: Any, words: str) -> str:
+    page.wait_for_function(
+        "w => document.getElementById('repair-msg').textContent.includes(w)", arg=words
+    )
+    return page.text_content("#repair-msg")
+
+
+def test_repair_page_end_to_end(server: dict[str, Any], browser: Any) -> None:
+    api, mid = server["api"], server["small"]
+    ctx = browser.new_context(viewport={"width": 1280, "height": 800})
+    page = ctx.new_page()
+    errors: list[str] = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    _login(page, server["base"], mid)
+    view = _draft(api, mid)
+    behaviors = [b for s in view["skills"] for b in s["behaviors"]]
+    src = next(b for b in behaviors if b["n_actions"] >= 4)
+    dst = next(b for b in behaviors if b["id"] != src["id"])
+    a_drag, a_hide, a_del, a_key = src["actions"][:4]
+
+    # drag-and-drop an action card onto another behavior
+    page.drag_and_drop(f'[data-action="{a_drag}"]', f'section[data-behavior="{dst["id"]}"]')
+    _msg(page, "Done: moved action")
+    assert _where(_draft(api, mid), a_drag) == dst["id"]
+
+    # keyboard: hide, delete, then undo the delete with Ctrl+Z
+    page.focus(f'[data-action="{a_hide}"]')
+    page.keyboard.press("h")
+    _msg(page, "Done: hid action")
+    page.focus(f'[data-action="{a_del}"]')
+    page.keyboard.press("Delete")
+    _msg(page, "Done: deleted action")
+    view = _draft(api, mid)
+    assert view["actions"][a_hide]["hidden"] and a_del in view["deleted_actions"]
+    page.keyboard.press("Control+z")
+    _msg(page, "Undone: deleted action")
+    view = _draft(api, mid)
+    assert a_del not in view["deleted_actions"] and view["draft"]["can_redo"]
+
+    # keyboard/menu path: M opens a searchable list of behaviors
+    page.focus(f'[data-action="{a_key}"]')
+    page.keyboard.press("m")
+    page.wait_for_selector("dialog.picker[open]")
+    page.keyboard.type(dst["name"][:6])
+    page.keyboard.press("ArrowDown")
+    page.keyboard.press("Enter")
+    _msg(page, "Done: moved action")
+    assert _where(_draft(api, mid), a_key) == dst["id"]
+
+    # rename a behavior in place
+    page.click(f'[data-focus="rename-behavior-{src["id"]}"]')
+    page.fill(f"#behavior-name-{src['id']} input", "Praise")
+    page.keyboard.press("Enter")
+    _msg(page, "renamed behavior")
+    assert (
+        next(b for s in _draft(api, mid)["skills"] for b in s["behaviors"] if b["id"] == src["id"])[
+            "name"
+        ]
+        == "Praise"
+    )
+
+    # the selected action's details: a uPlot chart and the replay button
+    page.click(f'[data-action="{a_drag}"]')
+    page.wait_for_selector("#repair-detail .uplot canvas")
+    page.click('[data-focus="detail-replay"]')
+    _msg(page, "Robot view not running")
+    page.evaluate("document.getElementById('repair-tree').scrollTop = 0")
+    Path(ROOT / "docs").mkdir(exist_ok=True)
+    page.screenshot(path=str(ROOT / "docs" / "repair.png"))
+
+    # someone else changes the draft behind the page: the page's next edit is refused, explained
+    rev = _draft(api, mid)["draft"]["revision"]
+    other = next(a for a in dst["actions"] if a not in (a_drag, a_key))
+    assert (
+        api.post(
+            f"{M}/{mid}/draft/ops", json={"revision": rev, "op": {"type": "hide", "action": other}}
+        ).status_code
+        == 200
+    )
+    page.focus(f'[data-action="{src["actions"][4] if len(src["actions"]) > 4 else a_hide}"]')
+    page.keyboard.press("Delete")
+    text = _msg(page, "changed since you loaded it")
+    assert "nothing was changed" in text
+    view = _draft(api, mid)
+    assert view["draft"]["revision"] == rev + 1  # only the other edit landed
+    # after the refusal the page shows the current draft, so the same edit now works
+    page.wait_for_selector(f'[data-action="{other}"] .tag')
+    page.keyboard.press("Delete")
+    _msg(page, "Done: deleted action")
+
+    # save as a new version, then make it the console's
+    page.click('[data-focus="save"]')
+    text = _msg(page, "Saved as version 2")
+    models = api.get(M).json()
+    new = next(m for m in models if m["parent_id"] == mid)
+    assert (new["version"], new["kind"]) == (2, "repaired") and not new["active"]
+    page.click('[data-focus="use"]')
+    _msg(page, "The console now uses version 2")
+    assert next(m for m in api.get(M).json() if m["id"] == new["id"])["active"]
+    tree = api.get(f"{M}/{new['id']}").json()
+    by_id = {a["id"]: (b, a) for s in tree["skills"] for b in s["behaviors"] for a in b["actions"]}
+    assert by_id[a_drag][0]["id"] == dst["id"] and by_id[a_key][0]["id"] == dst["id"]
+    assert by_id[a_hide][1]["hidden"] and not by_id[a_del][1]["deleted"]
+    assert (
+        next(b for s in tree["skills"] for b in s["behaviors"] if b["id"] == src["id"])["name"]
+        == "Praise"
+    )
+    # the audit trail names the therapist who did it
+    page.click("#repair-audit summary")
+    page.wait_for_selector("#repair-audit li strong")
+    assert "ana" in page.text_content("#repair-audit")
+
+    # a second therapist's draft of version 1: its save is refused, nothing is lost, re-base
+    assert api.post(f"{M}/{mid}/drafts").status_code == 201
+    op = {"type": "hide", "action": a_del}
+    assert api.post(f"{M}/{mid}/draft/ops", json={"revision": 0, "op": op}).status_code == 200
+    page.goto(f"{server['base']}/repair?model={mid}")
+    page.wait_for_selector(".stale:not([hidden])")
+    page.click('[data-focus="save"]')
+    text = _msg(page, "newer version 2")
+    assert "draft is kept" in text
+    assert _draft(api, mid)["draft"]["n_ops"] == 1
+    page.click('[data-focus="rebase"]')
+    _msg(page, "Re-based onto the newer version: 1 change(s) kept")
+    assert _draft(api, new["id"])["actions"][a_del]["hidden"]
+    assert page.evaluate("new URLSearchParams(location.search).get('model')") == str(new["id"])
+    assert not errors, errors
+    ctx.close()
+
+
+def test_first_render_of_4000_actions(server: dict[str, Any], browser: Any, tmp_path: Path) -> None:
+    ctx = browser.new_context(viewport={"width": 1280, "height": 800})
+    page = ctx.new_page()
+    _login(page, server["base"], server["small"])  # log in once, then open the big model
+    ctx.tracing.start(screenshots=False, snapshots=False)
+    page.goto(f"{server['base']}/repair?model={server['large']}")
+    page.wait_for_function("window.__repairTimings !== undefined")
+    timings = page.evaluate("window.__repairTimings")
+    marks = page.evaluate(
+        "performance.getEntriesByName('repair-first-render').map(e => Math.round(e.startTime))"
+    )
+    ctx.tracing.stop(path=str(tmp_path / "trace.zip"))
+    print(f"\n4000-action model, first render in the browser: {json.dumps(timings)}; mark {marks}")
+    assert timings["actions"] == 4000
+    # paged lists: only a page of cards per behavior is in the DOM
+    assert 0 < timings["cards_in_dom"] <= 48 * 12
+    # the page still answers: a keyboard hide lands
+    first = page.get_attribute("#repair-tree [data-action]", "data-action")
+    page.focus(f'[data-action="{first}"]')
+    t0 = time.perf_counter()
+    page.keyboard.press("h")
+    _msg(page, "Done: hid action")
+    print(f"hide on the 4000-action model, key to message: {time.perf_counter() - t0:.2f}s")
+    ctx.close()
