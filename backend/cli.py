@@ -347,6 +347,95 @@ def cmd_evaluate(args: argparse.Namespace, settings: Settings) -> int:
     return EXIT_OK
 
 
+# --------------------------------------------------------------------------- users
+
+
+def _read_password(prompt: str = "password: ") -> str:
+    """From the terminal (asked twice, not echoed) or, when piped, one line of standard input."""
+    if not sys.stdin.isatty():
+        return sys.stdin.readline().rstrip("\r\n")
+    import getpass
+
+    first = getpass.getpass(prompt)
+    if getpass.getpass("again: ") != first:
+        raise CliError("the two passwords differ")
+    return first
+
+
+def cmd_users_add(args: argparse.Namespace, settings: Settings) -> int:
+    from backend.db.session import session_scope
+    from backend.services.users import create_user
+
+    _migrate(settings)
+    password = args.password if args.password is not None else _read_password()
+    with session_scope(settings) as db:
+        user = create_user(db, args.name, password, args.role, actor=settings.local_user)
+        row = {"username": user.username, "role": user.role}
+    _out(args, row, f"created {row['role']} {row['username']!r}")
+    return EXIT_OK
+
+
+def cmd_users_list(args: argparse.Namespace, settings: Settings) -> int:
+    from backend.db.session import session_scope
+    from backend.services.users import list_users
+
+    _migrate(settings)
+    with session_scope(settings) as db:
+        rows = [
+            {"username": u.username, "role": u.role, "disabled": u.disabled} for u in list_users(db)
+        ]
+    _out(
+        args,
+        rows,
+        lambda: (
+            "\n".join(
+                f"{r['username']:<24} {r['role']:<10} {'disabled' if r['disabled'] else ''}"
+                for r in rows
+            )
+            or "no users (tlfd users add NAME --role ROLE)"
+        ),
+    )
+    return EXIT_OK
+
+
+def cmd_token_create(args: argparse.Namespace, settings: Settings) -> int:
+    from backend.db.session import session_scope
+    from backend.services.users import create_token, get_user
+
+    _migrate(settings)
+    with session_scope(settings) as db:
+        row, token = create_token(db, get_user(db, args.user), args.name, actor=settings.local_user)
+        out = {"id": row.id, "user": args.user, "name": row.name, "token": token}
+    _note(
+        f"API token {out['id']} for {args.user}: shown once, send it as 'Authorization: Bearer <token>'"
+    )
+    _out(args, out, token)
+    return EXIT_OK
+
+
+def ensure_local_admin(settings: Settings) -> str:
+    """Make sure a local 'admin' exists; returns how to log in (a new password is shown once)."""
+    from backend.db.session import session_scope
+    from backend.services.users import ensure_admin
+
+    given = settings.admin_password.get_secret_value() if settings.admin_password else None
+    with session_scope(settings) as db:
+        user, shown = ensure_admin(db, given, actor=settings.local_user)
+        name = user.username
+    where = f"http://{settings.host}:{settings.port}/login"
+    if given:
+        return f"log in at {where} as {name!r} with the password in TLFD_ADMIN_PASSWORD"
+    if shown:
+        return (
+            f"log in at {where} as {name!r} with password {shown}\n"
+            "(shown once, stored hashed; set TLFD_ADMIN_PASSWORD to choose it)"
+        )
+    return (
+        f"log in at {where} as {name!r} with the password shown when it was created "
+        "(or set TLFD_ADMIN_PASSWORD to reset it)"
+    )
+
+
 # --------------------------------------------------------------------------- service
 
 
@@ -402,6 +491,7 @@ def cmd_demo(args: argparse.Namespace, settings: Settings) -> int:
         except RobotUnavailableError as exc:
             _note(f"warning: {exc}; the console runs without a robot")
     print(f"Transparent LfD Console: http://{settings.host}:{settings.port}/", flush=True)
+    print(ensure_local_admin(settings), flush=True)
     try:
         _serve(settings)
     finally:
@@ -474,6 +564,23 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--trials", type=int, default=9, help="trials per session")
     s.add_argument("--gzip", action="store_true")
     s.set_defaults(func=cmd_simulate)
+
+    s = sub.add_parser("users", help="people who may log in, each with one role")
+    users = s.add_subparsers(dest="users_command", required=True, metavar="ACTION")
+    u = users.add_parser("add", parents=[common], help="create a user")
+    u.add_argument("name", metavar="NAME")
+    u.add_argument("--role", required=True, choices=["admin", "therapist", "wizard", "researcher"])
+    u.add_argument("--password", help="default: asked for (or one line of standard input)")
+    u.set_defaults(func=cmd_users_add)
+    u = users.add_parser("list", parents=[common], help="list users")
+    u.set_defaults(func=cmd_users_list)
+
+    s = sub.add_parser("token", help="API tokens for scripts")
+    tokens = s.add_subparsers(dest="token_command", required=True, metavar="ACTION")
+    t = tokens.add_parser("create", parents=[common], help="create a token (printed once)")
+    t.add_argument("--user", required=True, metavar="NAME")
+    t.add_argument("--name", default="", help="what the token is for")
+    t.set_defaults(func=cmd_token_create)
 
     s = sub.add_parser(
         "migrate", parents=[common], help="bring the database schema to the newest version"

@@ -9,7 +9,7 @@ from __future__ import annotations
 from functools import lru_cache
 from pathlib import Path
 
-from pydantic import AliasChoices, Field
+from pydantic import AliasChoices, Field, SecretStr
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 
@@ -36,7 +36,20 @@ class Settings(BaseSettings):
         default=256 * 1024 * 1024, description="Largest bundle accepted (bytes, after gzip)."
     )
     local_user: str = Field(
-        default="local", description="Who the audit trail names until roles exist."
+        default="local", description="Who the audit trail names for the CLI (run on this machine)."
+    )
+    session_lifetime_hours: float = Field(
+        default=12.0, gt=0, description="How long a browser login lasts."
+    )
+    cookie_secure: bool = Field(
+        default=False,
+        description="Send the session cookie over HTTPS only (set it true behind TLS; "
+        "false suits plain http on 127.0.0.1).",
+    )
+    admin_password: SecretStr | None = Field(
+        default=None,
+        description="The password `tlfd demo` gives the local 'admin' (default: a random one, "
+        "printed once).",
     )
 
     @property

@@ -5,6 +5,7 @@ from __future__ import annotations
 from alembic import context
 from sqlalchemy import engine_from_config, pool
 
+import backend.db.auth_models  # noqa: F401  (its tables join Base.metadata for autogenerate)
 from backend.config import get_settings
 from backend.db.models import Base
 

@@ -63,14 +63,46 @@ def settings(request: pytest.FixtureRequest, tmp_path: Path) -> Settings:
     return s
 
 
+def make_user(settings: Settings, username: str, role: str) -> str:
+    """Create a user (password ``password-<username>``) and return a new API token for it."""
+    from backend.db.session import session_scope
+    from backend.services.users import create_token, create_user
+
+    with session_scope(settings) as db:
+        user = create_user(db, username, f"password-{username}", role, actor="tests")
+        _, token = create_token(db, user, "tests", actor="tests")
+    return token
+
+
 @pytest.fixture
 def client(settings: Settings):  # type: ignore[no-untyped-def]
+    """The app, authenticated as an admin (user ``test-admin``) by a bearer token."""
     from fastapi.testclient import TestClient
 
     from backend.api.main import create_app
 
-    with TestClient(create_app(settings)) as c:
+    token = make_user(settings, "test-admin", "admin")
+    with TestClient(create_app(settings), headers={"Authorization": f"Bearer {token}"}) as c:
         yield c
+
+
+@pytest.fixture
+def client_as(client, settings: Settings):  # type: ignore[no-untyped-def]
+    """``client_as("wizard")``: a client of the same app as a user ``test-<role>`` with that role
+    (``client_as(None)``: no credentials at all)."""
+    from fastapi.testclient import TestClient
+
+    made: dict[str | None, TestClient] = {}
+
+    def make(role: str | None) -> TestClient:
+        if role not in made:
+            headers = {}
+            if role is not None:
+                headers["Authorization"] = f"Bearer {make_user(settings, f'test-{role}', role)}"
+            made[role] = TestClient(client.app, headers=headers)
+        return made[role]
+
+    return make
 
 
 def _frame(i: int, scale: float = 0.3) -> list[float | None]:

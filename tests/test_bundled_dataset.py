@@ -86,6 +86,7 @@ def test_tlfd_demo_serves_the_bundled_dataset(tmp_path: Path) -> None:
     port = _free_port()
     env = {**os.environ, "TLFD_DATA_DIR": str(tmp_path / "data")}
     env.pop("DATABASE_URL", None)
+    env["TLFD_ADMIN_PASSWORD"] = "demo-password"
     proc = subprocess.Popen(
         [sys.executable, "-m", "backend.cli", "demo", "--host", "127.0.0.1", "--port", str(port)],
         env=env,
@@ -105,7 +106,11 @@ def test_tlfd_demo_serves_the_bundled_dataset(tmp_path: Path) -> None:
                 time.sleep(0.3)
         assert health is not None, "tlfd demo did not come up"
         assert health["sessions"] == 16
-        sessions = httpx.get(f"http://127.0.0.1:{port}/api/v1/sessions").json()
+        assert httpx.get(f"http://127.0.0.1:{port}/api/v1/sessions").status_code == 401
+        login = {"username": "admin", "password": "demo-password"}
+        cookie = httpx.post(f"http://127.0.0.1:{port}/api/v1/auth/login", json=login).cookies
+        auth = {"Cookie": f"tlfd_session={cookie['tlfd_session']}"}
+        sessions = httpx.get(f"http://127.0.0.1:{port}/api/v1/sessions", headers=auth).json()
         assert sum(s["n_trials"] for s in sessions) == 144
         assert len({s["participant"] for s in sessions}) == 4
         assert "Transparent LfD Console" in httpx.get(f"http://127.0.0.1:{port}/").text
@@ -117,3 +122,4 @@ def test_tlfd_demo_serves_the_bundled_dataset(tmp_path: Path) -> None:
             os.kill(proc.pid, signal.SIGKILL)
             out, _ = proc.communicate()
     assert f"http://127.0.0.1:{port}/" in out
+    assert f"log in at http://127.0.0.1:{port}/login as 'admin'" in out

@@ -1,15 +1,17 @@
-"""Typed dependencies the routes declare: settings and a database session per request."""
+"""Typed dependencies the routes declare: settings, a database session, the caller."""
 
 from __future__ import annotations
 
 from collections.abc import Iterator
 from typing import Annotated
 
-from fastapi import Depends, Request
+from fastapi import Depends, HTTPException, Request
 from sqlalchemy.orm import Session
+from starlette.requests import HTTPConnection
 
 from backend.config import Settings
 from backend.db.session import open_session
+from backend.services.users import Principal
 
 
 def get_app_settings(request: Request) -> Settings:
@@ -30,9 +32,20 @@ def get_db(settings: SettingsDep) -> Iterator[Session]:
 DbDep = Annotated[Session, Depends(get_db)]
 
 
-def get_actor(settings: SettingsDep) -> str:
-    """Who the audit trail names for this request (the configured local user until roles exist)."""
-    return settings.local_user
+def get_current_user(request: HTTPConnection) -> Principal:
+    """The caller that ``backend.api.access.authorize`` authenticated for this request."""
+    user = getattr(request.state, "user", None)
+    if user is None:  # only a route listed as public in the access table gets here
+        raise HTTPException(401, "log in first", headers={"WWW-Authenticate": "Bearer"})
+    return user
+
+
+CurrentUserDep = Annotated[Principal, Depends(get_current_user)]
+
+
+def get_actor(user: CurrentUserDep) -> str:
+    """Who the audit trail names for this request: the authenticated user."""
+    return user.username
 
 
 ActorDep = Annotated[str, Depends(get_actor)]

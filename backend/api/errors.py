@@ -8,7 +8,14 @@ from fastapi.responses import JSONResponse
 from backend.demonstrations import BundleError, BundleTooLargeError
 from backend.services.jobs import JobNotFoundError, TooManyJobsError
 from backend.services.models import ActionNotFoundError, ModelNotFoundError, NothingToLearnError
+from backend.services.participants import ParticipantNotFoundError
 from backend.services.sessions import SessionExistsError, SessionNotFoundError
+from backend.services.users import (
+    InvalidUserError,
+    TokenNotFoundError,
+    UserExistsError,
+    UserNotFoundError,
+)
 
 # Later services register their own error types here (e.g. a model that is not found -> 404).
 STATUS_OF_ERROR: dict[type[BaseException], int] = {
@@ -21,6 +28,11 @@ STATUS_OF_ERROR: dict[type[BaseException], int] = {
     JobNotFoundError: 404,
     NothingToLearnError: 422,
     TooManyJobsError: 429,
+    UserExistsError: 409,
+    UserNotFoundError: 404,
+    InvalidUserError: 422,
+    TokenNotFoundError: 404,
+    ParticipantNotFoundError: 404,
 }
 
 

@@ -6,19 +6,20 @@ from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from pathlib import Path
 
-from fastapi import FastAPI
+from fastapi import Depends, FastAPI
 from fastapi.responses import FileResponse
 from fastapi.staticfiles import StaticFiles
 
 from backend import __version__
+from backend.api.access import authorize
 from backend.api.errors import ApiError, api_error_handler
-from backend.api.routes import health, jobs, models, repairs, sessions
+from backend.api.routes import audit, auth, health, jobs, models, participants, repairs, sessions
 from backend.config import Settings, get_settings
 from backend.db.session import session_scope
 from backend.services.jobs import JobRunner, fail_interrupted_jobs
 
 FRONTEND_DIR = Path(__file__).resolve().parents[2] / "frontend"
-PAGES = ("repair", "console", "sessions")
+PAGES = ("repair", "console", "sessions", "login")
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -35,6 +36,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     app = FastAPI(
         lifespan=lifespan,
+        # Every route is checked against backend/api/access.py before its handler runs.
+        dependencies=[Depends(authorize)],
         title="Transparent LfD Console",
         version=__version__,
         description="Stores Wizard-of-Oz DTT demonstrations, learns skills/behaviors/actions from them, "
@@ -43,8 +46,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.settings = settings
     app.add_exception_handler(ApiError, api_error_handler)
     app.include_router(health.router, prefix="/api/v1")
-    for module in (sessions, models, repairs, jobs):
+    for module in (sessions, models, repairs, jobs, auth, audit, participants):
         app.include_router(module.router)
+    app.include_router(auth.users_router)
 
     app.mount("/static", StaticFiles(directory=FRONTEND_DIR), name="static")
 

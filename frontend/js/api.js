@@ -6,6 +6,10 @@ export async function api(path, { method = "GET", body, headers = {} } = {}) {
     init.headers["Content-Type"] = "application/json";
   }
   const res = await fetch(path, init);
+  if (res.status === 401 && location.pathname !== "/login") {
+    // Not logged in (or the login expired): log in, then come back here.
+    location.assign(`/login?next=${encodeURIComponent(location.pathname + location.search)}`);
+  }
   const text = await res.text();
   const data = text ? JSON.parse(text) : null;
   if (!res.ok) {

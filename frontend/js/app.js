@@ -6,6 +6,7 @@ const pages = {
   sessions: () => import("./pages/sessions.js"),
   repair: () => import("./pages/repair.js"),
   console: () => import("./pages/console.js"),
+  login: () => import("./pages/login.js"),
 };
 
 async function main() {
