@@ -189,7 +189,8 @@ class ActionSet:
     has_joints: np.ndarray
     embeddings: np.ndarray
     has_phrase: np.ndarray
-    activity: np.ndarray
+    activity: np.ndarray  # per action: mean speed (units/s), or a gesture share in [0, 1]
+    activity_is_share: bool = False
 
     def __len__(self) -> int:
         return len(self.segments)
@@ -207,6 +208,7 @@ class ActionSet:
             embeddings=self.embeddings[idx],
             has_phrase=self.has_phrase[idx],
             activity=self.activity[idx],
+            activity_is_share=self.activity_is_share,
         )
 
 
@@ -245,14 +247,22 @@ class ActionDistance:
         gesture_weight: float = 1.0,
         verbal_weight: float = 1.0,
         weighting: str = "unit_free",
+        term_scale: str = "quantile",
+        dtw_normalization: str = "sum",
         missing_phrase_distance: float = math.sqrt(2.0),
         rate_hz: float = 20.0,
         max_fit_pairs: int = 20000,
         random_state: int | None = 0,
+        combine: str = "sum",
     ) -> None:
+        self.combine = combine
         self.gesture_weight = gesture_weight
         self.verbal_weight = verbal_weight
         self.weighting = weighting
+        self.term_scale = term_scale
+        if dtw_normalization not in ("min", "sum"):
+            raise ValueError(f"dtw_normalization must be 'min' or 'sum', got {dtw_normalization!r}")
+        self.dtw_normalization = dtw_normalization
         self.missing_phrase_distance = missing_phrase_distance
         self.rate_hz = rate_hz
         self.max_fit_pairs = max_fit_pairs
@@ -261,9 +271,19 @@ class ActionDistance:
     # ------------------------------------------------------------------ packing
 
     def prepare(
-        self, joints: Sequence[np.ndarray], embeddings: Sequence[np.ndarray | None]
+        self,
+        joints: Sequence[np.ndarray],
+        embeddings: Sequence[np.ndarray | None],
+        *,
+        gesture_share: Sequence[float] | None = None,
     ) -> ActionSet:
-        """Pack actions: joints ``(n_i, d)`` (``n_i = 0`` for no tracking) and unit embeddings or None."""
+        """Pack actions: joints ``(n_i, d)`` (``n_i = 0`` for no tracking) and unit embeddings or None.
+
+        ``gesture_share`` (optional, per action, in [0, 1]): the share of the action's frames in
+        which the demonstrator was gesturing (moving or holding a pose away from rest), as the
+        segmentation measured it; the unit-free eq. 4 uses it as G. Without it G comes from
+        the joints' mean speed in units of its fitted median.
+        """
         if len(joints) != len(embeddings):
             raise ValueError(f"{len(joints)} joint segments but {len(embeddings)} embeddings")
         segs = []
@@ -284,10 +304,24 @@ class ActionDistance:
             if e is not None:
                 emb[i] = e
                 has_phrase[i] = True
-        activity = np.array([mean_activity(s, rate_hz=self.rate_hz) for s in segs])
+        if gesture_share is not None:
+            activity = np.clip(
+                np.asarray(gesture_share, dtype=np.float64).reshape(len(segs)), 0.0, 1.0
+            )
+        else:
+            activity = np.array([mean_activity(s, rate_hz=self.rate_hz) for s in segs])
+        activity = np.where(lengths > 0, activity, 0.0)
         data, offsets = _pack(segs)
         return ActionSet(
-            tuple(segs), data, offsets, lengths, lengths > 0, emb, has_phrase, activity
+            tuple(segs),
+            data,
+            offsets,
+            lengths,
+            lengths > 0,
+            emb,
+            has_phrase,
+            activity,
+            activity_is_share=gesture_share is not None,
         )
 
     def _as_set(self, actions: ActionSet | Sequence[Segment]) -> ActionSet:
@@ -307,10 +341,15 @@ class ActionDistance:
         if len(pairs) > self.max_fit_pairs:
             pairs = pairs[rng.choice(len(pairs), self.max_fit_pairs, replace=False)]
         g = pairs[s.has_joints[pairs[:, 0]] & s.has_joints[pairs[:, 1]]]
-        self.gesture_scale_ = _positive_median(self._gesture_terms(s, s, g))
+        eg = self._gesture_terms(s, s, g)
+        self.gesture_scale_ = _positive_median(eg)
         v = pairs[s.has_phrase[pairs[:, 0]] & s.has_phrase[pairs[:, 1]]]
         ev = np.linalg.norm(s.embeddings[v[:, 0]] - s.embeddings[v[:, 1]], axis=1)
         self.verbal_scale_ = _positive_median(ev)
+        self.gesture_quantiles_ = _quantile_grid(eg)
+        speeds = s.activity[s.has_joints] if not s.activity_is_share else np.zeros(0)
+        self.activity_scale_ = _positive_median(speeds)
+        self.verbal_quantiles_ = _quantile_grid(ev)
         self.n_fit_actions_ = n
         return self
 
@@ -325,8 +364,12 @@ class ActionDistance:
         if len(pairs) == 0:
             return np.zeros(0)
         raw = _dtw_packed(a.data, a.offsets, b.data, b.offsets, pairs)
-        shorter = np.minimum(a.lengths[pairs[:, 0]], b.lengths[pairs[:, 1]])
-        return raw / np.maximum(shorter, 1)
+        la, lb = a.lengths[pairs[:, 0]], b.lengths[pairs[:, 1]]
+        if self.dtw_normalization == "sum":
+            # Sakoe & Chiba's symmetric normalisation: n + m bounds the warping path's length,
+            # so a long and a short segment are not compared at the short one's scale.
+            return raw / np.maximum(la + lb, 1)
+        return raw / np.maximum(np.minimum(la, lb), 1)
 
     def terms(
         self, a: ActionSet | Sequence[Segment], b: ActionSet | Sequence[Segment] | None = None
@@ -370,21 +413,41 @@ class ActionDistance:
             np.fill_diagonal(verbal, 0.0)
         v_ind = (pa | pb).astype(np.float64)
 
-        if self.weighting == "paper":
-            g_sum = sa.activity[:, None] + sb.activity[None, :]
+        if self.term_scale == "quantile":
+            # Each term as its rank among the fitted pairs (empirical CDF): bounded, unit-free.
+            gest = _cdf(gest, self.gesture_quantiles_)
+            verbal = np.where(verbal > 0, _cdf(verbal, self.verbal_quantiles_), 0.0)
+            cg, cv = self.gesture_weight, self.verbal_weight
+        elif self.term_scale == "median":  # unit-median scaling: c = weight / median term
+            cg, cv = (
+                self.gesture_weight / self.gesture_scale_,
+                self.verbal_weight / self.verbal_scale_,
+            )
+        else:
+            raise ValueError(
+                f"unknown term_scale {self.term_scale!r} (expected 'median' or 'quantile')"
+            )
+
+        if self.weighting in ("paper", "unit_free"):
+            act_a, act_b = sa.activity, sb.activity
+            if self.weighting == "unit_free":
+                # G without units: a gesture share, or the speed in units of its median.
+                act_a = act_a if sa.activity_is_share else act_a / self.activity_scale_
+                act_b = act_b if sb.activity_is_share else act_b / self.activity_scale_
+            g_sum = act_a[:, None] + act_b[None, :]
             denom = g_sum + v_ind
             with np.errstate(invalid="ignore", divide="ignore"):
                 alpha = np.where(denom > 0, g_sum / denom, 0.0)
                 beta = np.where(denom > 0, v_ind / denom, 0.0)
-        elif self.weighting == "unit_free":
+        elif self.weighting == "constant":
             alpha = np.ones((na, nb))
             beta = v_ind
         else:
             raise ValueError(
-                f"unknown weighting {self.weighting!r} (expected 'unit_free' or 'paper')"
+                f"unknown weighting {self.weighting!r} (expected 'paper', 'unit_free' or 'constant')"
             )
-        alpha = np.where(both_j, alpha, 0.0) * (self.gesture_weight / self.gesture_scale_)
-        beta = beta * (self.verbal_weight / self.verbal_scale_)
+        alpha = np.where(both_j, alpha, 0.0) * cg
+        beta = beta * cv
         return gest, verbal, alpha, beta
 
     # ------------------------------------------------------------------ D_a
@@ -394,7 +457,10 @@ class ActionDistance:
     ) -> np.ndarray:
         """D_a for all pairs: ``(len(a), len(b))``, or the symmetric ``(len(a), len(a))`` matrix."""
         gest, verbal, alpha, beta = self.terms(a, b)
-        out = alpha * gest + beta * verbal
+        if self.combine == "max":
+            out = np.maximum(alpha * gest, beta * verbal)
+        else:
+            out = alpha * gest + beta * verbal
         if b is None:
             np.fill_diagonal(out, 0.0)
         return out
@@ -414,10 +480,13 @@ class ActionDistance:
             "gesture_weight": self.gesture_weight,
             "verbal_weight": self.verbal_weight,
             "weighting": self.weighting,
+            "term_scale": self.term_scale,
+            "dtw_normalization": self.dtw_normalization,
             "missing_phrase_distance": self.missing_phrase_distance,
             "rate_hz": self.rate_hz,
             "max_fit_pairs": self.max_fit_pairs,
             "random_state": self.random_state,
+            "combine": self.combine,
         }
 
     def to_dict(self) -> dict:
@@ -427,6 +496,9 @@ class ActionDistance:
             out["gesture_scale_"] = self.gesture_scale_
             out["verbal_scale_"] = self.verbal_scale_
             out["n_fit_actions_"] = self.n_fit_actions_
+            out["activity_scale_"] = self.activity_scale_
+            out["gesture_quantiles_"] = self.gesture_quantiles_.tolist()
+            out["verbal_quantiles_"] = self.verbal_quantiles_.tolist()
         return out
 
     @classmethod
@@ -437,7 +509,34 @@ class ActionDistance:
             out.gesture_scale_ = float(data["gesture_scale_"])
             out.verbal_scale_ = float(data["verbal_scale_"])
             out.n_fit_actions_ = int(data["n_fit_actions_"])
+            out.activity_scale_ = float(data.get("activity_scale_", 1.0))
+            out.gesture_quantiles_ = np.asarray(
+                data.get("gesture_quantiles_", _quantile_grid(np.zeros(0)))
+            )
+            out.verbal_quantiles_ = np.asarray(
+                data.get("verbal_quantiles_", _quantile_grid(np.zeros(0)))
+            )
         return out
+
+
+_LEVELS = np.linspace(0.0, 1.0, 513)
+
+
+def _quantile_grid(values: np.ndarray) -> np.ndarray:
+    """513 quantiles of a term over the fitted pairs (its empirical CDF, compactly)."""
+    v = values[np.isfinite(values)]
+    if len(v) == 0:
+        return np.linspace(0.0, 1.0, len(_LEVELS))
+    return np.quantile(v, _LEVELS)
+
+
+def _cdf(x: np.ndarray, grid: np.ndarray) -> np.ndarray:
+    """Empirical CDF from a quantile grid; ties resolved to the highest level (P(X <= x))."""
+    xp, idx = np.unique(grid[::-1], return_index=True)
+    fp = _LEVELS[::-1][idx]
+    if len(xp) == 1:
+        return (x >= xp[0]).astype(np.float64)
+    return np.interp(x, xp, fp)
 
 
 def _positive_median(values: np.ndarray) -> float:

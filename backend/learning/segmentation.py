@@ -487,3 +487,12 @@ def calibrate_sessions(
                     p_thr = max(cut, floor)
         out[sid] = SessionCalibration(thr, noise, rest, p_thr)
     return out
+
+
+def gesture_share(trace: SegmentationTrace, start_s: float, end_s: float) -> float:
+    """Share of the frames in ``[start_s, end_s)`` that the motion mask marks (moving or holding a
+    pose away from rest): a unit-free measure of how gestural an action is (0 without joints)."""
+    if len(trace.joints) == 0 or len(trace.motion_mask) == 0:
+        return 0.0
+    sel = (trace.times_s >= start_s) & (trace.times_s < end_s)
+    return float(trace.motion_mask[sel].mean()) if sel.any() else 0.0

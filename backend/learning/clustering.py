@@ -1,0 +1,426 @@
+"""Two-stage clustering of actions into behaviors and target skills (paper §IV-C 2-3).
+
+1. Per trial, hierarchical agglomerative clustering (HAC) of its actions by D_a gives the
+   trial's behavior set B_k.
+2. Behavior distance D_b(b1, b2): the mean D_a over all pairs of their actions. Behavior-set
+   distance D_B(B1, B2): the min-cost one-to-one assignment of behaviors (Hungarian
+   algorithm) on the D_b matrix, its cost divided by ``min(|B1|, |B2|)``. HAC of the trials by
+   D_B gives the target skills; very small skill clusters are pruned.
+3. All actions of a skill are re-clustered by HAC into the skill's final behaviors.
+
+Where to cut each dendrogram is chosen from the data (:func:`choose_cut`), per level:
+
+``"otsu"``
+    Otsu's threshold on the dendrogram's merge heights (the rule the ``paper`` preset uses for
+    the constants the paper leaves open).
+``"silhouette"``
+    the cut (number of clusters) with the highest mean silhouette on the distance matrix: the
+    partition whose members are closest to their own cluster relative to the next one. Used
+    by the default for skills and behaviors.
+``"threshold"``
+    an explicit height; ``"n_clusters"``: an explicit count.
+
+Default refinements of D_B (``discriminative=True``): a behavior that nearly every trial
+shares (verbal praise: every skill ends with it) says nothing about which skill a trial
+teaches, yet in the plain D_B it matches across skills as well as within them and drowns the
+S^D. Each behavior is weighted by an inverse trial frequency, ``w_b = log(K / n_b)`` with
+``n_b`` the number of trials holding a behavior within the same-behavior threshold of ``b``
+(the stage-1 cut), and D_B becomes the weighted mean of the matched pairs' D_b.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.cluster.hierarchy import fcluster, linkage
+from scipy.optimize import linear_sum_assignment
+from scipy.spatial.distance import squareform
+from sklearn.metrics import silhouette_score
+
+from backend.learning.segmentation import otsu_threshold
+
+
+def linkage_tree(distances: np.ndarray, *, method: str = "average") -> np.ndarray:
+    """The scipy linkage matrix of HAC on a square distance matrix (``(n - 1, 4)``; empty if n < 2)."""
+    n = len(distances)
+    if n < 2:
+        return np.zeros((0, 4))
+    d = np.asarray(distances, dtype=np.float64)
+    d = 0.5 * (d + d.T)
+    np.fill_diagonal(d, 0.0)
+    return linkage(squareform(np.maximum(d, 0.0), checks=False), method=method)
+
+
+def labels_at(
+    tree: np.ndarray, n: int, *, threshold: float | None = None, n_clusters: int | None = None
+) -> np.ndarray:
+    """Cluster labels ``0..k-1`` from a linkage tree cut at a height or into a number of clusters."""
+    if n == 0:
+        return np.zeros(0, dtype=np.int64)
+    if n == 1:
+        return np.zeros(1, dtype=np.int64)
+    if n_clusters is not None:
+        raw = fcluster(tree, t=max(1, min(n_clusters, n)), criterion="maxclust")
+    else:
+        raw = fcluster(tree, t=float(threshold), criterion="distance")
+    _, out = np.unique(raw, return_inverse=True)
+    return out.astype(np.int64)
+
+
+def silhouette_cut(
+    distances: np.ndarray, tree: np.ndarray, *, max_clusters: int | None = None
+) -> tuple[int, float]:
+    """The number of clusters (2..max) whose HAC cut has the highest mean silhouette, and that score.
+
+    Returns ``(1, 0.0)`` when no cut into two or more clusters has a positive silhouette (a
+    single cluster explains the data best).
+    """
+    n = len(distances)
+    if n < 3:
+        return 1, 0.0
+    hi = min(n - 1, max_clusters or n - 1)
+    best_k, best_s = 1, 0.0
+    d = 0.5 * (distances + distances.T)
+    np.fill_diagonal(d, 0.0)
+    for k in range(2, hi + 1):
+        lab = labels_at(tree, n, n_clusters=k)
+        if len(np.unique(lab)) < 2:
+            continue
+        s = float(silhouette_score(d, lab, metric="precomputed"))
+        if s > best_s:
+            best_k, best_s = k, s
+    return best_k, best_s
+
+
+def choose_cut(
+    distances: np.ndarray,
+    tree: np.ndarray,
+    *,
+    rule: str,
+    threshold: float | None = None,
+    n_clusters: int | None = None,
+    max_clusters: int | None = None,
+) -> np.ndarray:
+    """Cluster labels for one dendrogram by ``rule`` (see the module docstring)."""
+    n = len(distances)
+    if n < 2:
+        return np.zeros(n, dtype=np.int64)
+    if rule == "n_clusters":
+        return labels_at(tree, n, n_clusters=int(n_clusters or 1))
+    if rule == "threshold":
+        return labels_at(tree, n, threshold=float(threshold))
+    if rule == "otsu":
+        return labels_at(tree, n, threshold=otsu_threshold(tree[:, 2]) if len(tree) > 1 else np.inf)
+    if rule == "silhouette":
+        k, _ = silhouette_cut(distances, tree, max_clusters=max_clusters)
+        return labels_at(tree, n, n_clusters=k)
+    raise ValueError(f"unknown cut rule {rule!r} (otsu, silhouette, threshold, n_clusters)")
+
+
+def shared_neighbor_distances(
+    distances: np.ndarray, *, n_neighbors: int | None = None
+) -> np.ndarray:
+    """Shared-nearest-neighbour distance: ``1 - |kNN(i) & kNN(j)| / k`` (Jarvis & Patrick, 1973).
+
+    Two items are close when their neighbourhoods overlap, whatever the local density: a
+    class whose members vary a lot (praise wording, a gesture done three ways) stays one
+    cluster as long as its members are each other's neighbours. ``k`` defaults to
+    ``round(sqrt(n))``, the usual rule for neighbourhood sizes.
+    """
+    n = len(distances)
+    if n < 3:
+        return np.asarray(distances, dtype=np.float64).copy()
+    k = n_neighbors or max(2, round(np.sqrt(n)))
+    k = min(k, n - 1)
+    d = np.asarray(distances, dtype=np.float64).copy()
+    np.fill_diagonal(d, -np.inf)  # each item is its own first neighbour
+    nearest = np.argsort(d, axis=1, kind="stable")[:, : k + 1]
+    member = np.zeros((n, n))
+    np.put_along_axis(member, nearest, 1.0, axis=1)
+    out = 1.0 - (member @ member.T) / (k + 1)
+    np.fill_diagonal(out, 0.0)
+    return out
+
+
+def behavior_distance(distances: np.ndarray, members_a: np.ndarray, members_b: np.ndarray) -> float:
+    """D_b: the mean D_a over all pairs of actions of two behaviors."""
+    return float(distances[np.ix_(members_a, members_b)].mean())
+
+
+def behavior_set_distance(
+    behavior_distances: np.ndarray,
+    *,
+    weights_a: np.ndarray | None = None,
+    weights_b: np.ndarray | None = None,
+) -> float:
+    """D_B: Hungarian min-cost assignment on the ``(|B1|, |B2|)`` D_b matrix over ``min(|B1|, |B2|)``.
+
+    With weights, the matched pairs' D_b are averaged with weight ``(w_a + w_b) / 2`` instead
+    (the assignment itself stays the min-cost one); zero total weight falls back to the mean.
+    """
+    if behavior_distances.size == 0:
+        return 0.0
+    rows, cols = linear_sum_assignment(behavior_distances)
+    cost = behavior_distances[rows, cols]
+    if weights_a is None or weights_b is None:
+        return float(cost.sum() / min(behavior_distances.shape))
+    w = 0.5 * (weights_a[rows] + weights_b[cols])
+    if w.sum() <= 0:
+        return float(cost.mean())
+    return float((w * cost).sum() / w.sum())
+
+
+@dataclass
+class TrialBehaviors:
+    """Stage-1 result of one trial: its actions (global indices) grouped into behaviors."""
+
+    actions: np.ndarray
+    labels: np.ndarray
+
+    def behaviors(self) -> list[np.ndarray]:
+        return [self.actions[self.labels == k] for k in range(int(self.labels.max(initial=-1)) + 1)]
+
+
+class TwoStageClustering:
+    """Actions -> behaviors per trial -> target skills -> final behaviors per skill.
+
+    Parameters
+    ----------
+    linkage:
+        HAC linkage for all three levels (``"average"``: D_b of the paper is itself an average).
+    action_cut, skill_cut, behavior_cut:
+        Cut rules (:func:`choose_cut`) for stage 1, the skill dendrogram and stage 3.
+    action_threshold, skill_threshold, behavior_threshold:
+        Heights for ``"threshold"`` rules (units of D_a / D_B).
+    n_skills:
+        Number of skills for ``skill_cut="n_clusters"``.
+    discriminative:
+        Weight behaviors by inverse trial frequency in D_B (see the module docstring).
+    min_skill_trials:
+        Skill clusters with fewer trials are pruned (their actions get ``PRUNED``).
+    max_behaviors_per_skill:
+        Upper bound of the silhouette search in stage 3.
+
+    Fitted attributes
+    -----------------
+    same_behavior_threshold_:
+        The stage-1 cut height in D_a units (shared by all trials).
+    trial_behaviors_:
+        Per trial, its stage-1 behavior set.
+    behavior_weights_:
+        Per trial, the IDF weight of each stage-1 behavior (ones when not discriminative).
+    skill_distances_:
+        ``(K, K)`` D_B between trials.
+    trial_skill_:
+        Skill id per trial (``-1`` pruned), ids ``0..S-1`` by decreasing size.
+    skill_of_action_, behavior_of_action_:
+        Per action (``-1`` pruned); behavior ids are global.
+    """
+
+    def __init__(
+        self,
+        *,
+        linkage: str = "average",
+        action_cut: str = "otsu",
+        skill_cut: str = "silhouette",
+        behavior_cut: str = "silhouette",
+        action_threshold: float | None = None,
+        skill_threshold: float | None = None,
+        behavior_threshold: float | None = None,
+        n_skills: int | None = None,
+        discriminative: bool = True,
+        min_skill_trials: int = 2,
+        max_behaviors_per_skill: int = 12,
+        skill_graph: str = "none",
+        behavior_graph: str = "none",
+        opening_weight: float | None = None,
+    ) -> None:
+        self.opening_weight = opening_weight
+        self.skill_graph = skill_graph
+        self.behavior_graph = behavior_graph
+        self.linkage = linkage
+        self.action_cut = action_cut
+        self.skill_cut = skill_cut
+        self.behavior_cut = behavior_cut
+        self.action_threshold = action_threshold
+        self.skill_threshold = skill_threshold
+        self.behavior_threshold = behavior_threshold
+        self.n_skills = n_skills
+        self.discriminative = discriminative
+        self.min_skill_trials = min_skill_trials
+        self.max_behaviors_per_skill = max_behaviors_per_skill
+
+    # ------------------------------------------------------------------ stage 1
+
+    def _stage1_threshold(self, distances: np.ndarray, trials: Sequence[np.ndarray]) -> float:
+        if self.action_cut == "threshold":
+            return float(self.action_threshold)
+        heights = []
+        for idx in trials:
+            if len(idx) >= 2:
+                heights.append(linkage_tree(distances[np.ix_(idx, idx)], method=self.linkage)[:, 2])
+        if not heights:
+            return 0.0
+        h = np.concatenate(heights)
+        if self.action_cut == "otsu":
+            # Trials hold two to six actions: one dendrogram each is too small to cut on its
+            # own, so one threshold is fitted on the merge heights of all of them.
+            return otsu_threshold(h) if len(h) > 1 else float(h[0])
+        if self.action_cut == "log_otsu":
+            pos = h[h > 0]
+            return float(np.exp(otsu_threshold(np.log(pos)))) if len(pos) > 1 else float(h.max())
+        raise ValueError(
+            f"stage-1 cut must be otsu, log_otsu or threshold, got {self.action_cut!r}"
+        )
+
+    # ------------------------------------------------------------------ fit
+
+    def fit(self, distances: np.ndarray, trial_of_action: Sequence[int]) -> TwoStageClustering:
+        """Cluster actions given their ``(n, n)`` D_a matrix and the trial index (0..K-1) of each."""
+        d = np.asarray(distances, dtype=np.float64)
+        trial_of_action = np.asarray(trial_of_action, dtype=np.int64)
+        n = len(d)
+        k_trials = int(trial_of_action.max(initial=-1)) + 1
+        trials = [np.flatnonzero(trial_of_action == k) for k in range(k_trials)]
+
+        # Stage 1: behaviors per trial.
+        tau = self._stage1_threshold(d, trials)
+        self.same_behavior_threshold_ = tau
+        tb: list[TrialBehaviors] = []
+        for idx in trials:
+            if len(idx) < 2:
+                tb.append(TrialBehaviors(idx, np.zeros(len(idx), dtype=np.int64)))
+                continue
+            tree = linkage_tree(d[np.ix_(idx, idx)], method=self.linkage)
+            tb.append(TrialBehaviors(idx, labels_at(tree, len(idx), threshold=tau)))
+        self.trial_behaviors_ = tb
+
+        # D_b between all stage-1 behaviors, then D_B between trials.
+        beh = [b for t in tb for b in t.behaviors()]
+        owner = np.array([k for k, t in enumerate(tb) for _ in t.behaviors()], dtype=np.int64)
+        n_b = len(beh)
+        db = np.zeros((n_b, n_b))
+        if n_b:
+            # Mean over member pairs via a membership matrix: M D M^T / (|a| |b|).
+            m = np.zeros((n_b, n))
+            for i, b in enumerate(beh):
+                m[i, b] = 1.0 / len(b)
+            db = m @ d @ m.T
+        weights = np.ones(n_b)
+        if self.discriminative and n_b and k_trials > 1:
+            present = np.zeros((n_b, k_trials), dtype=bool)
+            close = db <= tau
+            for k in range(k_trials):
+                present[:, k] = close[:, owner == k].any(axis=1)
+            n_with = np.maximum(present.sum(axis=1), 1)
+            weights = np.log(k_trials / n_with)
+        if self.opening_weight is not None and n_b:
+            # DTT: a trial opens with its S^D, which names the skill; consequences (praise,
+            # rewards) are shared by all skills. The behavior holding the trial's first
+            # action weighs opening_weight times the others in D_B.
+            first = {k: int(idx.min()) for k, idx in enumerate(trials) if len(idx)}
+            opening = np.array(
+                [first.get(int(owner[i]), -1) in set(b.tolist()) for i, b in enumerate(beh)]
+            )
+            base = weights if self.discriminative else np.ones(n_b)
+            weights = np.where(
+                opening, self.opening_weight * np.maximum(base.max(initial=1.0), 1e-9), base
+            )
+        self.behavior_weights_ = [weights[owner == k] for k in range(k_trials)]
+        offsets = np.zeros(k_trials + 1, dtype=np.int64)
+        np.cumsum([len(t.behaviors()) for t in tb], out=offsets[1:])
+        dB = np.zeros((k_trials, k_trials))
+        for a in range(k_trials):
+            ra = slice(offsets[a], offsets[a + 1])
+            for b in range(a + 1, k_trials):
+                rb = slice(offsets[b], offsets[b + 1])
+                block = db[ra, rb]
+                if block.size == 0:
+                    v = (
+                        0.0
+                        if offsets[a + 1] == offsets[a] and offsets[b + 1] == offsets[b]
+                        else np.inf
+                    )
+                else:
+                    weighted = self.discriminative or self.opening_weight is not None
+                    w = (weights[ra], weights[rb]) if weighted else (None, None)
+                    v = behavior_set_distance(block, weights_a=w[0], weights_b=w[1])
+                dB[a, b] = dB[b, a] = v
+        finite = np.isfinite(dB)
+        if not finite.all():
+            # A trial without actions is as far as the farthest pair (it will be pruned).
+            dB[~finite] = dB[finite].max(initial=1.0) * 2 + 1.0
+        self.skill_distances_ = dB
+
+        # Stage 2: skills.
+        with_actions = np.array([len(t.actions) > 0 for t in tb], dtype=bool)
+        skill = np.full(k_trials, -1, dtype=np.int64)
+        live = np.flatnonzero(with_actions)
+        if len(live) == 1:
+            skill[live] = 0
+        elif len(live) > 1:
+            sub = dB[np.ix_(live, live)]
+            if self.skill_graph == "snn":
+                sub = shared_neighbor_distances(sub)
+            tree = linkage_tree(sub, method=self.linkage)
+            lab = choose_cut(
+                sub,
+                tree,
+                rule=self.skill_cut,
+                threshold=self.skill_threshold,
+                n_clusters=self.n_skills,
+                max_clusters=max(2, len(live) // 2),
+            )
+            skill[live] = lab
+        skill = _prune_and_relabel(skill, self.min_skill_trials)
+        self.trial_skill_ = skill
+
+        # Stage 3: re-cluster each skill's actions into its behaviors.
+        skill_of_action = np.full(n, -1, dtype=np.int64)
+        behavior_of_action = np.full(n, -1, dtype=np.int64)
+        next_id = 0
+        for s in range(int(skill.max(initial=-1)) + 1):
+            idx = np.concatenate([trials[k] for k in np.flatnonzero(skill == s)])
+            idx.sort()
+            skill_of_action[idx] = s
+            sub = d[np.ix_(idx, idx)]
+            if self.behavior_graph == "snn":
+                sub = shared_neighbor_distances(sub)
+            tree = linkage_tree(sub, method=self.linkage)
+            if self.behavior_cut == "stage1":
+                lab = (
+                    labels_at(tree, len(idx), threshold=tau)
+                    if len(idx) > 1
+                    else np.zeros(len(idx), np.int64)
+                )
+            else:
+                lab = choose_cut(
+                    sub,
+                    tree,
+                    rule=self.behavior_cut,
+                    threshold=self.behavior_threshold,
+                    max_clusters=self.max_behaviors_per_skill,
+                )
+            behavior_of_action[idx] = lab + next_id
+            next_id += int(lab.max(initial=-1)) + 1
+        self.skill_of_action_ = skill_of_action
+        self.behavior_of_action_ = behavior_of_action
+        return self
+
+
+def _prune_and_relabel(labels: np.ndarray, min_size: int) -> np.ndarray:
+    """Drop clusters smaller than ``min_size`` (label -1) and renumber the rest by decreasing size."""
+    out = np.full_like(labels, -1)
+    ids, counts = np.unique(labels[labels >= 0], return_counts=True)
+    order = [
+        i
+        for c, i in sorted(
+            zip(counts.tolist(), ids.tolist(), strict=True), key=lambda p: (-p[0], p[1])
+        )
+        if c >= min_size
+    ]
+    for new, old in enumerate(order):
+        out[labels == old] = new
+    return out

@@ -1,0 +1,384 @@
+"""``learn_behavior_model``: trials in, a :class:`BehaviorModel` out (paper §IV-B and §IV-C).
+
+Segmentation (:mod:`~backend.learning.segmentation`) -> phrase embeddings
+(:mod:`~backend.learning.embedding`) -> the action distance D_a of eq. 3-4
+(:mod:`~backend.learning.distance`) -> two-stage clustering (:mod:`~backend.learning.clustering`).
+Pure computation: the CLI and the REST job call this function and store what it returns.
+
+Two presets (:data:`PRESETS`); any field of :class:`LearningParams` overrides its preset:
+
+``paper``
+    the method as written, its open constants set by common rules: Otsu threshold on the
+    gestural activity, eq. 4 as published (G a speed in the joints' units, V a count), c and d
+    by unit-median scaling, a missing phrase compared as the zero vector, plain D_B, every
+    dendrogram cut at the Otsu threshold of its merge heights, one-phrase-per-action splitting
+    of recogniser fragments.
+``default``
+    the same pipeline with what breaks in the paper's method fixed: held poses count as
+    activity (posture away from the session's rest, not only speed), recogniser fragments
+    of one utterance are merged, short silent motions (fidgets) are not actions, D_a is
+    unit-free (each term in units of its median, constant weights, so a slow held pose keeps
+    its gesture weight and millimetres give the same model as metres), joints are taken
+    relative to the session's rest posture in units of the demonstrator's forearm, D_B weighs
+    behaviors by inverse trial frequency (praise, shared by all skills, no longer drowns the
+    S^D), and the skill and behavior dendrograms are each cut where the silhouette is highest.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field, fields
+from typing import Any
+
+import numpy as np
+
+from backend.learning.clustering import TwoStageClustering
+from backend.learning.distance import ActionDistance
+from backend.learning.embedding import PhraseEmbedder
+from backend.learning.recordings import PRUNED, Action, BehaviorModel, TrialRecording
+from backend.learning.segmentation import (
+    SegmentationParams,
+    actions_from_trace,
+    calibrate_sessions,
+    gesture_share,
+    trace_trial,
+)
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "default": {
+        # segmentation
+        "smooth_window_s": 0.35,
+        "smooth_polyorder": 2,
+        "activity_threshold": None,
+        "threshold_rule": "log_otsu",
+        "noise_factor": 4.0,
+        "gap_s": 0.4,
+        "min_gesture_s": 0.3,
+        "min_action_s": 0.2,
+        "use_posture": True,
+        "posture_threshold": None,
+        "phrase_merge_gap_s": 0.25,
+        "min_silent_action_s": 1.0,
+        # action distance
+        "weighting": "unit_free",
+        "term_scale": "quantile",
+        "dtw_normalization": "sum",
+        "gesture_weight": 1.0,
+        "verbal_weight": 1.0,
+        "missing_phrase_distance": math.sqrt(2.0),
+        "normalize_body": True,
+        "combine": "sum",
+        # clustering
+        "linkage": "average",
+        "action_cut": "log_otsu",
+        "skill_cut": "silhouette",
+        "behavior_cut": "silhouette",
+        "action_threshold": None,
+        "skill_threshold": None,
+        "behavior_threshold": None,
+        "n_skills": None,
+        "discriminative": False,
+        "min_skill_trials": 2,
+        "max_behaviors_per_skill": 12,
+        "skill_graph": "snn",
+        "behavior_graph": "none",
+        "opening_weight": 3.0,
+    },
+}
+PRESETS["paper"] = {
+    **PRESETS["default"],
+    "threshold_rule": "otsu",
+    "use_posture": False,
+    "phrase_merge_gap_s": 0.0,
+    "min_silent_action_s": 0.0,
+    "weighting": "paper",
+    "term_scale": "median",
+    "dtw_normalization": "min",
+    "missing_phrase_distance": 1.0,
+    "normalize_body": False,
+    "action_cut": "otsu",
+    "skill_cut": "otsu",
+    "behavior_cut": "otsu",
+    "discriminative": False,
+    "skill_graph": "none",
+    "opening_weight": 1.0,
+}
+
+
+@dataclass
+class LearningParams:
+    """Every knob of learning. Fields left ``None`` take the value of ``preset``.
+
+    Segmentation: see :class:`~backend.learning.segmentation.SegmentationParams` (seconds,
+    joint units per second). Distance: see :class:`~backend.learning.distance.ActionDistance`;
+    ``normalize_body`` expresses each session's joints relative to its rest posture in units
+    of its forearm length. Clustering: see
+    :class:`~backend.learning.clustering.TwoStageClustering`.
+    """
+
+    preset: str = "default"
+    smooth_window_s: float | None = None
+    smooth_polyorder: int | None = None
+    activity_threshold: float | None = None
+    threshold_rule: str | None = None
+    noise_factor: float | None = None
+    gap_s: float | None = None
+    min_gesture_s: float | None = None
+    min_action_s: float | None = None
+    use_posture: bool | None = None
+    posture_threshold: float | None = None
+    phrase_merge_gap_s: float | None = None
+    min_silent_action_s: float | None = None
+    weighting: str | None = None
+    term_scale: str | None = None
+    dtw_normalization: str | None = None
+    gesture_weight: float | None = None
+    verbal_weight: float | None = None
+    missing_phrase_distance: float | None = None
+    normalize_body: bool | None = None
+    combine: str | None = None
+    linkage: str | None = None
+    action_cut: str | None = None
+    skill_cut: str | None = None
+    behavior_cut: str | None = None
+    action_threshold: float | None = None
+    skill_threshold: float | None = None
+    behavior_threshold: float | None = None
+    n_skills: int | None = None
+    discriminative: bool | None = None
+    min_skill_trials: int | None = None
+    max_behaviors_per_skill: int | None = None
+    skill_graph: str | None = None
+    behavior_graph: str | None = None
+    opening_weight: float | None = None
+    random_state: int = 0
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.preset not in PRESETS:
+            raise ValueError(f"unknown preset {self.preset!r}; known: {', '.join(PRESETS)}")
+        for key, value in PRESETS[self.preset].items():
+            if getattr(self, key) is None:
+                setattr(self, key, value)
+
+    def to_dict(self) -> dict[str, Any]:
+        """All resolved values, JSON-ready."""
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> LearningParams:
+        known = {f.name for f in fields(cls)}
+        unknown = set(data) - known
+        if unknown:
+            raise ValueError(f"unknown learning parameters: {', '.join(sorted(unknown))}")
+        return cls(**data)
+
+    def segmentation(self) -> SegmentationParams:
+        names = {f.name for f in fields(SegmentationParams)}
+        return SegmentationParams(**{k: getattr(self, k) for k in names})
+
+    def action_distance(self) -> ActionDistance:
+        return ActionDistance(
+            gesture_weight=self.gesture_weight,
+            verbal_weight=self.verbal_weight,
+            weighting=self.weighting,
+            term_scale=self.term_scale,
+            dtw_normalization=self.dtw_normalization,
+            missing_phrase_distance=self.missing_phrase_distance,
+            random_state=self.random_state,
+            combine=self.combine,
+        )
+
+    def clustering(self) -> TwoStageClustering:
+        return TwoStageClustering(
+            linkage=self.linkage,
+            action_cut=self.action_cut,
+            skill_cut=self.skill_cut,
+            behavior_cut=self.behavior_cut,
+            action_threshold=self.action_threshold,
+            skill_threshold=self.skill_threshold,
+            behavior_threshold=self.behavior_threshold,
+            n_skills=self.n_skills,
+            discriminative=self.discriminative,
+            min_skill_trials=self.min_skill_trials,
+            max_behaviors_per_skill=self.max_behaviors_per_skill,
+            skill_graph=self.skill_graph,
+            behavior_graph=self.behavior_graph,
+            opening_weight=self.opening_weight,
+        )
+
+
+@dataclass
+class LearningResult:
+    """What :func:`learn_behavior_model` returns.
+
+    ``model.params`` holds the resolved parameters, the fitted constants (segmentation
+    thresholds per session, D_a scales, cut heights) and the sessions learned from.
+    ``warnings`` has one line per problematic trial, naming it. ``timing_s`` has the keys
+    ``segment``, ``embed``, ``distances``, ``clustering`` and ``total`` (seconds).
+    """
+
+    model: BehaviorModel
+    warnings: list[str]
+    timing_s: dict[str, float]
+    distance: ActionDistance
+    distances: np.ndarray | None = None
+    clustering: TwoStageClustering | None = None
+
+
+def body_frame(
+    actions: Sequence[Action], trials: Sequence[TrialRecording], rest: dict[str, np.ndarray | None]
+) -> dict[str, tuple[np.ndarray, float]]:
+    """Per session: (rest posture, forearm length) to express joints in the demonstrator's units.
+
+    The forearm (hand-elbow distance, median over frames and both arms) is a rigid segment, so
+    its tracked length is a robust body scale; the rest posture comes from the segmentation's
+    session calibration (median still posture), else the session's median posture.
+    """
+    frames: dict[str, list[np.ndarray]] = {}
+    for a in actions:
+        if len(a.joints):
+            frames.setdefault(a.session_id, []).append(a.joints)
+    out = {}
+    for sid, chunks in frames.items():
+        j = np.concatenate(chunks)
+        fore = np.median(
+            np.concatenate(
+                [
+                    np.linalg.norm(j[:, 0:3] - j[:, 3:6], axis=1),
+                    np.linalg.norm(j[:, 6:9] - j[:, 9:12], axis=1),
+                ]
+            )
+        )
+        r = rest.get(sid)
+        out[sid] = (np.median(j, axis=0) if r is None else r, float(fore) if fore > 0 else 1.0)
+    return out
+
+
+def learn_behavior_model(
+    trials: Sequence[TrialRecording],
+    *,
+    params: LearningParams | None = None,
+    embedder: PhraseEmbedder | None = None,
+    progress: Callable[[str, float], None] | None = None,
+) -> LearningResult:
+    """Learn skills and behaviors from trials (annotations are never seen).
+
+    ``progress(stage, fraction)`` is called with stages ``segment``, ``embed``, ``distances``,
+    ``clustering`` and fractions in [0, 1] (1.0 at the end of each stage).
+    """
+    params = params or LearningParams()
+    embedder = embedder or PhraseEmbedder()
+    report = progress or (lambda stage, frac: None)
+    timing: dict[str, float] = {}
+    warnings: list[str] = []
+    t_start = time.perf_counter()
+
+    # Segmentation, with thresholds calibrated per session.
+    t0 = time.perf_counter()
+    seg_params = params.segmentation()
+    calib = calibrate_sessions(trials, params=seg_params)
+    actions: list[Action] = []
+    trial_of_action: list[int] = []
+    shares: list[float] = []
+    for k, trial in enumerate(trials):
+        trace = trace_trial(trial, params=seg_params, calibration=calib.get(trial.session_id))
+        acts = actions_from_trace(trial, trace)
+        shares.extend(gesture_share(trace, a.start_s, a.end_s) for a in acts)
+        warnings.extend(trace.warnings)
+        if len(acts) == 1:
+            warnings.append(f"trial {trial.session_id}#{trial.trial_index}: only one action found")
+        actions.extend(acts)
+        trial_of_action.extend([k] * len(acts))
+        if k % 16 == 0 or k == len(trials) - 1:
+            report("segment", (k + 1) / max(len(trials), 1))
+    report("segment", 1.0)
+    timing["segment"] = time.perf_counter() - t0
+
+    # Phrase embeddings, cached by text.
+    t0 = time.perf_counter()
+    texts = sorted({a.phrase for a in actions if a.phrase})
+    table = dict(zip(texts, embedder.embed(texts), strict=True)) if texts else {}
+    embeddings = [table[a.phrase] if a.phrase else None for a in actions]
+    report("embed", 1.0)
+    timing["embed"] = time.perf_counter() - t0
+
+    # D_a between all actions.
+    t0 = time.perf_counter()
+    frames = {sid: c.rest_posture for sid, c in calib.items()}
+    scale = body_frame(actions, trials, frames) if params.normalize_body else {}
+    joints = []
+    for a in actions:
+        if params.normalize_body and len(a.joints) and a.session_id in scale:
+            rest, fore = scale[a.session_id]
+            joints.append((a.joints - rest) / fore)
+        else:
+            joints.append(a.joints)
+    metric = params.action_distance()
+    report("distances", 0.0)
+    if actions:
+        packed = metric.prepare(
+            joints, embeddings, gesture_share=shares if params.weighting == "unit_free" else None
+        )
+        metric.fit(packed)
+        distances = metric.pairwise(packed)
+    else:
+        metric.gesture_scale_, metric.verbal_scale_, metric.n_fit_actions_ = 1.0, 1.0, 0
+        distances = np.zeros((0, 0))
+    report("distances", 1.0)
+    timing["distances"] = time.perf_counter() - t0
+
+    # Two-stage clustering.
+    t0 = time.perf_counter()
+    clus = params.clustering()
+    clus.fit(
+        distances, np.asarray(trial_of_action, dtype=np.int64) if actions else np.zeros(0, np.int64)
+    )
+    report("clustering", 1.0)
+    timing["clustering"] = time.perf_counter() - t0
+
+    trial_skill: dict[tuple[str, int], int] = {}
+    k_clustered = len(clus.trial_skill_)
+    for k, trial in enumerate(trials):
+        s = int(clus.trial_skill_[k]) if k < k_clustered else PRUNED
+        trial_skill[trial.key] = s if s >= 0 else PRUNED
+        if s < 0 and any(t == k for t in trial_of_action):
+            warnings.append(
+                f"trial {trial.session_id}#{trial.trial_index}: its skill cluster was too small and was pruned"
+            )
+    skill_of_action = np.where(clus.skill_of_action_ >= 0, clus.skill_of_action_, PRUNED)
+    behavior_of_action = np.where(clus.behavior_of_action_ >= 0, clus.behavior_of_action_, PRUNED)
+
+    timing["total"] = time.perf_counter() - t_start
+    model = BehaviorModel(
+        actions=actions,
+        skill_of_action=skill_of_action,
+        behavior_of_action=behavior_of_action,
+        trial_skill=trial_skill,
+        params={
+            "learning": params.to_dict(),
+            "distance": metric.to_dict(),
+            "segmentation": {
+                sid: {
+                    "activity_threshold": _finite(c.activity_threshold),
+                    "posture_threshold": None
+                    if c.posture_threshold is None
+                    else _finite(c.posture_threshold),
+                }
+                for sid, c in calib.items()
+            },
+            "body_frame": {
+                sid: {"rest": r.tolist(), "forearm": f} for sid, (r, f) in scale.items()
+            },
+            "same_behavior_threshold": _finite(clus.same_behavior_threshold_),
+            "sessions": sorted({t.session_id for t in trials}),
+            "n_trials": len(trials),
+        },
+    )
+    return LearningResult(model, warnings, timing, metric, distances, clus)
+
+
+def _finite(x: float) -> float | None:
+    return float(x) if np.isfinite(x) else None
