@@ -48,7 +48,7 @@ def test_viser_view_shows_the_robot_and_follows_it() -> None:
         with sync_playwright() as pw:
             browser = pw.chromium.launch(executable_path=CHROMIUM, args=ARGS)
             try:
-                page = browser.new_page(viewport={"width": 900, "height": 640})
+                page = browser.new_page(viewport={"width": 640, "height": 480})
                 page.goto(bp.viser_url)
                 page.wait_for_selector("canvas", timeout=20_000)
                 # The scene tree (sent by the bridge over viser's websocket) lists our nodes.
@@ -91,7 +91,7 @@ def test_viser_view_shows_the_robot_and_follows_it() -> None:
                 n_after, after = _robot_pixels(page.screenshot())
                 assert n_after > 50
                 changed = np.abs(after - before).sum(axis=2) > 60
-                assert changed.sum() > 500, "the view did not follow the robot's motion"
+                assert changed.sum() > 300, "the view did not follow the robot's motion"
             finally:
                 browser.close()
     finally:

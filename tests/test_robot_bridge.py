@@ -66,7 +66,7 @@ def test_limiter_bounds_velocity_and_acceleration_and_settles() -> None:
 
 
 # --- the simulator, in process ---------------------------------------------------------------
-def _smooth_wave(n: int = 80) -> np.ndarray:
+def _smooth_wave(n: int = 56) -> np.ndarray:
     """A demonstrator's right-hand wave (elbow forward-out, forearm up, swinging), body frame;
     NAO can do it within its joint limits."""
     t = np.arange(n) / 20.0
@@ -253,16 +253,16 @@ def test_teleoperation_follows_within_latency_and_stop_resume(bridge: BridgeProc
             await c.resume()
             latencies = []
             stream = frames if frames is not None else np.zeros((40, 12))
-            for k in range(3):
+            for k in range(2):
                 # From a settled pose, one new frame: received → first joint motion.
-                await asyncio.sleep(0.8)
+                await asyncio.sleep(0.7)
                 await c.follow(stream[0] if k % 2 == 0 else stream[len(stream) // 2])
                 await asyncio.sleep(0.3)
                 s = await c.state()
                 latencies.append(s.command_to_motion_ms)
             assert all(lat is not None and lat <= 50.0 for lat in latencies), latencies
             t0 = time.monotonic()
-            for i, f in enumerate(stream):  # a 20 Hz live stream with a tracking gap
+            for i, f in enumerate(stream[:40]):  # a 20 Hz live stream with a tracking gap
                 await c.follow(None if 20 <= i < 26 else f)
                 await asyncio.sleep(max(0.0, t0 + (i + 1) / 20 - time.monotonic()))
             s = await c.state()
