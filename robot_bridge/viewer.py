@@ -55,9 +55,12 @@ class SceneView:
         )
         names = list(self.urdf.get_actuated_joint_names())
         self._cfg_index = np.array([kin.JOINT_NAMES.index(n) for n in names])
-        self._speech = scene.add_label(
-            "/nao/speech", "", position=(0.0, 0.0, 0.32), visible=False, anchor="bottom-center",
-            font_screen_scale=1.4,
+        # The bubble is a fresh label per utterance (re-texting a hidden label does not
+        # re-render in viser's client), removed when the utterance ends.
+        self._speech: viser.LabelHandle | None = None
+        self._name = scene.add_label(
+            "/nao/name", f"NAO ({getattr(robot, 'kind', 'robot')})", position=(0.0, 0.0, -0.36),
+            anchor="top-center", font_screen_scale=0.8,
         )  # fmt: skip
         self._participant_origin = np.array([participant_distance_m, 0.0, kin.TORSO_HEIGHT_M])
         self._participant_scale = participant_scale
@@ -78,14 +81,26 @@ class SceneView:
         self._thread.start()
 
     def _on_event(self, event: RobotEvent) -> None:
-        if event.kind == "speech":
-            if event.data.get("state") == "start":
-                self._speech.text = f"“{event.data.get('text', '')}”"
-                self._speech.visible = True
-            else:
-                self._speech.visible = False
-        elif event.kind == "stopped":
-            self._speech.visible = False
+        if event.kind == "speech" and event.data.get("state") == "start":
+            self.show_speech(str(event.data.get("text", "")))
+        elif event.kind in ("speech", "stopped"):
+            self.show_speech(None)
+
+    @property
+    def speech_text(self) -> str | None:
+        """The bubble's text, None when no bubble is shown."""
+        return self._speech.text if self._speech is not None else None
+
+    def show_speech(self, text: str | None) -> None:
+        with self._lock:
+            if self._speech is not None:
+                self._speech.remove()
+                self._speech = None
+            if text:
+                self._speech = self.server.scene.add_label(
+                    "/nao/speech", f"“{text}”", position=(0.0, 0.0, 0.32), anchor="bottom-center",
+                    font_screen_scale=1.4,
+                )  # fmt: skip
 
     def show_participant(self, frame: np.ndarray) -> None:
         """Draw one 12-channel participant frame (NaN arms are hidden)."""
