@@ -102,17 +102,16 @@ def estimate_body_scale(frames: np.ndarray, *, min_frames: int = 5) -> BodyScale
     prior = _HALF_SHOULDER_PER_FOREARM * forearm_m
     candidates = np.linspace(0.3, 0.9, 61) * forearm_m
 
-    def spread(a: float) -> float:
-        total = 0.0
-        for side, e in elbows.items():
-            if len(e) < 2:
-                continue
-            length = np.linalg.norm(e - np.array([side * a, 0.0, 0.0]), axis=1)
-            med = float(np.median(length))
-            total += float(np.median(np.abs(length - med))) / max(med, 1e-6)
-        return total
-
-    costs = np.array([spread(a) + 0.02 * ((a - prior) / prior) ** 2 for a in candidates])
+    # Relative spread (MAD / median) of the shoulder-to-elbow distance for every candidate at
+    # once: (candidates, frames) per side.
+    costs = 0.02 * ((candidates - prior) / prior) ** 2
+    for side, e in elbows.items():
+        if len(e) < 2:
+            continue
+        dx = e[None, :, 0] - side * candidates[:, None]
+        length = np.sqrt(dx**2 + e[None, :, 1] ** 2 + e[None, :, 2] ** 2)
+        med = np.median(length, axis=1, keepdims=True)
+        costs = costs + np.median(np.abs(length - med), axis=1) / np.maximum(med[:, 0], 1e-6)
     a = float(candidates[int(np.argmin(costs))])
     uppers = [
         np.linalg.norm(e - np.array([side * a, 0.0, 0.0]), axis=1) for side, e in elbows.items()

@@ -133,11 +133,14 @@ class Robot(ABC):
     def is_connected(self) -> bool: ...
 
     @abstractmethod
-    def perform(self, behavior: Behavior) -> PerformReport:
-        """Start a behavior (replacing what runs); returns once it is retargeted and started."""
+    def perform(self, behavior: Behavior, *, received_s: float | None = None) -> PerformReport:
+        """Start a behavior (replacing what runs); returns once it is retargeted and started.
+
+        ``received_s``: ``time.perf_counter()`` when the command arrived (latency is measured
+        from there; default: now)."""
 
     @abstractmethod
-    def follow(self, frame: np.ndarray, *, t_s: float) -> None:
+    def follow(self, frame: np.ndarray, *, t_s: float, received_s: float | None = None) -> None:
         """Follow one live 12-channel frame (NaN = lost: that arm holds its pose)."""
 
     @abstractmethod
@@ -164,8 +167,12 @@ class ControlledRobot(Robot):
         limits: MotionLimits | None = None,
         follow_hold_s: float = 5.0,
         speak_aloud: bool = True,
+        catch_up_s: float = 0.0,
     ) -> None:
         self.control_hz = control_hz
+        # How far behind the wall clock the loop may fall and still catch up by ticking
+        # back-to-back (simulation); beyond it (or always, for hardware) it resynchronises.
+        self.catch_up_s = max(catch_up_s, 1.0 / control_hz)
         self.limits = limits or MotionLimits()
         self.follow_hold_s = follow_hold_s
         self.speak_aloud = speak_aloud
@@ -280,8 +287,8 @@ class ControlledRobot(Robot):
     def _start_probe(self, received: float) -> None:
         self._probe = (received, self._measured.copy(), False)
 
-    def perform(self, behavior: Behavior) -> PerformReport:
-        received = time.perf_counter()
+    def perform(self, behavior: Behavior, *, received_s: float | None = None) -> PerformReport:
+        received = time.perf_counter() if received_s is None else received_s
         frames = np.asarray(behavior.frames, dtype=np.float64).reshape(-1, N_CHANNELS)
         if behavior.rate_hz <= 0:
             raise RobotError("bad_request", "rate_hz must be positive")
@@ -346,8 +353,8 @@ class ControlledRobot(Robot):
             positions_rad=positions,
         )
 
-    def follow(self, frame: np.ndarray, *, t_s: float) -> None:
-        received = time.perf_counter()
+    def follow(self, frame: np.ndarray, *, t_s: float, received_s: float | None = None) -> None:
+        received = time.perf_counter() if received_s is None else received_s
         frame = np.asarray(frame, dtype=np.float64).reshape(N_CHANNELS)
         with self._lock:
             self._require_active()
@@ -456,12 +463,14 @@ class ControlledRobot(Robot):
                 self._emit(RobotEvent("error", None, f"control loop: {exc}"))
                 time.sleep(0.05)
             next_t += dt
-            now = time.perf_counter()
-            if now - next_t > dt:
+            behind = time.perf_counter() - next_t
+            if behind > self.catch_up_s:
                 self._overruns += 1
-                next_t = now  # resynchronise rather than sprint to catch up
-            else:
-                time.sleep(max(0.0, next_t - now))
+                next_t = time.perf_counter()  # too far behind: resynchronise, lose that time
+            elif behind < 0:
+                time.sleep(-behind)
+            # else: behind by less than catch_up_s: tick again at once to catch up (a starved
+            # simulation keeps its clock on the wall clock)
 
     def _tick(self, dt: float) -> None:
         events: list[RobotEvent] = []

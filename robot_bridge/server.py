@@ -185,7 +185,7 @@ class BridgeServer:
             self._last_message_s = None  # fire once per silence; re-armed by the next message
 
     # --- incoming ----------------------------------------------------------------------------
-    async def _handle(self, msg: Any) -> p.Ack | None:
+    async def _handle(self, msg: Any, received_s: float) -> p.Ack | None:
         if isinstance(msg, p.Follow):
             frame = frames_array([msg.frame])[0]
             if msg.who == "participant":
@@ -194,7 +194,7 @@ class BridgeServer:
                 return None
             t_s = msg.t_s if msg.t_s is not None else time.monotonic()
             try:
-                self.robot.follow(frame, t_s=t_s)
+                self.robot.follow(frame, t_s=t_s, received_s=received_s)
             except RobotError as exc:
                 # A stream gets no acks; report a refusal as an event, at most 1/s per code.
                 self._rate_limited_event("error", f"follow refused: {exc}", {"error": exc.code})
@@ -210,7 +210,7 @@ class BridgeServer:
             self.robot.resume()
             return p.Ack(id=msg.id, ok=True)
         if isinstance(msg, p.Perform):
-            return await self._perform(msg)
+            return await self._perform(msg, received_s)
         return p.Ack(
             id=getattr(msg, "id", None), ok=False, error="bad_request", detail="unhandled message"
         )
@@ -222,7 +222,7 @@ class BridgeServer:
             self._last_rate_limited[key] = now
             self._broadcast(p.Event(kind=kind, detail=detail, data=data).model_dump_json())
 
-    async def _perform(self, msg: p.Perform) -> p.Ack:
+    async def _perform(self, msg: p.Perform, received_s: float) -> p.Ack:
         if msg.joints is None and not msg.speech:
             behavior = self._behaviors.get(msg.behavior)
             if behavior is None:
@@ -243,7 +243,7 @@ class BridgeServer:
             self._behaviors[msg.behavior] = behavior
         try:
             # Retargeting a long trial takes a while: keep the loop serving streams meanwhile.
-            report = await asyncio.to_thread(self.robot.perform, behavior)
+            report = await asyncio.to_thread(self.robot.perform, behavior, received_s=received_s)
         except RobotError as exc:
             return p.Ack(id=msg.id, ok=False, error=exc.code, detail=str(exc))
         return p.Ack(id=msg.id, ok=True, report=perform_summary(report))
@@ -261,6 +261,7 @@ class BridgeServer:
         client.queue.put_nowait(welcome.model_dump_json())
         try:
             async for raw in ws:
+                received_s = time.perf_counter()  # latency is measured from here
                 self._last_message_s = time.monotonic()
                 try:
                     msg = p.CLIENT_MESSAGE.validate_json(raw)
@@ -277,7 +278,7 @@ class BridgeServer:
                     )
                     continue
                 try:
-                    ack = await self._handle(msg)
+                    ack = await self._handle(msg, received_s)
                 except Exception as exc:  # never let one bad command kill the connection
                     log.exception("command failed")
                     ack = p.Ack(

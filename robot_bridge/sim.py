@@ -35,7 +35,9 @@ class SimulatedNao(ControlledRobot):
         speak_aloud: bool = True,
         T_world_torso_xyz_m: tuple[float, float, float] = (0.0, 0.0, kin.TORSO_HEIGHT_M),
     ) -> None:
-        super().__init__(control_hz=control_hz, limits=limits, speak_aloud=speak_aloud)
+        super().__init__(
+            control_hz=control_hz, limits=limits, speak_aloud=speak_aloud, catch_up_s=0.25
+        )
         self.physics_substeps = physics_substeps
         self.physics_hz = control_hz * physics_substeps
         self.speaker = speaker or Speaker(enabled=speak_aloud)
