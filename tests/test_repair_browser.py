@@ -131,6 +131,10 @@ def _where(view: dict, action: int) -> int | None:
     return None
 
 
+def _name(view: dict, behavior: int) -> str:
+    return next(b["name"] for s in view["skills"] for b in s["behaviors"] if b["id"] == behavior)
+
+
 def _msg(page: Any, words: str) -> str:
     page.wait_for_function(
         "w => document.getElementById('repair-msg').textContent.includes(w)", arg=words
@@ -138,13 +142,14 @@ def _msg(page: Any, words: str) -> str:
     return page.text_content("#repair-msg")
 
 
-def test_repair_page_end_to_end(server: dict[str, Any], browser: Any) -> None:
+def test_repair_page_end_to_end(server: dict[str, Any], browser: Any, tmp_path: Path) -> None:
     api, mid = server["api"], server["small"]
     ctx = browser.new_context(viewport={"width": 1280, "height": 800})
     page = ctx.new_page()
     errors: list[str] = []
     page.on("pageerror", lambda e: errors.append(str(e)))
     _login(page, server["base"], mid)
+    print(f"\nfirst page on a fresh server: {json.dumps(page.evaluate('window.__repairTimings'))}")
     view = _draft(api, mid)
     behaviors = [b for s in view["skills"] for b in s["behaviors"]]
     src = next(b for b in behaviors if b["n_actions"] >= 4)
@@ -192,14 +197,30 @@ def test_repair_page_end_to_end(server: dict[str, Any], browser: Any) -> None:
         == "Praise"
     )
 
+    # split: select two cards with X, then "Split off 2 selected"; merge them back by the picker
+    pair = [a for a in _draft(api, mid)["skills"][0]["behaviors"][0]["actions"]][:2]
+    home = _where(_draft(api, mid), pair[0])
+    for a in pair:
+        page.focus(f'[data-action="{a}"]')
+        page.keyboard.press("x")
+    page.click(f'[data-focus="split-{home}"]')
+    _msg(page, "Done: split 2 action(s)")
+    split_off = _where(_draft(api, mid), pair[0])
+    assert split_off != home and _where(_draft(api, mid), pair[1]) == split_off
+    page.click(f'[data-focus="merge-{home}"]')
+    page.wait_for_selector("dialog.picker[open]")
+    page.click(f'dialog.picker li:has-text("{_name(_draft(api, mid), split_off)}")')
+    _msg(page, "Done: merged")
+    assert {_where(_draft(api, mid), a) for a in pair} == {home}
+
     # the selected action's details: a uPlot chart and the replay button
     page.click(f'[data-action="{a_drag}"]')
     page.wait_for_selector("#repair-detail .uplot canvas")
     page.click('[data-focus="detail-replay"]')
     _msg(page, "Robot view not running")
     page.evaluate("document.getElementById('repair-tree').scrollTop = 0")
-    Path(ROOT / "docs").mkdir(exist_ok=True)
-    page.screenshot(path=str(ROOT / "docs" / "repair.png"))
+    # TLFD_REPAIR_SCREENSHOT=docs/repair.png refreshes the README's picture
+    page.screenshot(path=os.environ.get("TLFD_REPAIR_SCREENSHOT") or str(tmp_path / "repair.png"))
 
     # someone else changes the draft behind the page: the page's next edit is refused, explained
     rev = _draft(api, mid)["draft"]["revision"]

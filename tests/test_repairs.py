@@ -14,6 +14,7 @@ from backend.config import Settings
 from backend.db.session import session_scope
 from backend.demonstrations import Demonstration
 from backend.learning.metrics import true_actions
+from backend.learning.policy import PolicyParams
 from backend.learning.recordings import Action, BehaviorModel, trial_recordings
 from backend.services import repairs
 from backend.services.models import store_model
@@ -89,6 +90,7 @@ def store_oracle(settings: Settings, demos: Sequence[Demonstration]) -> int:
             actor="tests",
             skill_names=names_s,
             behavior_names=names_b,
+            policy_params={"params": PolicyParams().to_dict()},  # as learn_model stores them
         )
         return row.id
 
@@ -165,7 +167,9 @@ def _behaviors(view: dict) -> dict[int, dict]:
     return {b["id"]: {**b, "skill": s["id"]} for s in view["skills"] for b in s["behaviors"]}
 
 
-def test_repair_operations_undo_redo_save_and_audit(client: Any, model_id: int) -> None:
+def test_repair_operations_undo_redo_save_and_audit(
+    client: Any, model_id: int, settings: Settings
+) -> None:
     before = _ok(client.get(f"{M}/{model_id}"))
     view = _ok(client.post(f"{M}/{model_id}/drafts"), 201)
     assert _ok(client.post(f"{M}/{model_id}/drafts"))["draft"]["id"] == view["draft"]["id"]
@@ -246,6 +250,9 @@ def test_repair_operations_undo_redo_save_and_audit(client: Any, model_id: int) 
     assert by_id[a1][2]["hidden"] and by_id[a1][1] == odd[1]
     assert by_id[a2][2]["deleted"]
     assert next(s for s in tree["skills"] if s["id"] == src["skill"])["name"] == "Greetings"
+    with session_scope(settings) as db:
+        old_row, new_row = repairs.get_version(db, model_id), repairs.get_version(db, new_id)
+        assert new_row.policy_params == old_row.policy_params and new_row.policy_params["params"]
     # the draft is closed; its base is unchanged; the new version becomes the console's
     assert client.get(f"{M}/{model_id}/draft").status_code == 409
     assert _ok(client.get(f"{M}/{model_id}")) == before

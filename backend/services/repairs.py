@@ -786,8 +786,9 @@ def save_draft(
         deleted=state.deleted.copy(),
         skill_names={k: v for k, v in state.skill_names.items()},
         behavior_names={k: v for k, v in state.behavior_names.items() if k in present},
+        # the policy's settings and any folded live teaching carry over to the repaired version
+        policy_params=dict(row.policy_params or {}),
     )
-    new.policy_params = dict(row.policy_params)
     # the names of behaviors a merge emptied are not carried into the new version
     new.behavior_names = {k: v for k, v in new.behavior_names.items() if k in present}
     draft.status = "saved"
@@ -903,10 +904,12 @@ def audit_trail(db: Session, model_id: int, *, limit: int = 500) -> list[dict[st
 # --------------------------------------------------------------------------- impact
 
 IMPACT_JOB = "repair_impact"
+# (model, store, held-out group, annotated) -> the raw model's policy and its annotation score
+_BEFORE_CACHE: dict[tuple[Any, ...], tuple[Any, dict | None]] = {}
 
 
 class ImpactUnavailableError(RuntimeError):
-    """The impact cannot be measured (yet): no policy module, too few sessions (HTTP 409)."""
+    """The impact cannot be measured: fewer than two stored sessions to hold out (HTTP 409)."""
 
 
 def repaired_model(row: ModelVersion, base: BaseActions, state: DraftState) -> BehaviorModel:
@@ -1023,6 +1026,34 @@ def _cells(tally: dict[str, list[bool]]) -> dict[str, Any]:
     }
 
 
+def _fit_and_score(
+    model: BehaviorModel, fold: tuple[Any, ...], tools: tuple[Any, ...]
+) -> tuple[Any, dict | None]:
+    """The policy of ``model`` on one fold's training sessions, and (annotated data) the
+    scripted evaluation's accuracy on the held-out sessions."""
+    from backend.learning.policy import KNNPolicy
+
+    train_s, train_trials, train_demos, test_demos, annotated = fold
+    distance, embedder, params = tools
+    sub = _restrict(model, train_s)
+    if not sub.skills():
+        return None, None
+    policy = KNNPolicy().fit(sub, train_trials, distance=distance, embedder=embedder, params=params)
+    if not annotated:
+        return policy, None
+    from backend.learning.evaluation import evaluate
+
+    scored = evaluate(
+        train=train_demos,
+        test=test_demos,
+        model=sub,
+        distance=distance,
+        policy_params=params,
+        embedder=embedder,
+    )
+    return policy, scored["policy"]["all"]
+
+
 def measure_impact(
     settings: Any,
     *,
@@ -1039,14 +1070,11 @@ def measure_impact(
       session has them.
     """
     from backend.db.session import session_scope
+    from backend.learning.distance import ActionDistance
+    from backend.learning.policy import PolicyParams
     from backend.services.embedding import shared_embedder
     from backend.services.sessions import load_demonstrations
 
-    try:
-        from backend.learning.distance import ActionDistance
-        from backend.learning.policy import KNNPolicy, PolicyParams
-    except ImportError as exc:  # the policy lands with its own issue
-        raise ImpactUnavailableError(f"the policy is not available yet ({exc})") from exc
     report = progress or (lambda stage, frac: None)
     t_start = time.perf_counter()
     with session_scope(settings) as db:
@@ -1076,7 +1104,7 @@ def measure_impact(
             "other's demonstrations"
         )
     embedder = shared_embedder(settings.embedding_model)
-    params = PolicyParams.from_dict(policy_params or None)
+    params = PolicyParams.from_dict((policy_params or {}).get("params") or None)
     distance = ActionDistance.from_dict(distance_state) if distance_state else None
     if distance is None:
         from backend.learning.evaluation import fit_distance
@@ -1088,32 +1116,42 @@ def measure_impact(
         (d.annotations or {}).get("actions") and (d.annotations or {}).get("trials") for d in demos
     )
     ann_results: dict[str, list[dict]] = {"before": [], "after": []}
-    for n, fold in enumerate(folds):
+    # an unchanged clustering (only names or hidden flags edited) trains the very same policy
+    same = np.array_equal(raw.behavior_of_action, fixed.behavior_of_action) and np.array_equal(
+        raw.skill_of_action, fixed.skill_of_action
+    )
+    steps, step = 2 * len(folds), 0
+    for fold in folds:
         train_s = {s for s, g in group.items() if g != fold}
         test_trials = [t for t in trials if group[t.session_id] == fold]
         train_trials = [t for t in trials if t.session_id in train_s]
-        for cond, model, mapping in (("before", raw, to_repaired), ("after", fixed, None)):
-            sub = _restrict(model, train_s)
-            if not sub.skills():
-                continue
-            policy = KNNPolicy().fit(
-                sub, train_trials, distance=distance, embedder=embedder, params=params
-            )
-            _replay_clusters(policy, model, fixed, mapping, test_trials, embedder, tallies[cond])
-            if annotated:
-                from backend.learning.evaluation import evaluate
+        train_demos = [d for d in demos if d.session.id in train_s]
+        test_demos = [d for d in demos if group[d.session.id] == fold]
 
-                ann_results[cond].append(
-                    evaluate(
-                        train=[d for d in demos if d.session.id in train_s],
-                        test=[d for d in demos if group[d.session.id] == fold],
-                        model=sub,
-                        distance=distance,
-                        policy_params=params,
-                        embedder=embedder,
-                    )["policy"]["all"]
-                )
-        report("replay", (n + 1) / len(folds))
+        fold_data = (train_s, train_trials, train_demos, test_demos, annotated)
+        tools = (distance, embedder, params)
+
+        # the raw model's side does not depend on the draft: fitted once per process
+        key = (model_id, settings.resolved_database_url, fold, annotated)
+        if key not in _BEFORE_CACHE:
+            _BEFORE_CACHE[key] = _fit_and_score(raw, fold_data, tools)
+            while len(_BEFORE_CACHE) > 16:
+                _BEFORE_CACHE.pop(next(iter(_BEFORE_CACHE)))
+        for cond in ("before", "after"):
+            report(f"replay: {cond} the repair, {how} {fold} held out", step / steps)
+            step += 1
+            policy, ann = (
+                _BEFORE_CACHE[key]
+                if cond == "before" or same
+                else _fit_and_score(fixed, fold_data, tools)
+            )
+            if policy is None:
+                continue
+            model, mapping = (raw, to_repaired) if cond == "before" else (fixed, None)
+            _replay_clusters(policy, model, fixed, mapping, test_trials, embedder, tallies[cond])
+            if ann is not None:
+                ann_results[cond].append(ann)
+    report("done", 1.0)
 
     def pooled(blocks: list[dict]) -> dict[str, Any] | None:
         if not blocks:
