@@ -7,6 +7,7 @@ from fastapi.responses import JSONResponse
 
 from backend.demonstrations import BundleError, BundleTooLargeError
 from backend.services.jobs import JobNotFoundError, TooManyJobsError
+from backend.services.live import LiveConflictError, LiveInputError, LiveSessionNotFoundError
 from backend.services.models import ActionNotFoundError, ModelNotFoundError, NothingToLearnError
 from backend.services.participants import ParticipantNotFoundError
 from backend.services.sessions import SessionExistsError, SessionNotFoundError
@@ -33,6 +34,9 @@ STATUS_OF_ERROR: dict[type[BaseException], int] = {
     InvalidUserError: 422,
     TokenNotFoundError: 404,
     ParticipantNotFoundError: 404,
+    LiveSessionNotFoundError: 404,
+    LiveConflictError: 409,
+    LiveInputError: 422,
 }
 
 

@@ -13,10 +13,21 @@ from fastapi.staticfiles import StaticFiles
 from backend import __version__
 from backend.api.access import authorize
 from backend.api.errors import ApiError, api_error_handler
-from backend.api.routes import audit, auth, health, jobs, models, participants, repairs, sessions
+from backend.api.routes import (
+    audit,
+    auth,
+    health,
+    jobs,
+    live,
+    models,
+    participants,
+    repairs,
+    sessions,
+)
 from backend.config import Settings, get_settings
 from backend.db.session import session_scope
 from backend.services.jobs import JobRunner, fail_interrupted_jobs
+from backend.services.live import LiveHub
 
 FRONTEND_DIR = Path(__file__).resolve().parents[2] / "frontend"
 PAGES = ("repair", "console", "sessions", "login")
@@ -31,7 +42,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         with session_scope(settings) as db:
             fail_interrupted_jobs(db)  # jobs of a process that died are reported failed
         app.state.jobs = JobRunner(settings)
+        app.state.live = LiveHub(settings, app.state)
         yield
+        await app.state.live.shutdown()  # flushes what the live sessions streamed last
         app.state.jobs.shutdown()
 
     app = FastAPI(
@@ -46,7 +59,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.settings = settings
     app.add_exception_handler(ApiError, api_error_handler)
     app.include_router(health.router, prefix="/api/v1")
-    for module in (sessions, models, repairs, jobs, auth, audit, participants):
+    for module in (sessions, models, repairs, jobs, auth, audit, participants, live):
         app.include_router(module.router)
     app.include_router(auth.users_router)
 

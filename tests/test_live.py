@@ -1,0 +1,518 @@
+"""Live console sessions over the API and the WebSockets: a whole assisted session with the
+simulated participant, decisions recorded once, reconnects, two wizards, bad input, the robot
+bridge down, a model withdrawn mid-session, a restart, the streams, the stored bundle."""
+
+from __future__ import annotations
+
+import time
+import uuid
+from collections.abc import Callable, Iterator
+from typing import Any
+
+import pytest
+from fastapi.testclient import TestClient
+from sqlalchemy import create_engine, text
+from sqlalchemy.engine import make_url
+from starlette.websockets import WebSocketDisconnect
+
+from backend.api.main import create_app
+from backend.config import Settings
+from backend.db.session import session_scope
+from backend.demonstrations import parse_bundle
+from backend.live.sandbox import SandboxModel, oracle_model, store_sandbox
+from tests.conftest import POSTGRES_URL, make_user
+
+WINDOW_S = 2.0  # a short response window keeps the suite quick
+
+
+class InProcessFakeRobot:
+    """Test double of ``backend.services.robot.RobotLink``: records what it was told to do."""
+
+    def __init__(self) -> None:
+        self.performed: list[dict[str, Any]] = []
+        self.stops = 0
+        self.resumes = 0
+
+    async def perform_action(self, *, joints, rate_hz, phrase, label):  # type: ignore[no-untyped-def]
+        self.performed.append(
+            {"t": time.perf_counter(), "n": len(joints), "phrase": phrase, "label": label}
+        )
+        return {"accepted": True}
+
+    async def follow_frame(self, *, frame, t_s):  # type: ignore[no-untyped-def]
+        self.performed.append({"follow": frame, "t_s": t_s})
+
+    async def stop(self) -> None:
+        self.stops += 1
+
+    async def resume(self) -> None:
+        self.resumes += 1
+
+    def status(self) -> dict[str, Any]:
+        return {"connected": True, "detail": "in-process fake", "mode": "idle"}
+
+
+@pytest.fixture(scope="module")
+def prepared() -> SandboxModel:
+    return oracle_model()
+
+
+@pytest.fixture(
+    scope="module", params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)]
+)
+def store(
+    request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory, prepared: SandboxModel
+) -> Iterator[Settings]:
+    tmp = tmp_path_factory.mktemp(f"live-{request.param}")
+    if request.param == "sqlite":
+        settings = Settings(data_dir=tmp, database_url=f"sqlite:///{tmp / 'store.db'}")
+        store_sandbox(settings, prepared)
+        yield settings
+        return
+    if not POSTGRES_URL:
+        pytest.skip("TLFD_TEST_POSTGRES_URL is not set")
+    name = f"tlfd_live_{uuid.uuid4().hex[:10]}"
+    admin = create_engine(POSTGRES_URL, isolation_level="AUTOCOMMIT")
+    with admin.connect() as conn:
+        conn.execute(text(f'CREATE DATABASE "{name}"'))
+    url = make_url(POSTGRES_URL).set(database=name).render_as_string(hide_password=False)
+    settings = Settings(data_dir=tmp, database_url=url)
+    try:
+        store_sandbox(settings, prepared)
+        yield settings
+    finally:
+        from backend.db.session import engine_for
+
+        engine_for(url).dispose()
+        with admin.connect() as conn:
+            conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+        admin.dispose()
+
+
+@pytest.fixture(scope="module")
+def tokens(store: Settings) -> dict[str, str]:
+    return {
+        "wizard": make_user(store, f"wiz-{uuid.uuid4().hex[:6]}", "wizard"),
+        "other": make_user(store, f"wiz-{uuid.uuid4().hex[:6]}", "wizard"),
+        "therapist": make_user(store, f"ther-{uuid.uuid4().hex[:6]}", "therapist"),
+    }
+
+
+@pytest.fixture(scope="module")
+def app_client(store: Settings, tokens: dict[str, str]) -> Iterator[TestClient]:
+    with TestClient(create_app(store), headers=auth(tokens["wizard"])) as c:
+        yield c
+
+
+def logic_only(store: Settings) -> None:
+    """Tests of the loop's logic run on SQLite only; what the store must hold (a whole session,
+    a restart, the streams) runs on both stores."""
+    if not store.resolved_database_url.startswith("sqlite"):
+        pytest.skip("store-independent: run on SQLite")
+
+
+def auth(token: str) -> dict[str, str]:
+    return {"Authorization": f"Bearer {token}"}
+
+
+def cmd(
+    c: TestClient,
+    live_id: int,
+    command: dict[str, Any],
+    *,
+    command_id: str | None = None,
+    **kw: Any,
+):  # type: ignore[no-untyped-def]
+    return c.post(
+        f"/api/v1/live/{live_id}/commands",
+        json={"command_id": command_id or uuid.uuid4().hex, "command": command},
+        **kw,
+    )
+
+
+def wait_live(
+    c: TestClient, live_id: int, pred: Callable[[dict[str, Any]], bool], timeout: float = 20.0
+) -> dict[str, Any]:
+    deadline = time.monotonic() + timeout
+    while True:
+        view = c.get(f"/api/v1/live/{live_id}").json()
+        if pred(view):
+            return view
+        if time.monotonic() > deadline:
+            raise AssertionError(
+                f"timed out; last state: {view['state']['phase']} {view['state'].get('notice')}"
+            )
+        time.sleep(0.05)
+
+
+def pending(view: dict[str, Any]) -> bool:
+    return view["state"]["phase"] == "deciding" and view["state"]["pending"] is not None
+
+
+def ws_wait(
+    ws: Any, pred: Callable[[dict[str, Any]], bool], timeout: float = 20.0
+) -> dict[str, Any]:
+    """The next pushed message that satisfies ``pred`` (frames keep arriving at 10 Hz)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        msg = ws.receive_json()
+        if pred(msg):
+            return msg
+    raise AssertionError("no such message in time")
+
+
+def start(c: TestClient, **body: Any) -> dict[str, Any]:
+    r = c.post(
+        "/api/v1/live",
+        json={"participant": "P01", "response_window_s": WINDOW_S,
+              "simulated_participant": {"seed": 3}, **body},
+    )  # fmt: skip
+    assert r.status_code == 201, r.text
+    return r.json()
+
+
+def test_whole_assisted_session(app_client: TestClient, store: Settings) -> None:
+    c = app_client
+    live = start(c)
+    lid, model_id = live["id"], live["model_id"]
+    assert live["mode"] == "assist" and live["state"]["phase"] == "idle"
+    assert {s["name"] for s in live["model"]["skills"]} == {"wh_cow", "imitation_wave", "manding"}
+
+    # accepting with nothing pending: a clear 409, nothing recorded
+    r = cmd(c, lid, {"kind": "accept", "suggestion_id": "nope"})
+    assert r.status_code == 409 and "no suggestion is pending" in r.json()["detail"]
+
+    decided: list[int] = []
+    with c.websocket_connect(f"/api/v1/live/{lid}/console") as ws:
+        first = ws.receive_json()
+        assert first["type"] == "state" and first["session"]["id"] == lid
+        ws.send_json({"type": "command", "command_id": "trial-1", "command": {"kind": "new_trial"}})
+        # the robot delivered the S^D (the skill's most frequent opener), the window counts down
+        seen: list[dict[str, Any]] = []
+        ack = ws_wait(ws, lambda m: seen.append(m) or m["type"] == "ack")
+        assert ack["ok"], ack
+        waiting = [
+            m["state"] for m in seen if m["type"] == "state" and m["state"]["phase"] == "waiting"
+        ]
+        assert waiting, "the console was shown the response window"
+        st = waiting[0]
+        assert st["trial"]["history"] == [st["trial"]["sd_behavior"]]
+        assert st["deadline_t"] > st["last_action"]["t_end"]
+        # the simulated participant streams frames through the participant stream
+        frames = ws_wait(ws, lambda m: m["type"] == "frames" and m["source"] == "participant")
+        assert len(frames["frames"][0][1]) == 12 or frames["frames"][0][1] is None
+
+        sugg = ws_wait(ws, lambda m: m["type"] == "state" and m["state"]["pending"] is not None)
+        p = sugg["state"]["pending"]
+        assert {"certain", "distance", "threshold", "neighbors", "alternatives"} <= set(p)
+        assert p["neighbors"] and p["neighbors"][0]["session_id"]
+        # accept (Enter in the console); resent with the same id: recorded once
+        msg = {"type": "command", "command_id": "acc-1",
+               "command": {"kind": "accept", "suggestion_id": p["suggestion_id"]}}  # fmt: skip
+        ws.send_json(msg)
+        a1 = ws_wait(ws, lambda m: m["type"] == "ack" and m["command_id"] == "acc-1")
+        ws.send_json(msg)
+        a2 = ws_wait(ws, lambda m: m["type"] == "ack" and m["command_id"] == "acc-1")
+        assert a1["ok"] and a2["ok"] and a2["result"].get("repeated")
+        assert a1["result"]["decision"]["id"] == a2["result"]["decision"]["id"]
+        decided.append(a1["result"]["decision"]["id"])
+
+    # the dropped console reconnects: the session and its pending suggestion are still there
+    view = wait_live(c, lid, lambda v: pending(v) or v["state"]["phase"] == "idle")
+    if view["state"]["phase"] == "idle":  # the accepted behavior was End: next trial
+        assert cmd(c, lid, {"kind": "new_trial"}).status_code == 200
+        view = wait_live(c, lid, pending)
+    with c.websocket_connect(f"/api/v1/live/{lid}/console") as ws:
+        again = ws.receive_json()
+        assert (
+            again["state"]["pending"]["suggestion_id"] == view["state"]["pending"]["suggestion_id"]
+        )
+        p = again["state"]["pending"]
+        # override with an alternative (a number key in the console)
+        alt = p["alternatives"][0]["behavior"]
+        ws.send_json({"type": "command", "command_id": "alt-1",
+                      "command": {"kind": "choose", "suggestion_id": p["suggestion_id"],
+                                  "behavior": alt, "how": "alternative"}})  # fmt: skip
+        ack = ws_wait(ws, lambda m: m["type"] == "ack" and m["command_id"] == "alt-1")
+        assert ack["ok"], ack
+        assert ack["result"]["decision"]["accepted"] is False
+        decided.append(ack["result"]["decision"]["id"])
+        # the stale suggestion cannot be decided again
+        ws.send_json({"type": "command", "command_id": "stale",
+                      "command": {"kind": "accept", "suggestion_id": p["suggestion_id"]}})  # fmt: skip
+        stale = ws_wait(ws, lambda m: m["type"] == "ack" and m["command_id"] == "stale")
+        assert not stale["ok"] and stale["status"] == 409
+
+    # emergency stop, then resume; prompts and rewards are logged
+    r = cmd(c, lid, {"kind": "stop"})
+    assert r.status_code == 200 and r.json()["status"] == "stopped"
+    assert wait_live(c, lid, lambda v: v["status"] == "stopped")["state"]["notice"].startswith(
+        "emergency stop"
+    )
+    r = cmd(c, lid, {"kind": "new_trial"})
+    assert r.status_code == 409 and "emergency stop" in r.json()["detail"]
+    assert cmd(c, lid, {"kind": "resume"}).status_code == 200
+    assert cmd(c, lid, {"kind": "prompt_level", "level": 2}).status_code == 200
+    assert cmd(c, lid, {"kind": "reward", "reward": "song"}).status_code == 200
+
+    # one more accepted suggestion, then correct it (a decision logged by mistake)
+    if (
+        wait_live(c, lid, lambda v: pending(v) or v["state"]["phase"] == "idle")["state"]["phase"]
+        == "idle"
+    ):
+        assert (
+            cmd(
+                c, lid, {"kind": "new_trial", "skill": live["model"]["skills"][0]["id"]}
+            ).status_code
+            == 200
+        )
+    view = wait_live(c, lid, pending)
+    p = view["state"]["pending"]
+    r = cmd(c, lid, {"kind": "accept", "suggestion_id": p["suggestion_id"]})
+    assert r.status_code == 200, r.text
+    wrong = r.json()["decision"]["id"]
+    decided.append(wrong)
+    other = next(a["behavior"] for a in p["alternatives"])
+    r = cmd(c, lid, {"kind": "correct", "decision_id": wrong, "behavior": other})
+    assert r.status_code == 200, r.text
+    fixed = r.json()["decision"]
+    assert fixed["supersedes"] == wrong
+    r = cmd(c, lid, {"kind": "correct", "decision_id": wrong, "behavior": other})
+    assert r.status_code == 409  # corrected once; correct the correction instead
+
+    score = c.get(f"/api/v1/live/{lid}").json()["state"]["score"]
+    assert score["accepted"] + score["overridden"] == 3 and score["corrected"] == 1
+
+    r = cmd(c, lid, {"kind": "end"}, command_id="end-1")
+    assert r.status_code == 200, r.text
+    key = r.json()["session_id"]
+    assert cmd(c, lid, {"kind": "end"}, command_id="end-1").json()["session_id"] == key
+    assert cmd(c, lid, {"kind": "end"}).status_code == 409  # ended: nothing more recorded
+
+    # decisions over the API: each once, the correction superseding its decision
+    ds = c.get(f"/api/v1/models/{model_id}/decisions", params={"live_session_id": lid}).json()
+    assert [d["id"] for d in ds] == [*decided, fixed["id"]]
+    assert ds[-1]["supersedes"] == wrong
+
+    # the stored session: a valid bundle, no annotations, both streams and the console events
+    r = c.get(f"/api/v1/sessions/{key}/bundle")
+    assert r.status_code == 200
+    doc = r.json()
+    demo = parse_bundle(doc)
+    assert "annotations" not in doc and demo.annotations is None
+    assert demo.session.participant == "P01"
+    assert demo.child_joints.n_frames > 100 and demo.robot_joints.n_frames > 100
+    assert demo.robot_phrases, "the robot's performed phrases"
+    kinds = [e.type for e in demo.events]
+    assert kinds.count("trial_start") >= 1
+    assert {"prompt_level", "reward", "emergency_stop", "resume", "robot_action"} <= set(kinds)
+    assert len(demo.trials()) == kinds.count("trial_start")
+
+    # the therapist's data sheet: JSON and CSV
+    sheet = c.get("/api/v1/participants/P01/datasheet").json()
+    assert sheet["sessions"][-1]["live_session"] == lid
+    assert sum(s["trials"] for s in sheet["sessions"][-1]["skills"]) == kinds.count("trial_start")
+    csv_text = c.get("/api/v1/participants/P01/datasheet", params={"format": "csv"}).text
+    assert csv_text.splitlines()[0].startswith("participant,live_session,date,mode,skill,trials")
+    assert f"P01,{lid}," in csv_text
+
+
+def test_two_wizards(app_client: TestClient, tokens: dict[str, str], store: Settings) -> None:
+    logic_only(store)
+    c = app_client
+    live = start(c, participant="P02", simulated_participant=None)
+    lid = live["id"]
+    other = auth(tokens["other"])
+    r = cmd(c, lid, {"kind": "new_trial"}, headers=other)
+    assert r.status_code == 409 and "held by" in r.json()["detail"]
+    with c.websocket_connect(f"/api/v1/live/{lid}/console", headers=other) as ws:
+        msg = ws.receive_json()
+        assert msg["type"] == "error" and msg["status"] == 409
+    with c.websocket_connect(f"/api/v1/live/{lid}/console") as mine:
+        assert mine.receive_json()["type"] == "state"
+        # an explicit takeover: the first wizard's console is told and closed
+        r = c.post(f"/api/v1/live/{lid}/takeover", headers=other)
+        assert r.status_code == 200 and r.json()["controller"] != live["controller"]
+        told = ws_wait(mine, lambda m: m["type"] == "error")
+        assert "took over" in told["detail"]
+    assert cmd(c, lid, {"kind": "new_trial"}).status_code == 409
+    assert cmd(c, lid, {"kind": "end"}, headers=other).status_code == 200
+
+
+def test_robot_not_running_is_shown_and_the_session_still_records(
+    app_client: TestClient, store: Settings
+) -> None:
+    logic_only(store)
+    c = app_client
+    live = start(c, participant="P03")
+    lid = live["id"]
+    assert live["state"]["robot"]["connected"] is False
+    assert "not connected" in live["state"]["robot"]["detail"]
+    assert cmd(c, lid, {"kind": "new_trial"}).status_code == 200
+    view = wait_live(c, lid, pending)
+    last = view["state"]["last_action"]
+    assert last["robot_ok"] is False and "not connected" in last["robot_error"]
+    r = cmd(c, lid, {"kind": "accept", "suggestion_id": view["state"]["pending"]["suggestion_id"]})
+    assert r.status_code == 200  # the decision is kept although the robot could not act
+    r = cmd(c, lid, {"kind": "stop"})
+    assert r.status_code == 200 and "not connected" in r.json()["robot_error"]
+    key = cmd(c, lid, {"kind": "end"}).json()["session_id"]
+    assert c.get(f"/api/v1/sessions/{key}").status_code == 200
+
+
+def test_accept_reaches_the_robot_fast(app_client: TestClient, store: Settings) -> None:
+    logic_only(store)
+    c = app_client
+    robot = InProcessFakeRobot()
+    state = c.app.state  # type: ignore[attr-defined]
+    real, state.robot = state.robot, robot
+    try:
+        lid = start(c, participant="P04")["id"]
+        assert cmd(c, lid, {"kind": "new_trial"}).status_code == 200
+        assert (
+            robot.performed and robot.performed[0]["n"] > 0 and "/" in robot.performed[0]["label"]
+        )
+        view = wait_live(c, lid, pending)
+        r = cmd(
+            c, lid, {"kind": "accept", "suggestion_id": view["state"]["pending"]["suggestion_id"]}
+        )
+        assert r.status_code == 200
+        view = c.get(f"/api/v1/live/{lid}").json()
+        if view["state"]["trial"] is not None:  # not End: the robot was sent the behavior
+            lat = view["state"]["last_action"]["latency_ms"]
+            assert lat["to_command"] is not None and lat["to_command"] < 100
+            assert len(robot.performed) == 2
+        assert cmd(c, lid, {"kind": "stop"}).json()["robot_error"] is None and robot.stops == 1
+        assert cmd(c, lid, {"kind": "resume"}).status_code == 200 and robot.resumes == 1
+        cmd(c, lid, {"kind": "end"})
+    finally:
+        state.robot = real
+
+
+def test_model_withdrawn_mid_session(app_client: TestClient, store: Settings) -> None:
+    logic_only(store)
+    from backend.db.models import ModelVersion
+
+    c = app_client
+    live = start(c, participant="P05", simulated_participant=None)
+    lid, model_id = live["id"], live["model_id"]
+    with session_scope(store) as db:
+        db.get(ModelVersion, model_id).status = "withdrawn"
+    try:
+        r = cmd(c, lid, {"kind": "new_trial"})
+        assert r.status_code == 200 and "withdrawn" in r.json()["notice"]
+        view = c.get(f"/api/v1/live/{lid}").json()
+        assert "still recording" in view["state"]["notice"]
+        assert cmd(c, lid, {"kind": "prompt_level", "level": 1}).status_code == 200
+        r = cmd(c, lid, {"kind": "end"})
+        assert r.status_code == 200
+        demo = parse_bundle(c.get(f"/api/v1/sessions/{r.json()['session_id']}/bundle").json())
+        assert [e.type for e in demo.events][:2] == ["trial_start", "prompt_level"]
+        r = c.post("/api/v1/live", json={"participant": "P05", "model_id": model_id})
+        assert r.status_code == 422 and "withdrawn" in r.json()["detail"]
+    finally:
+        with session_scope(store) as db:
+            db.get(ModelVersion, model_id).status = "ready"
+
+
+def test_streams_and_record_mode(app_client: TestClient) -> None:
+    c = app_client
+    r = c.post("/api/v1/live", json={"mode": "record", "participant": "P06"})
+    assert r.status_code == 201, r.text
+    lid = r.json()["id"]
+    with c.websocket_connect(f"/api/v1/live/{lid}/stream/wizard") as wiz:
+        wiz.send_json({"type": "frame", "t": 0.5, "frame": [0.1] * 11})
+        assert "12 numbers" in wiz.receive_json()["detail"]
+        wiz.send_json({"type": "event", "t": 0.6, "event": "trial_start"})
+        wiz.send_json(
+            [
+                {"type": "frame", "t": 0.6 + i / 20, "frame": [0.1 + i / 1000] * 12}
+                for i in range(40)
+            ]
+        )
+        wiz.send_json({"type": "phrase", "start": 0.7, "end": 1.4, "text": "how am i feeling"})
+        wiz.send_json({"type": "event", "t": 2.0, "event": "prompt_level", "value": 3})
+        wiz.send_json({"type": "event", "t": 2.5, "event": "reward", "value": "video"})
+        wiz.send_json({"type": "ping"})
+        assert wiz.receive_json()["type"] == "pong"
+    with c.websocket_connect(f"/api/v1/live/{lid}/stream/participant") as child:
+        child.send_json(
+            [
+                {"type": "frame", "t": 1.0 + i / 20, "frame": None if i % 10 == 0 else [0.2] * 12}
+                for i in range(30)
+            ]
+        )
+        child.send_json(
+            {"type": "phrase", "start": 1.8, "end": 2.1, "text": "sad", "confidence": 0.8}
+        )
+        child.send_json({"type": "event", "t": 2.2, "event": "reward", "value": "game"})
+        assert "only the wizard" in child.receive_json()["detail"]
+    r = c.post(
+        f"/api/v1/live/{lid}/stream/participant", json=[{"type": "phrase", "text": "i am sad"}]
+    )
+    assert r.status_code == 200 and r.json() == {"accepted": 1}
+    # 1 + 40 + 1 + 1 + 1 wizard messages taken, 30 + 1 + 1 (refused) + 1 participant ones
+    wait_live(
+        c,
+        lid,
+        lambda v: (
+            v["state"]["sources"].get("wizard", {}).get("messages") == 44
+            and v["state"]["sources"].get("participant", {}).get("messages") == 33
+        ),
+    )
+    key = cmd(c, lid, {"kind": "end"}).json()["session_id"]
+    demo = parse_bundle(c.get(f"/api/v1/sessions/{key}/bundle").json())
+    assert demo.robot_joints.n_frames == 40 and demo.robot_joints.rate_hz == 20.0
+    assert abs(demo.robot_joints.t0 - 0.6) < 1e-6
+    assert [p.text for p in demo.robot_phrases] == ["how am i feeling"]
+    assert sorted(p.text for p in demo.child_phrases) == ["i am sad", "sad"]
+    assert int(demo.child_joints.lost.sum()) == 3
+    ev = [
+        (e.type, e.value)
+        for e in demo.events
+        if e.type in ("trial_start", "prompt_level", "reward")
+    ]
+    assert ev == [("trial_start", None), ("prompt_level", 3), ("reward", "video")]
+
+
+def test_restart_resumes_the_session(
+    store: Settings, tokens: dict[str, str], app_client: TestClient
+) -> None:
+    h = auth(tokens["therapist"])
+    with TestClient(create_app(store), headers=h) as c:
+        lid = start(c, participant="P07")["id"]
+        assert cmd(c, lid, {"kind": "new_trial"}, command_id="nt-restart").status_code == 200
+        before = wait_live(c, lid, pending)["state"]
+    # a new process on the same store: the session, its trial and its pending suggestion
+    with TestClient(create_app(store), headers=h) as c:
+        after = c.get(f"/api/v1/live/{lid}").json()
+        assert after["status"] == "active"
+        assert after["state"]["trial"]["history"] == before["trial"]["history"]
+        assert after["state"]["pending"]["suggestion_id"] == before["pending"]["suggestion_id"]
+        again = cmd(c, lid, {"kind": "new_trial"}, command_id="nt-restart")
+        assert again.json().get("repeated") is True  # a resent command is not run twice
+        r = cmd(c, lid, {"kind": "accept", "suggestion_id": before["pending"]["suggestion_id"]})
+        assert r.status_code == 200, r.text
+        assert cmd(c, lid, {"kind": "end"}).status_code == 200
+
+
+def test_bad_input(app_client: TestClient, tokens: dict[str, str], store: Settings) -> None:
+    logic_only(store)
+    c = app_client
+    assert c.get("/api/v1/live/999999").status_code == 404
+    r = c.post("/api/v1/live", json={"participant": "P01", "skills": [424242]})
+    assert r.status_code == 422 and "not skills of model" in r.json()["detail"]
+    r = c.post(
+        "/api/v1/live", json={"mode": "record", "participant": "P01", "simulated_participant": {}}
+    )
+    assert r.status_code == 422
+    r = c.post(
+        "/api/v1/live", json={"participant": "P01"}, headers={"Authorization": "Bearer nope"}
+    )
+    assert r.status_code == 401
+    with (
+        pytest.raises(WebSocketDisconnect) as refused,
+        c.websocket_connect("/api/v1/live/1/console", headers={"Authorization": "Bearer nope"}),
+    ):
+        pass
+    assert refused.value.code == 1008
