@@ -11,6 +11,7 @@ uncertain match becomes an online entry (append-only, with provenance, undoable)
 
 from __future__ import annotations
 
+import logging
 import threading
 from dataclasses import dataclass
 from typing import Any
@@ -38,6 +39,8 @@ from backend.services.audit import record_audit
 from backend.services.embedding import shared_embedder
 from backend.services.models import behavior_model_of, get_version
 from backend.services.sessions import load_demonstrations
+
+log = logging.getLogger(__name__)
 
 
 class SuggestionNotFoundError(LookupError):
@@ -132,6 +135,24 @@ class PolicyRegistry:
         return FittedPolicy(
             row.id, policy, dict(policy.behaviors_of_skill_), rotation, threading.Lock()
         )
+
+    def warm_active(self) -> threading.Thread:
+        """Fit the active model's policy in the background, so the first suggestion is fast."""
+        from backend.db.session import session_scope
+        from backend.services.models import active_version_id
+
+        def run() -> None:
+            try:
+                with session_scope(self._settings) as db:
+                    version = active_version_id(db)
+                    if version is not None:
+                        self.get(db, version)
+            except Exception as exc:  # a broken model must not stop the service; its requests say why
+                log.warning("could not prepare the active model's policy: %s", exc)
+
+        thread = threading.Thread(target=run, name="tlfd-policy-warmup", daemon=True)
+        thread.start()
+        return thread
 
     def forget(self, version_id: int) -> None:
         with self._lock:
