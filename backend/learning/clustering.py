@@ -236,7 +236,9 @@ class TwoStageClustering:
         skill_graph: str = "none",
         behavior_graph: str = "none",
         opening_weight: float | None = None,
+        shared_behaviors: bool = False,
     ) -> None:
+        self.shared_behaviors = shared_behaviors
         self.opening_weight = opening_weight
         self.skill_graph = skill_graph
         self.behavior_graph = behavior_graph
@@ -273,6 +275,22 @@ class TwoStageClustering:
             return float(np.exp(otsu_threshold(np.log(pos)))) if len(pos) > 1 else float(h.max())
         raise ValueError(
             f"stage-1 cut must be otsu, log_otsu or threshold, got {self.action_cut!r}"
+        )
+
+    def _cluster_behaviors(self, sub: np.ndarray, tau: float) -> np.ndarray:
+        if len(sub) < 2:
+            return np.zeros(len(sub), dtype=np.int64)
+        if self.behavior_graph == "snn":
+            sub = shared_neighbor_distances(sub)
+        tree = linkage_tree(sub, method=self.linkage)
+        if self.behavior_cut == "stage1":
+            return labels_at(tree, len(sub), threshold=tau)
+        return choose_cut(
+            sub,
+            tree,
+            rule=self.behavior_cut,
+            threshold=self.behavior_threshold,
+            max_clusters=self.max_behaviors_per_skill,
         )
 
     # ------------------------------------------------------------------ fit
@@ -379,35 +397,67 @@ class TwoStageClustering:
 
         # Stage 3: re-cluster each skill's actions into its behaviors.
         skill_of_action = np.full(n, -1, dtype=np.int64)
+        for s in range(int(skill.max(initial=-1)) + 1):
+            skill_of_action[np.concatenate([trials[k] for k in np.flatnonzero(skill == s)])] = s
+        shared = np.zeros(n, dtype=bool)
+        if self.shared_behaviors and n > 2:
+            spread = cross_skill_spread(d, skill_of_action)
+            n_skills = int(skill_of_action.max(initial=-1)) + 1
+            k = min(n - 1, max(2, round(np.sqrt(n))))
+            # Shared: most neighbours are foreign, and they come from at least half of the
+            # other skills (a prompt "say cow" near "say clock" is not shared by all skills).
+            spread_wide = foreign_skill_count(d, skill_of_action) >= 0.5 * min(k, n_skills - 1)
+            shared = (spread >= 0.5) & spread_wide & (skill_of_action >= 0)
+            self.cross_skill_spread_ = spread
         behavior_of_action = np.full(n, -1, dtype=np.int64)
         next_id = 0
         for s in range(int(skill.max(initial=-1)) + 1):
-            idx = np.concatenate([trials[k] for k in np.flatnonzero(skill == s)])
-            idx.sort()
-            skill_of_action[idx] = s
-            sub = d[np.ix_(idx, idx)]
-            if self.behavior_graph == "snn":
-                sub = shared_neighbor_distances(sub)
-            tree = linkage_tree(sub, method=self.linkage)
-            if self.behavior_cut == "stage1":
-                lab = (
-                    labels_at(tree, len(idx), threshold=tau)
-                    if len(idx) > 1
-                    else np.zeros(len(idx), np.int64)
-                )
-            else:
-                lab = choose_cut(
-                    sub,
-                    tree,
-                    rule=self.behavior_cut,
-                    threshold=self.behavior_threshold,
-                    max_clusters=self.max_behaviors_per_skill,
-                )
-            behavior_of_action[idx] = lab + next_id
-            next_id += int(lab.max(initial=-1)) + 1
+            members = np.flatnonzero(skill_of_action == s)
+            # Actions whose neighbours lie mostly in other skills (praise: every skill ends
+            # with it, in ever-changing words) form one behavior of the skill.
+            groups = [members[~shared[members]], members[shared[members]]]
+            for g, idx in enumerate(groups):
+                if len(idx) == 0:
+                    continue
+                if g == 1:
+                    lab = np.zeros(len(idx), dtype=np.int64)
+                else:
+                    lab = self._cluster_behaviors(d[np.ix_(idx, idx)], tau)
+                behavior_of_action[idx] = lab + next_id
+                next_id += int(lab.max(initial=-1)) + 1
         self.skill_of_action_ = skill_of_action
         self.behavior_of_action_ = behavior_of_action
         return self
+
+
+def cross_skill_spread(
+    distances: np.ndarray, skill_of_action: np.ndarray, *, n_neighbors: int | None = None
+) -> np.ndarray:
+    """Per action: the share of its ``k`` nearest actions (``k = round(sqrt(n))``) that lie in other
+    skills. Near 1 for a skill-independent action (verbal praise), near 0 for an S^D or prompt."""
+    n = len(distances)
+    k = min(n - 1, n_neighbors or max(2, round(np.sqrt(n))))
+    d = np.asarray(distances, dtype=np.float64).copy()
+    np.fill_diagonal(d, np.inf)
+    nearest = np.argsort(d, axis=1, kind="stable")[:, :k]
+    foreign = skill_of_action[nearest] != skill_of_action[:, None]
+    return foreign.mean(axis=1)
+
+
+def foreign_skill_count(
+    distances: np.ndarray, skill_of_action: np.ndarray, *, n_neighbors: int | None = None
+) -> np.ndarray:
+    """Per action: how many distinct other skills its ``k`` nearest actions come from."""
+    n = len(distances)
+    k = min(n - 1, n_neighbors or max(2, round(np.sqrt(n))))
+    d = np.asarray(distances, dtype=np.float64).copy()
+    np.fill_diagonal(d, np.inf)
+    nearest = np.argsort(d, axis=1, kind="stable")[:, :k]
+    out = np.zeros(n, dtype=np.int64)
+    for i in range(n):
+        nb = skill_of_action[nearest[i]]
+        out[i] = len(set(nb[(nb != skill_of_action[i]) & (nb >= 0)].tolist()))
+    return out
 
 
 def _prune_and_relabel(labels: np.ndarray, min_size: int) -> np.ndarray:

@@ -347,7 +347,12 @@ class ActionDistance:
         ev = np.linalg.norm(s.embeddings[v[:, 0]] - s.embeddings[v[:, 1]], axis=1)
         self.verbal_scale_ = _positive_median(ev)
         self.gesture_quantiles_ = _quantile_grid(eg)
-        speeds = s.activity[s.has_joints] if not s.activity_is_share else np.zeros(0)
+        if s.activity_is_share:  # keep a speed scale for later queries that bring no share
+            speeds = np.array(
+                [mean_activity(x, rate_hz=self.rate_hz) for x in s.segments if len(x)]
+            )
+        else:
+            speeds = s.activity[s.has_joints]
         self.activity_scale_ = _positive_median(speeds)
         self.verbal_quantiles_ = _quantile_grid(ev)
         self.n_fit_actions_ = n
@@ -418,6 +423,11 @@ class ActionDistance:
             gest = _cdf(gest, self.gesture_quantiles_)
             verbal = np.where(verbal > 0, _cdf(verbal, self.verbal_quantiles_), 0.0)
             cg, cv = self.gesture_weight, self.verbal_weight
+        elif self.term_scale == "mixed":
+            # Gesture DTW is heavy-tailed: its rank. The phrase distance is bounded and its
+            # low range (paraphrase vs. related vs. unrelated) matters: unit-median scaling.
+            gest = _cdf(gest, self.gesture_quantiles_)
+            cg, cv = self.gesture_weight, self.verbal_weight / self.verbal_scale_
         elif self.term_scale == "median":  # unit-median scaling: c = weight / median term
             cg, cv = (
                 self.gesture_weight / self.gesture_scale_,
@@ -425,7 +435,7 @@ class ActionDistance:
             )
         else:
             raise ValueError(
-                f"unknown term_scale {self.term_scale!r} (expected 'median' or 'quantile')"
+                f"unknown term_scale {self.term_scale!r} (expected 'median', 'quantile' or 'mixed')"
             )
 
         if self.weighting in ("paper", "unit_free"):

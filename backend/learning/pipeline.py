@@ -85,6 +85,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "skill_graph": "snn",
         "behavior_graph": "none",
         "opening_weight": 3.0,
+        "shared_behaviors": True,
     },
 }
 PRESETS["paper"] = {
@@ -104,6 +105,7 @@ PRESETS["paper"] = {
     "discriminative": False,
     "skill_graph": "none",
     "opening_weight": 1.0,
+    "shared_behaviors": False,
 }
 
 
@@ -153,6 +155,7 @@ class LearningParams:
     skill_graph: str | None = None
     behavior_graph: str | None = None
     opening_weight: float | None = None
+    shared_behaviors: bool | None = None
     random_state: int = 0
     extra: dict[str, Any] = field(default_factory=dict)
 
@@ -207,6 +210,7 @@ class LearningParams:
             skill_graph=self.skill_graph,
             behavior_graph=self.behavior_graph,
             opening_weight=self.opening_weight,
+            shared_behaviors=self.shared_behaviors,
         )
 
 
