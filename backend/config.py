@@ -52,6 +52,30 @@ class Settings(BaseSettings):
         "printed once).",
     )
 
+    bridge_port: int = Field(
+        default=8765, description="The robot bridge's WebSocket port (127.0.0.1)."
+    )
+    viser_port: int = Field(
+        default=8081, description="The bridge's 3D view (viser) port (127.0.0.1)."
+    )
+    robot: str = Field(
+        default="sim", description="'sim' (pybullet NAO) or 'nao' (a real NAO over qi)."
+    )
+    bridge_timeout_s: float = Field(
+        default=3.0, description="Longest wait for the bridge on any call."
+    )
+    warm_policies: bool = Field(
+        default=True,
+        description="Fit the active model's policy at start-up (first suggestion fast).",
+    )
+    start_bridge: bool = Field(
+        default=False, description="Start the simulated NAO bridge with the service."
+    )
+
+    @property
+    def bridge_url(self) -> str:
+        return f"ws://127.0.0.1:{self.bridge_port}"
+
     @property
     def resolved_database_url(self) -> str:
         if self.database_url:

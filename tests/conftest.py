@@ -19,6 +19,8 @@ from backend.db.migrate import upgrade_to_head
 from backend.demonstrations import FORMAT, JOINT_CHANNELS
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
+# Tests start many short-lived apps: fitting the active policy at each start-up only costs CPU.
+os.environ.setdefault("TLFD_WARM_POLICIES", "0")
 POSTGRES_URL = os.environ.get("TLFD_TEST_POSTGRES_URL")
 
 

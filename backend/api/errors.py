@@ -6,10 +6,20 @@ from fastapi import HTTPException, Request
 from fastapi.responses import JSONResponse
 
 from backend.demonstrations import BundleError, BundleTooLargeError
+from backend.learning.evaluation import EvaluationInputError
+from backend.learning.policy import PolicyInputError
 from backend.services.jobs import JobNotFoundError, TooManyJobsError
 from backend.services.live import LiveConflictError, LiveInputError, LiveSessionNotFoundError
 from backend.services.models import ActionNotFoundError, ModelNotFoundError, NothingToLearnError
 from backend.services.participants import ParticipantNotFoundError
+from backend.services.policy import (
+    DecisionConflictError,
+    DecisionNotFoundError,
+    ModelWithdrawnError,
+    OnlineEntryNotFoundError,
+    SuggestionNotFoundError,
+)
+from backend.services.robot import RobotCommandError, RobotUnavailableError
 from backend.services.sessions import SessionExistsError, SessionNotFoundError
 from backend.services.users import (
     InvalidUserError,
@@ -34,6 +44,15 @@ STATUS_OF_ERROR: dict[type[BaseException], int] = {
     InvalidUserError: 422,
     TokenNotFoundError: 404,
     ParticipantNotFoundError: 404,
+    PolicyInputError: 422,
+    EvaluationInputError: 422,
+    SuggestionNotFoundError: 404,
+    DecisionNotFoundError: 404,
+    OnlineEntryNotFoundError: 404,
+    DecisionConflictError: 409,
+    ModelWithdrawnError: 409,
+    RobotUnavailableError: 503,
+    RobotCommandError: 409,
     LiveSessionNotFoundError: 404,
     LiveConflictError: 409,
     LiveInputError: 422,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from pathlib import Path
@@ -16,18 +17,23 @@ from backend.api.errors import ApiError, api_error_handler
 from backend.api.routes import (
     audit,
     auth,
+    evaluations,
     health,
     jobs,
     live,
     models,
     participants,
     repairs,
+    robot,
     sessions,
+    suggestions,
 )
 from backend.config import Settings, get_settings
 from backend.db.session import session_scope
 from backend.services.jobs import JobRunner, fail_interrupted_jobs
 from backend.services.live import LiveHub
+from backend.services.policy import PolicyRegistry
+from backend.services.robot import RobotLink, start_bridge_process, stop_bridge_process
 
 FRONTEND_DIR = Path(__file__).resolve().parents[2] / "frontend"
 PAGES = ("repair", "console", "sessions", "login")
@@ -42,9 +48,22 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         with session_scope(settings) as db:
             fail_interrupted_jobs(db)  # jobs of a process that died are reported failed
         app.state.jobs = JobRunner(settings)
+        app.state.policies = PolicyRegistry(settings)
+        if settings.warm_policies:
+            app.state.policies.warm_active()
+        bridge = (
+            await asyncio.to_thread(start_bridge_process, settings)
+            if settings.start_bridge
+            else None
+        )
+        app.state.robot = RobotLink(settings)
+        await app.state.robot.start()  # connects in the background; the app works without a robot
         app.state.live = LiveHub(settings, app.state)
         yield
         await app.state.live.shutdown()  # flushes what the live sessions streamed last
+        await app.state.robot.close()
+        if bridge is not None:
+            stop_bridge_process(bridge)
         app.state.jobs.shutdown()
 
     app = FastAPI(
@@ -59,7 +78,19 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.settings = settings
     app.add_exception_handler(ApiError, api_error_handler)
     app.include_router(health.router, prefix="/api/v1")
-    for module in (sessions, models, repairs, jobs, auth, audit, participants, live):
+    for module in (
+        sessions,
+        models,
+        repairs,
+        jobs,
+        suggestions,
+        evaluations,
+        robot,
+        auth,
+        audit,
+        participants,
+        live,
+    ):
         app.include_router(module.router)
     app.include_router(auth.users_router)
 
