@@ -84,7 +84,12 @@ def _free_port() -> int:
 @pytest.mark.slow
 def test_tlfd_demo_serves_the_bundled_dataset(tmp_path: Path) -> None:
     port = _free_port()
-    env = {**os.environ, "TLFD_DATA_DIR": str(tmp_path / "data")}
+    env = {
+        **os.environ,
+        "TLFD_DATA_DIR": str(tmp_path / "data"),
+        "TLFD_BRIDGE_PORT": str(_free_port()),
+        "TLFD_VISER_PORT": str(_free_port()),
+    }
     env.pop("DATABASE_URL", None)
     env["TLFD_ADMIN_PASSWORD"] = "demo-password"
     proc = subprocess.Popen(
@@ -114,6 +119,13 @@ def test_tlfd_demo_serves_the_bundled_dataset(tmp_path: Path) -> None:
         assert sum(s["n_trials"] for s in sessions) == 144
         assert len({s["participant"] for s in sessions}) == 4
         assert "Transparent LfD Console" in httpx.get(f"http://127.0.0.1:{port}/").text
+        robot = {}
+        for _ in range(50):  # the app connects to the bridge it started in the background
+            robot = httpx.get(f"http://127.0.0.1:{port}/api/v1/robot/status", headers=auth).json()
+            if robot.get("connected"):
+                break
+            time.sleep(0.2)
+        assert robot["connected"] and robot["robot"], robot
     finally:
         os.kill(proc.pid, signal.SIGTERM)
         try:
