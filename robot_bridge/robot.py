@@ -117,6 +117,18 @@ class RobotState:
 EventListener = Callable[[RobotEvent], None]
 
 
+@dataclass(frozen=True)
+class _Starting:
+    """A perform between its two phases."""
+
+    behavior: Behavior
+    frames: np.ndarray
+    scale: BodyScale
+    token: int
+    origin_s: float
+    lead_in_s: float
+
+
 class Robot(ABC):
     """The contract the bridge drives. Methods are thread-safe and return promptly."""
 
@@ -288,6 +300,11 @@ class ControlledRobot(Robot):
         self._probe = (received, self._measured.copy(), False)
 
     def perform(self, behavior: Behavior, *, received_s: float | None = None) -> PerformReport:
+        return self.finish_perform(self.begin_perform(behavior, received_s=received_s))
+
+    def begin_perform(self, behavior: Behavior, *, received_s: float | None = None) -> _Starting:
+        """Phase 1 of ``perform`` (a few ms): start moving towards the first pose. The server
+        calls it on its event loop, then ``finish_perform`` in a worker thread."""
         received = time.perf_counter() if received_s is None else received_s
         frames = np.asarray(behavior.frames, dtype=np.float64).reshape(-1, N_CHANNELS)
         if behavior.rate_hz <= 0:
@@ -319,6 +336,17 @@ class ControlledRobot(Robot):
                 lead = lead_in_s(self._limiter.positions_rad, first_pose[0], limits=self.limits)
             origin = self._clock_s + lead
             self._start_probe(received)
+        return _Starting(behavior, frames, scale, token, origin, lead)
+
+    def finish_perform(self, starting: _Starting) -> PerformReport:
+        """Phase 2 of ``perform``: retarget the whole trajectory and hand it to the control loop."""
+        behavior, frames, scale, token = (
+            starting.behavior,
+            starting.frames,
+            starting.scale,
+            starting.token,
+        )
+        origin, lead = starting.origin_s, starting.lead_in_s
         positions, report = retarget_trajectory(frames, rate_hz=behavior.rate_hz, scale=scale)
         with self._lock:
             if token != self._perform_token or self._mode is not RobotMode.PERFORMING:

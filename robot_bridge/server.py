@@ -32,6 +32,7 @@ from websockets.exceptions import ConnectionClosed
 from robot_bridge import protocol as p
 from robot_bridge.robot import (
     Behavior,
+    ControlledRobot,
     PerformReport,
     Robot,
     RobotError,
@@ -243,7 +244,15 @@ class BridgeServer:
             self._behaviors[msg.behavior] = behavior
         try:
             # Retargeting a long trial takes a while: keep the loop serving streams meanwhile.
-            report = await asyncio.to_thread(self.robot.perform, behavior, received_s=received_s)
+            if isinstance(self.robot, ControlledRobot):
+                # Start moving now, on the loop; retarget the whole (possibly long) trial in a
+                # worker thread so the loop keeps serving streams and heartbeats meanwhile.
+                starting = self.robot.begin_perform(behavior, received_s=received_s)
+                report = await asyncio.to_thread(self.robot.finish_perform, starting)
+            else:
+                report = await asyncio.to_thread(
+                    self.robot.perform, behavior, received_s=received_s
+                )
         except RobotError as exc:
             return p.Ack(id=msg.id, ok=False, error=exc.code, detail=str(exc))
         return p.Ack(id=msg.id, ok=True, report=perform_summary(report))
