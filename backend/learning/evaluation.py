@@ -197,7 +197,8 @@ def evaluate(
         Score this model (for example a repaired version) instead of learning one; its actions
         must come from the ``train`` sessions. ``model_version`` goes into ``provenance``.
     distance:
-        The D_a to use with a given ``model`` (default: fitted on the model's actions).
+        The D_a to use with a given ``model`` (default: the one stored in ``model.params``,
+        else one fitted on the model's actions).
     decisions:
         Called with one JSON-ready dict per scored decision (for ``--decisions FILE``).
     progress:
@@ -245,10 +246,11 @@ def evaluate(
                 f"the model's actions come from sessions not among the training bundles: {', '.join(foreign[:5])}"
             )
         t0 = time.perf_counter()
-        distance = (
-            distance if distance is not None and hasattr(distance, "gesture_scale_") else None
-        )
-        distance = distance or fit_distance(model, embedder=embedder)
+        if distance is None and "distance" in model.params:
+            # A stored model carries its fitted metric: score it with the same D_a.
+            distance = ActionDistance.from_dict(model.params["distance"])
+        if distance is None or not hasattr(distance, "gesture_scale_"):
+            distance = fit_distance(model, embedder=embedder, distance=distance)
         timing["distances"] = time.perf_counter() - t0
         warnings = []
 
@@ -285,9 +287,7 @@ def evaluate(
         "provenance": {
             "preset": params.preset,
             "policy_params": params.to_dict(),
-            "learning_params": _params_dict(learning_params)
-            if learned_here(model, learning_params)
-            else None,
+            "learning_params": model.params.get("learning") or _params_dict(learning_params),
             "model_version": model_version
             if model_version is not None
             else model.params.get("version"),
@@ -299,10 +299,6 @@ def evaluate(
     if warnings:
         out["warnings"] = warnings
     return out
-
-
-def learned_here(model: BehaviorModel, learning_params: Any) -> bool:
-    return "oracle" not in model.params
 
 
 def _params_dict(params: Any) -> dict | None:
@@ -338,6 +334,7 @@ def _replay(
 ) -> None:
     ann = demo.annotations or {}
     trials = trial_recordings(demo)
+    matcher.add_sessions(trials)  # the robot's body frame of this session (robot joints only)
     by_index = {t.trial_index: t for t in trials}
     info = {int(t["index"]): t for t in ann.get("trials", [])}
     acts: dict[int, list] = {}

@@ -24,11 +24,13 @@ Two presets:
     behaviors were clustered with, softening to ``{b_{t-1}}`` only.
 ``default``
     the same table and the same metric family, with what the simulated data showed to matter:
-    child joints in units of the child's own forearm (a child is smaller than the wizard) and
-    mirrored-arm invariance (handedness), the D_a scales re-fitted on child states so that the
-    response (right answer, wrong answer, nothing) dominates, K=3 distance-weighted votes, and a
-    softened history that first keeps the number of actions so far (the DQN paper's prompt
-    count p_t) before dropping it.
+    a soft history match (every entry of the skill competes, paying a penalty per step its
+    history is softened: same last behavior repeated as often, i.e. the DQN paper's prompt
+    count p_t; same last behavior; another), the D_a scales re-fitted on child states with
+    silence as far from any phrase as two phrases can be (saying nothing is a response of its
+    own), per-skill modality weights and history penalty chosen by leave-one-participant-out
+    accuracy (the paper tuned c and d on training data), and child joints in units of the
+    child's own forearm, mirrored-arm invariant (handedness), at 10 Hz.
 
 Accepted suggestions can be taught live: :meth:`KNNPolicy.add_online_entry` appends an entry
 with provenance to an online layer over the fitted tables (listed, undone, and folded into the
@@ -90,9 +92,12 @@ _PRESETS: dict[str, dict[str, Any]] = {
         "center_joints": False,
         "soften_when_far": True,
         "modality_weights": "fixed",
+        "local_scaling": False,
+        "missing_phrase_distance": None,
+        "history_penalty": None,
     },
     "default": {
-        "k": 3,
+        "k": 1,
         "weighting": "distance",
         "soften_with_count": True,
         "scale_joints": True,
@@ -105,9 +110,13 @@ _PRESETS: dict[str, dict[str, Any]] = {
         "center_joints": False,
         "soften_when_far": True,
         "modality_weights": "per_skill",
+        "local_scaling": False,
+        "missing_phrase_distance": 2.0,
+        "history_penalty": "auto",
     },
 }
 PRESETS = tuple(_PRESETS)
+_PENALTIES = (0.1, 0.3, 1.0, 3.0)  # history_penalty="auto" candidates, in D_a units
 _WEIGHT_RATIOS = (1 / 30, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0)  # d / c candidates of per-skill attention
 
 
@@ -148,6 +157,19 @@ class PolicyParams:
     modality_weights:
         ``"fixed"`` (``gesture_weight``, ``verbal_weight`` everywhere) or ``"per_skill"``: each
         skill's own weights, chosen by leave-one-participant-out accuracy on its table.
+    local_scaling:
+        Measure the distance to each entry in units of its spread (the distance to its nearest
+        same-behavior twin from another participant): right answers must match tightly,
+        wrong answers, which vary, loosely.
+    history_penalty:
+        ``None`` (the paper): hard history levels, full first, softened when none is near.
+        A number: every entry of the skill competes, its distance increased by this much per
+        level its history is softened (same last behavior repeated as often; same last
+        behavior; another). ``"auto"``: chosen per skill by leave-one-participant-out accuracy.
+    missing_phrase_distance:
+        Verbal distance between a state where the child spoke and one where it did not, in the
+        re-fitted state metric (2 = the farthest two unit vectors can be: saying nothing is a
+        response of its own); ``None`` keeps the action metric's.
     soften_when_far:
         When the nearest full-history entry is beyond the threshold, answer from the softened
         history (the paper) rather than from the full-history vote.
@@ -175,6 +197,9 @@ class PolicyParams:
     center_joints: bool | None = None
     soften_when_far: bool | None = None
     modality_weights: str | None = None
+    local_scaling: bool | None = None
+    missing_phrase_distance: float | None = None
+    history_penalty: float | str | None = field(default="preset")
     response_window_s: float = 6.0
     min_certain_fraction: float = 1.0 / 3.0
     n_neighbors_shown: int = 3
@@ -182,8 +207,10 @@ class PolicyParams:
     def __post_init__(self) -> None:
         if self.preset not in _PRESETS:
             raise ValueError(f"unknown policy preset {self.preset!r}; known: {', '.join(PRESETS)}")
+        if self.history_penalty == "preset":
+            self.history_penalty = _PRESETS[self.preset]["history_penalty"]
         for name, value in _PRESETS[self.preset].items():
-            if getattr(self, name) is None:
+            if name != "history_penalty" and getattr(self, name) is None:
                 setattr(self, name, value)
         if not isinstance(self.k, int) or self.k < 1:
             raise ValueError(f"k must be a positive integer, got {self.k!r}")
@@ -588,6 +615,8 @@ class _StateMetric:
                 "gesture_weight": params.gesture_weight,
                 "verbal_weight": params.verbal_weight,
             }
+            if params.missing_phrase_distance is not None:
+                cfg["missing_phrase_distance"] = params.missing_phrase_distance
             self.metric = ActionDistance(**cfg)
             self.metric.fit(self.prepare(states))
         else:
@@ -725,19 +754,86 @@ def action_from_span(trial: TrialRecording, *, start_s: float, end_s: float) -> 
     )
 
 
+BodyFrame = tuple[np.ndarray, float]
+"""A session's (rest posture ``(12,)``, forearm length): the learner's joint units."""
+
+
+def model_body_frames(model: BehaviorModel) -> dict[str, BodyFrame]:
+    """The body frames the learner expressed each training session's joints in (none: raw)."""
+    frames = model.params.get("body_frame") or {}
+    return {
+        sid: (np.asarray(v["rest"], dtype=np.float64), float(v["forearm"]))
+        for sid, v in frames.items()
+    }
+
+
+def session_body_frames(
+    model: BehaviorModel, trials: Sequence[TrialRecording]
+) -> dict[str, BodyFrame]:
+    """Body frames of new sessions (the robot's joints only), computed as the learner does.
+
+    Empty when the model compares raw joints. The rest posture comes from the segmentation's
+    session calibration, the forearm from the median hand-elbow distance of the session.
+    """
+    if not model_body_frames(model):
+        return {}
+    from backend.learning.pipeline import LearningParams
+    from backend.learning.segmentation import calibrate_sessions
+
+    learning = LearningParams.from_dict(model.params.get("learning") or {})
+    calib = calibrate_sessions(trials, params=learning.segmentation())
+    out: dict[str, BodyFrame] = {}
+    for sid in {t.session_id for t in trials}:
+        chunks = [interpolate_lost(t.robot_joints) for t in trials if t.session_id == sid]
+        tracked = [j for j, ok in chunks if ok and len(j)]
+        if not tracked:
+            continue
+        j = np.concatenate(tracked)
+        rest = (
+            calib[sid].rest_posture
+            if sid in calib and calib[sid].rest_posture is not None
+            else None
+        )
+        out[sid] = (np.median(j, axis=0) if rest is None else np.asarray(rest), _forearm_m(j))
+    return out
+
+
 class ExecutedActionMatcher:
     """Which learned behavior an executed robot action was: that of its nearest learned action.
 
     The nearest member of the skill (not the nearest behavior by mean distance): a behavior
     such as praise holds many wordings, and an executed action is one of them. Pruned actions
     are left out, hidden ones kept (hiding only stops the robot from performing them).
+
+    When the learner compared joints in a body frame (rest posture, forearm units), executed
+    actions are put in the frame of their session: the model's own sessions are known, others
+    are added with :meth:`add_sessions` (from the robot's joints of those sessions).
     """
 
     def __init__(self, model: BehaviorModel, *, distance: ActionDistance, embedder: Any) -> None:
         self.model = model
         self.distance = distance
         self.embedder = embedder
+        self.frames: dict[str, BodyFrame] = model_body_frames(model)
+        self._normalize = bool(self.frames)
         self._sets: dict[int, tuple[np.ndarray, ActionSet]] = {}
+
+    def add_sessions(self, trials: Sequence[TrialRecording]) -> None:
+        """Learn the body frame of sessions the model was not learned from."""
+        new = [t for t in trials if t.session_id not in self.frames]
+        if new and self._normalize:
+            self.frames.update(session_body_frames(self.model, new))
+
+    def joints_for_distance(self, joints: np.ndarray, session_id: str | None) -> np.ndarray:
+        """Joints in the units the model's D_a was fitted in."""
+        if not self._normalize or len(joints) == 0:
+            return joints
+        if session_id not in self.frames:
+            raise PolicyInputError(
+                f"no body frame for session {session_id!r}: call add_sessions() with its trials first"
+            )
+        rest, fore = self.frames[session_id]
+        return (joints - rest) / fore
 
     def _skill_set(self, skill: int) -> tuple[np.ndarray, ActionSet]:
         if skill not in self._sets:
@@ -748,25 +844,32 @@ class ExecutedActionMatcher:
                     f"skill {skill} is not in the model (it has no learned actions)"
                 )
             acts = [m.actions[i] for i in idx]
-            texts = sorted({a.phrase for a in acts if a.phrase})
-            vecs = dict(zip(texts, self.embedder.embed(texts), strict=True)) if texts else {}
-            self._sets[skill] = (
-                idx,
-                self.distance.prepare([a.joints for a in acts], [vecs.get(a.phrase) for a in acts]),
-            )
+            self._sets[skill] = (idx, _pack_actions(acts, self))
         return self._sets[skill]
 
     def nearest(
-        self, skill: int, joints: np.ndarray, phrase_embedding: np.ndarray | None
+        self,
+        skill: int,
+        joints: np.ndarray,
+        phrase_embedding: np.ndarray | None,
+        *,
+        session_id: str | None = None,
     ) -> tuple[int, float]:
-        """(index into ``model.actions``, D_a) of the nearest learned action of ``skill``."""
+        """(index into ``model.actions``, D_a) of the nearest learned action of ``skill``.
+
+        ``joints`` ``(n, 12)`` in metres as recorded (lost frames may be NaN); ``session_id``
+        names the session whose body frame applies (needed when the model uses one).
+        """
         idx, table = self._skill_set(skill)
         j = np.asarray(joints, dtype=np.float64)
         if j.ndim != 2 or (len(j) and j.shape[1] != N_CHANNELS):
             raise PolicyInputError(
                 f"executed action joints must have shape (frames, {N_CHANNELS}), got {j.shape}"
             )
+        if np.isinf(j).any():
+            raise PolicyInputError("executed action joints hold infinite values")
         j = _fill_gaps(j) if len(j) else np.zeros((0, N_CHANNELS))
+        j = self.joints_for_distance(j, session_id)
         e = None if phrase_embedding is None else _as_embedding(phrase_embedding, "executed action")
         dim = table.embeddings.shape[1]
         if e is not None and dim != e.shape[0]:
@@ -782,7 +885,7 @@ class ExecutedActionMatcher:
 
     def behavior_of(self, skill: int, action: Action, phrase_embedding: np.ndarray | None) -> int:
         """The behavior of the learned action nearest to an executed :class:`Action`."""
-        i, _ = self.nearest(skill, action.joints, phrase_embedding)
+        i, _ = self.nearest(skill, action.joints, phrase_embedding, session_id=action.session_id)
         return int(self.model.behavior_of_action[i])
 
 
@@ -795,6 +898,7 @@ def behavior_of_executed_action(
     distance: ActionDistance,
     embedder: Any,
     matcher: ExecutedActionMatcher | None = None,
+    session_id: str | None = None,
 ) -> int:
     """Map an executed or observed robot action (joints ``(n, 12)``, phrase embedding or None)
     to the behavior of its nearest learned action within ``skill``.
@@ -803,8 +907,16 @@ def behavior_of_executed_action(
     calls; otherwise they are packed for this call.
     """
     m = matcher or ExecutedActionMatcher(model, distance=distance, embedder=embedder)
-    i, _ = m.nearest(skill, joints, phrase_embedding)
+    i, _ = m.nearest(skill, joints, phrase_embedding, session_id=session_id)
     return int(model.behavior_of_action[i])
+
+
+def _pack_actions(acts: Sequence[Action], matcher: ExecutedActionMatcher) -> ActionSet:
+    """Learned actions packed for D_a, in the model's joint units."""
+    texts = sorted({a.phrase for a in acts if a.phrase})
+    vecs = dict(zip(texts, matcher.embedder.embed(texts), strict=True)) if texts else {}
+    joints = [matcher.joints_for_distance(a.joints, a.session_id) for a in acts]
+    return matcher.distance.prepare(joints, [vecs.get(a.phrase) for a in acts])
 
 
 # --------------------------------------------------------------------------- performing behaviors
@@ -827,10 +939,8 @@ def typical_actions(
     if len(idx) == 1:
         return [int(idx[0])]
     acts = [model.actions[i] for i in idx]
-    texts = sorted({a.phrase for a in acts if a.phrase})
-    vecs = dict(zip(texts, embedder.embed(texts), strict=True)) if texts else {}
     d = distance.pairwise(
-        distance.prepare([a.joints for a in acts], [vecs.get(a.phrase) for a in acts])
+        _pack_actions(acts, ExecutedActionMatcher(model, distance=distance, embedder=embedder))
     )
     mean = d.sum(axis=1) / (len(idx) - 1)
     order = np.argsort(mean, kind="stable")[:n]
@@ -874,6 +984,7 @@ class ActionRotation:
 class _SkillTable:
     entries: list[TableEntry]
     states: ActionSet
+    spread: np.ndarray = field(default_factory=lambda: np.ones(0))
 
 
 def _now() -> str:
@@ -1024,24 +1135,64 @@ class KNNPolicy:
         return self._metric.parts((table.states, mirrored), table.states)
 
     def _loo_decisions(
-        self, table: _SkillTable, dmat: np.ndarray, groups: list[Any]
+        self,
+        table: _SkillTable,
+        dmat: np.ndarray,
+        groups: list[Any],
+        *,
+        penalty: float | None = None,
     ) -> tuple[list[float], list[bool]]:
-        """Each demonstration entry answered from the full-history entries of other groups."""
+        """Each demonstration entry answered from the entries of other groups.
+
+        Hard history (``penalty`` None): from the entries with the same full history. Soft
+        history: from all entries, each distance plus ``penalty`` times its history level;
+        only answers decided by a full-history neighbor are returned (the others are never
+        certain, so they do not inform the threshold).
+        """
+        levels = self._level_matrix(table)
+        other = np.array([[gi != gj for gj in groups] for gi in groups], dtype=bool)
         dists, right = [], []
         for i, e in enumerate(table.entries):
             if e.source != "demonstration":
                 continue
-            cand = [
-                j
-                for j, o in enumerate(table.entries)
-                if o.history == e.history and groups[j] != groups[i]
-            ]
-            if not cand:
-                continue
-            behavior, dist, _ = self._vote(table, np.array(cand), dmat[i, cand])
+            if penalty is None:
+                cand = np.flatnonzero(other[i] & (levels[i] == 0))
+                if len(cand) == 0:
+                    continue
+                behavior, dist, _ = self._vote(table, cand, dmat[i, cand])
+            else:
+                cand = np.flatnonzero(other[i])
+                if len(cand) == 0:
+                    continue
+                behavior, dist, level = self._soft_vote(
+                    table, cand, dmat[i, cand], levels[i, cand], penalty
+                )
+                if level != 0:
+                    right.append(behavior == e.behavior)
+                    dists.append(np.inf)
+                    continue
             dists.append(dist)
             right.append(behavior == e.behavior)
         return dists, right
+
+    def _level_matrix(self, table: _SkillTable) -> np.ndarray:
+        hist = [e.history for e in table.entries]
+        return np.array([[_history_level(hq, he) for he in hist] for hq in hist], dtype=np.int64)
+
+    def _soft_vote(
+        self,
+        table: _SkillTable,
+        idx: np.ndarray,
+        dist: np.ndarray,
+        level: np.ndarray,
+        penalty: float,
+    ) -> tuple[int, float, int]:
+        """K nearest by state distance plus ``penalty`` per history level; returns the behavior,
+        the state distance and the history level of its nearest supporting neighbor."""
+        total = dist + penalty * level
+        behavior, _, order = self._vote(table, idx, total)
+        best = next(o for o in order if table.entries[idx[o]].behavior == behavior)
+        return behavior, float(dist[best]), int(level[best])
 
     def _fit_weights(self) -> None:
         """Per skill, the modality weights (c, d) with the best leave-one-group-out accuracy.
@@ -1052,25 +1203,72 @@ class KNNPolicy:
         """
         self._parts: dict[int, tuple[np.ndarray, np.ndarray, list[Any], str]] = {}
         self.modality_weights_: dict[int, tuple[float, float]] = {}
+        self.history_penalty_: dict[int, float | None] = {}
         base = (float(self.params_.gesture_weight), float(self.params_.verbal_weight))
         for s, table in self._tables.items():
             if not table.entries:
                 self.modality_weights_[s] = base
+                self.history_penalty_[s] = self._fixed_penalty()
                 continue
             gpart, vpart = self._table_parts(table)
             how, groups = self._calibration_groups(table.entries)
             self._parts[s] = (gpart, vpart, groups, how)
+            best, best_w, best_p = -1.0, base, self._fixed_penalty()
+            ratios = sorted(_WEIGHT_RATIOS, key=lambda r: abs(math.log(r)))
             if self.params_.modality_weights != "per_skill":
-                self.modality_weights_[s] = base
-                continue
-            best, best_w = -1.0, (1.0, 1.0)
-            for ratio in sorted(_WEIGHT_RATIOS, key=lambda r: abs(math.log(r))):
+                ratios = [base[1] / base[0]]
+            for ratio in ratios:
                 w = (2.0 / (1.0 + ratio), 2.0 * ratio / (1.0 + ratio))
-                _, right = self._loo_decisions(table, w[0] * gpart + w[1] * vpart, groups)
-                acc = float(np.mean(right)) if right else 0.0
-                if acc > best + 1e-9:
-                    best, best_w = acc, w
+                if self.params_.modality_weights != "per_skill":
+                    w = base
+                dmat = w[0] * gpart + w[1] * vpart
+                for pen in self._penalty_grid():
+                    _, right = self._loo_decisions(table, dmat, groups, penalty=pen)
+                    acc = float(np.mean(right)) if right else 0.0
+                    if acc > best + 1e-9:
+                        best, best_w, best_p = acc, w, pen
+            self.history_penalty_[s] = best_p
             self.modality_weights_[s] = best_w
+        for s, table in self._tables.items():
+            if s in self._parts:
+                gpart, vpart, groups, _ = self._parts[s]
+                wg, wv = self.modality_weights_[s]
+                self._scaled(table, wg * gpart + wv * vpart, groups)  # sets table.spread
+
+    def _fixed_penalty(self) -> float | None:
+        p = self.params_.history_penalty
+        return None if p is None or p == "auto" else float(p)
+
+    def _penalty_grid(self) -> list[float | None]:
+        return (
+            list(_PENALTIES) if self.params_.history_penalty == "auto" else [self._fixed_penalty()]
+        )
+
+    def _scaled(self, table: _SkillTable, dmat: np.ndarray, groups: list[Any]) -> np.ndarray:
+        """Distances in units of each entry's spread (local scaling), when the preset asks.
+
+        An entry's spread is the distance to the nearest entry of another group with the same
+        behavior: a behavior demonstrated in tightly alike states (the right answer) then has
+        to be matched tightly, while one that follows varied states (wrong answers) matches
+        loosely. Entries without such a twin take the median spread.
+        """
+        n = len(table.entries)
+        if not self.params_.local_scaling or n < 2:
+            table.spread = np.ones(n)
+            return dmat
+        spread = np.full(n, np.nan)
+        behaviors = np.array([e.behavior for e in table.entries])
+        g = np.array([hash(x) for x in groups])
+        for i in range(n):
+            twin = (behaviors == behaviors[i]) & (g != g[i])
+            if twin.any():
+                spread[i] = dmat[i, twin].min()
+        ok = np.isfinite(spread) & (spread > 0)
+        floor = float(np.quantile(spread[ok], 0.1)) if ok.any() else 1.0
+        fill = float(np.median(spread[ok])) if ok.any() else 1.0
+        spread = np.where(np.isfinite(spread), np.maximum(spread, floor), fill)
+        table.spread = spread
+        return dmat / spread[None, :]
 
     def _calibrate(self) -> tuple[float, dict[str, Any]]:
         dists, right = [], []
@@ -1081,7 +1279,8 @@ class KNNPolicy:
             gpart, vpart, groups, how = self._parts[s]
             groups_used.add(how)
             wg, wv = self.modality_weights_[s]
-            d_s, r_s = self._loo_decisions(table, wg * gpart + wv * vpart, groups)
+            dmat = (wg * gpart + wv * vpart) / table.spread[None, :]
+            d_s, r_s = self._loo_decisions(table, dmat, groups, penalty=self.history_penalty_[s])
             dists += d_s
             right += r_s
         d = np.asarray(dists)
@@ -1096,15 +1295,22 @@ class KNNPolicy:
         if len(d) == 0:
             info |= {"threshold": 0.0, "rule": "no calibration decisions: nothing is certain"}
             return 0.0, info
+        finite = d[np.isfinite(d)]
+        if len(finite) == 0:
+            info |= {
+                "threshold": 0.0,
+                "rule": "no full-history calibration decisions: nothing is certain",
+            }
+            return 0.0, info
         if r.all() or not r.any():
-            thr = float(np.quantile(d, 0.9))
+            thr = float(np.quantile(finite, 0.9))
             info["rule"] = (
                 "all calibration decisions "
                 + ("right" if r.all() else "wrong")
                 + ": 90th percentile"
             )
         else:
-            cands = np.unique(d)
+            cands = np.unique(finite)
             best, thr = -np.inf, float(cands[-1])
             min_frac = self.params_.min_certain_fraction
             for c in cands:
@@ -1222,8 +1428,11 @@ class KNNPolicy:
             )
         gpart, vpart = self._metric.parts(self._metric.query(state.child), table.states)
         wg, wv = self.modality_weights_[state.skill]
-        dist_all = (wg * gpart + wv * vpart)[0]
+        dist_all = (wg * gpart + wv * vpart)[0] / table.spread
         levels = self._levels(table, state.history)
+        penalty = self.history_penalty_.get(state.skill)
+        if penalty is not None:
+            return self._suggest_soft(table, state, dist_all, levels, penalty)
         match, idx = levels[0]
         behavior, dist, _ = self._vote(table, idx, dist_all[idx])
         certain = match == "full" and dist <= self.threshold_
@@ -1248,6 +1457,38 @@ class KNNPolicy:
             history_match=match,
             neighbors=neighbors,
             alternatives=alternatives,
+        )
+
+    def _suggest_soft(
+        self,
+        table: _SkillTable,
+        state: PolicyState,
+        dist_all: np.ndarray,
+        levels: list[tuple[HistoryMatch, np.ndarray]],
+        penalty: float,
+    ) -> Suggestion:
+        """All entries compete; each pays ``penalty`` per step its history is softened."""
+        level = np.array([_history_level(state.history, e.history) for e in table.entries])
+        idx = np.arange(len(table.entries))
+        behavior, dist, lv = self._soft_vote(table, idx, dist_all, level, penalty)
+        total = dist_all + penalty * level
+        n_show = max(self.params_.n_neighbors_shown, self.params_.k)
+        shown = np.argsort(total, kind="stable")[:n_show]
+        neighbors = [
+            self._neighbor(table.entries[o], float(dist_all[o]), _LEVEL_NAMES[int(level[o])])
+            for o in shown
+        ]
+        return Suggestion(
+            suggestion_id=uuid.uuid4().hex,
+            skill=state.skill,
+            history=state.history,
+            behavior=behavior,
+            certain=bool(lv == 0 and dist <= self.threshold_),
+            distance=dist,
+            threshold=self.threshold_,
+            history_match=_LEVEL_NAMES[lv],
+            neighbors=neighbors,
+            alternatives=self._alternatives(table, state, behavior, dist_all, levels),
         )
 
     def _alternatives(
@@ -1289,6 +1530,15 @@ class KNNPolicy:
         # Re-pack the skill's states (tens of entries): cheaper than it sounds, and ActionSet
         # stays the distance module's own business.
         table.states = self._metric.prepare([e.child for e in table.entries])
+        # A taught entry has no demonstrated twin yet: it takes its behavior's typical spread.
+        same = [
+            sp
+            for e, sp in zip(table.entries, table.spread, strict=False)
+            if e.behavior == entry.behavior
+        ]
+        known = table.spread[: len(table.entries) - 1]
+        fill = float(np.median(same)) if same else (float(np.median(known)) if len(known) else 1.0)
+        table.spread = np.append(known, fill)
         if entry.source == "online":
             self._online[entry.entry_id] = entry
 
@@ -1339,6 +1589,7 @@ class KNNPolicy:
         keep = [i for i, e in enumerate(table.entries) if e.entry_id != entry_id]
         table.entries = [table.entries[i] for i in keep]
         table.states = table.states.subset(keep)
+        table.spread = table.spread[keep]
         return entry
 
     def executed_action_matcher(self) -> ExecutedActionMatcher:
@@ -1360,6 +1611,20 @@ class KNNPolicy:
         if skill not in self._tables:
             raise PolicyInputError(f"skill {skill} is not in the model")
         return list(self._tables[skill].entries)
+
+
+_LEVEL_NAMES: dict[int, HistoryMatch] = {0: "full", 1: "softened", 2: "softened", 3: "none"}
+
+
+def _history_level(query: tuple[int, ...], entry: tuple[int, ...]) -> int:
+    """0: the same full history; 1: the same last behavior, repeated as often (the DQN paper's
+    prompt count); 2: the same last behavior; 3: another last behavior."""
+    if entry == query:
+        return 0
+    last = query[-1]
+    if entry[-1] != last:
+        return 3
+    return 1 if entry.count(last) == query.count(last) else 2
 
 
 def _with_width(s: ActionSet, dim: int) -> ActionSet:
