@@ -62,6 +62,7 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]
     small = store_oracle(settings, demos)
     large = store_synthetic(settings, 4000)
     token = make_user(settings, "ana", "therapist")
+    make_user(settings, "rita", "researcher")
     port = _free_port()
     env = {
         **os.environ,
@@ -109,10 +110,10 @@ def browser(server: dict[str, Any]) -> Iterator[Any]:
         b.close()
 
 
-def _login(page: Any, base: str, model: int) -> None:
+def _login(page: Any, base: str, model: int, user: str = "ana") -> None:
     page.goto(f"{base}/login?next=/repair%3Fmodel%3D{model}")
-    page.fill("#login-user", "ana")
-    page.fill("#login-password", "password-ana")
+    page.fill("#login-user", user)
+    page.fill("#login-password", f"password-{user}")
     page.click("button[type=submit]")
     page.wait_for_selector("#repair-tree [data-action]")
 
@@ -305,4 +306,25 @@ def test_first_render_of_4000_actions(server: dict[str, Any], browser: Any, tmp_
     page.keyboard.press("h")
     _msg(page, "Done: hid action")
     print(f"hide on the 4000-action model, key to message: {time.perf_counter() - t0:.2f}s")
+    ctx.close()
+
+
+def test_a_researcher_reads_the_model_but_cannot_repair_it(
+    server: dict[str, Any], browser: Any
+) -> None:
+    api, mid = server["api"], server["large"]
+    ctx = browser.new_context(viewport={"width": 1280, "height": 800})
+    page = ctx.new_page()
+    _login(page, server["base"], mid, user="rita")
+    _msg(page, "Read only")
+    assert page.locator("#repair-tree [data-focus^=rename]").count() == 0
+    assert page.is_disabled('[data-focus="save"]')
+    before = api.get(f"{M}/{mid}").json()
+    first = page.get_attribute("#repair-tree [data-action]", "data-action")
+    page.focus(f'[data-action="{first}"]')
+    page.keyboard.press("h")
+    _msg(page, "repairing a model is for therapists")
+    page.keyboard.press("Enter")
+    page.wait_for_selector("#repair-detail .uplot canvas")
+    assert api.get(f"{M}/{mid}").json() == before
     ctx.close()

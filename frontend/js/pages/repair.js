@@ -65,6 +65,35 @@ function layout() {
   return { page, els };
 }
 
+// The stored model's tree (GET /api/v1/models/{id}) in the shape of a draft view, read only.
+function readOnlyView(tree) {
+  const actions = [];
+  const deleted = [];
+  const skills = tree.skills.map((s) => ({
+    ...s,
+    behaviors: s.behaviors.map((b) => {
+      const ids = [];
+      for (const a of b.actions) {
+        actions[a.id] = { ...a, skill: s.id, behavior: b.id, moved: false };
+        (a.deleted ? deleted : ids).push(a.id);
+      }
+      return { ...b, n_hidden: b.actions.filter((a) => a.hidden && !a.deleted).length, actions: ids };
+    }),
+  }));
+  for (const a of tree.pruned_actions) actions[a.id] = { ...a, skill: -1, behavior: -1, moved: false };
+  return {
+    draft: { revision: 0, applied: 0, n_ops: 0, can_undo: false, can_redo: false, stale: false },
+    model: tree,
+    changes: { operations: 0, moved: 0, hidden: 0, deleted: 0, merges: 0, splits: 0, renamed_behaviors: 0,
+      renamed_skills: 0, restored: 0, skill_agreement: null, behavior_agreement: null },
+    history: [],
+    skills,
+    actions,
+    deleted_actions: deleted,
+    pruned_actions: tree.pruned_actions.map((a) => a.id),
+  };
+}
+
 export async function render(root) {
   linkStyles();
   const { page, els } = layout();
@@ -127,10 +156,11 @@ export async function render(root) {
     els.redo.title = d.redo_label ? `Redo: ${d.redo_label}` : "Nothing to redo";
     els.undo.setAttribute("aria-label", d.undo_label ? `Undo: ${d.undo_label}` : "Undo (nothing to undo)");
     els.redo.setAttribute("aria-label", d.redo_label ? `Redo: ${d.redo_label}` : "Redo (nothing to redo)");
-    els.save.disabled = d.applied === 0;
-    els.discard.disabled = d.n_ops === 0;
+    els.save.disabled = d.applied === 0 || ctl.readOnly;
+    els.discard.disabled = d.n_ops === 0 || ctl.readOnly;
+    els.measure.disabled = ctl.readOnly;
     const current = models.find((m) => m.id === modelId);
-    els.use.disabled = Boolean(current && current.active);
+    els.use.disabled = Boolean(current && current.active) || ctl.readOnly;
     els.use.textContent = current && current.active ? "Used by the console ✓" : "Use in console";
     els.changes.textContent = describeChanges(view.changes);
     drawStale();
@@ -200,6 +230,7 @@ export async function render(root) {
   };
 
   function op(o, opts = {}) {
+    if (ctl.readOnly) return say("Read only: repairing a model is for therapists.", "error");
     return act(() => repairApi.op(modelId, view.draft.revision, o), { done: lastSummary, ...opts });
   }
 
@@ -223,6 +254,7 @@ export async function render(root) {
 
   const ctl = {
     ui,
+    readOnly: false,
     select(id) {
       // only the highlight and the panel change: no need to rebuild the tree
       ui.selected = id;
@@ -260,6 +292,7 @@ export async function render(root) {
       return op({ type: "reassign_new", action, skill }, { fallbackAction: neighborOf(action) });
     },
     async move(action) {
+      if (ctl.readOnly) return op(null);
       const a = view.actions[action];
       const options = behaviorOptions(a.behavior);
       for (const s of view.skills) {
@@ -271,6 +304,7 @@ export async function render(root) {
       return ctl.reassignNew(action, choice.skill);
     },
     async newBehavior(action) {
+      if (ctl.readOnly) return op(null);
       const a = view.actions[action];
       const choice = await pick(
         `Start a new behavior with action ${action} in…`,
@@ -294,6 +328,7 @@ export async function render(root) {
       }).then(() => restoreFocus(`focus:rename-${kind}-${id}`));
     },
     async merge(behavior) {
+      if (ctl.readOnly) return op(null);
       const into = view.skills.flatMap((s) => s.behaviors).find((b) => b.id === behavior);
       const choice = await pick(`Merge which behavior into ${quoted(into.name)}?`, behaviorOptions(behavior));
       if (!choice) return restoreFocus(`focus:merge-${behavior}`);
@@ -474,8 +509,20 @@ export async function render(root) {
     try {
       models = await repairApi.models();
       fillModels();
-      view = await repairApi.start(id);
+      try {
+        view = await repairApi.start(id);
+        ctl.readOnly = false;
+      } catch (e) {
+        if (e.status !== 403) throw e;
+        // may read but not repair (not a therapist): the stored model, read only
+        view = readOnlyView(await repairApi.tree(id));
+        ctl.readOnly = true;
+      }
       draw({ focus: null });
+      if (ctl.readOnly) {
+        say("Read only: you can look at this model; repairing it is for therapists.", "info");
+        return;
+      }
       const state = await repairApi.impact(id).catch(() => null);
       if (state) showImpact(state);
     } catch (e) {

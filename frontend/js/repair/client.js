@@ -5,6 +5,7 @@ const M = "/api/v1/models";
 
 export const repairApi = {
   models: () => api(M),
+  tree: (model) => api(`${M}/${model}`),
   start: (model) => api(`${M}/${model}/drafts`, { method: "POST" }),
   draft: (model) => api(`${M}/${model}/draft`),
   op: (model, revision, op) => api(`${M}/${model}/draft/ops`, { method: "POST", body: { revision, op } }),

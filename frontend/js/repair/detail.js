@@ -77,7 +77,9 @@ export function renderDetail(panel, view, ctl) {
   };
   const chartBox = h("div", { class: "chart", role: "img", "aria-label": "Loading the trajectory chart…" });
   const chartTitle = h("h3", { class: "chart-title" }, "Hand trajectories (metres, demonstrator's body frame)");
-  const buttons = a.deleted
+  const buttons = ctl.readOnly
+    ? []
+    : a.deleted
     ? [button("Restore (R)", () => ctl.restore(a.id), { dataset: { focus: "detail-restore" } })]
     : [
         button("Move to… (M)", () => ctl.move(a.id), { dataset: { focus: "detail-move" } }),

@@ -28,12 +28,12 @@ function card(a, ctl) {
     {
       class: `card${a.hidden ? " is-hidden" : ""}${a.moved ? " is-moved" : ""}${a.id === ctl.ui.selected ? " is-selected" : ""}`,
       tabindex: 0,
-      draggable: a.deleted ? "false" : "true",
+      draggable: a.deleted || ctl.readOnly ? "false" : "true",
       dataset: { action: a.id },
       "aria-label": actionLabel(a),
       "aria-current": a.id === ctl.ui.selected ? "true" : null,
     },
-    a.deleted ? null : box,
+    a.deleted || ctl.readOnly ? null : box,
     h("span", { class: "card-phrase" }, quoted(a.phrase)),
     h("span", { class: "card-where" }, `${a.session} · trial ${a.trial + 1} · ${a.start_s.toFixed(1)} s`),
     a.hidden ? h("span", { class: "tag" }, "hidden") : null,
@@ -68,6 +68,7 @@ function dropTarget(el, onDrop) {
 
 function nameEditor(kind, id, name, ctl, tag) {
   const heading = h(tag, { class: "name", id: `${kind}-name-${id}` }, name);
+  if (ctl.readOnly) return [heading];
   const button = h(
     "button",
     { type: "button", class: "small", "aria-label": `Rename ${kind} ${quoted(name)}`, dataset: { focus: `rename-${kind}-${id}` } },
@@ -115,6 +116,7 @@ function behaviorSection(s, b, view, ctl) {
     checked.length ? `Split off ${checked.length} selected` : "Split off selected",
   );
   split.addEventListener("click", () => ctl.split(b.id, checked));
+  const edits = ctl.readOnly ? [] : [merge, split];
   const section = h(
     "section",
     { class: "behavior drop", dataset: { behavior: b.id }, "aria-labelledby": `behavior-name-${b.id}` },
@@ -129,8 +131,7 @@ function behaviorSection(s, b, view, ctl) {
           (b.n_hidden ? ` · ${b.n_hidden} hidden` : "") +
           (typical ? ` · typically ${quoted(typical.phrase)}` : ""),
       ),
-      merge,
-      split,
+      ...edits,
     ),
     list,
   );
@@ -175,6 +176,8 @@ function skillSection(s, view, ctl) {
   if (open) {
     const body = h("div", { class: "behaviors" });
     for (const b of s.behaviors) body.append(behaviorSection(s, b, view, ctl));
+    section.append(body);
+    if (ctl.readOnly) return section;
     const fresh = h(
       "div",
       { class: "new-behavior drop", dataset: { newIn: s.id } },
@@ -182,7 +185,6 @@ function skillSection(s, view, ctl) {
     );
     dropTarget(fresh, (id) => ctl.reassignNew(id, s.id));
     body.append(fresh);
-    section.append(body);
   }
   return section;
 }
