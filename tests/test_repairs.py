@@ -3,14 +3,17 @@ therapists on one model, save as a new version, the audit trail and the impact j
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 import pytest
+from sqlalchemy import select
 
 from backend.config import Settings
+from backend.db.models import ModelVersion
 from backend.db.session import session_scope
 from backend.demonstrations import Demonstration
 from backend.learning.metrics import true_actions
@@ -455,3 +458,34 @@ def test_impact_before_and_after(client: Any, model_id: int) -> None:
     assert after["changes"]["moved"] == pair[1]["n_actions"]
     assert after["clusters"]["after"]["all"]["n"] == same["clusters"]["after"]["all"]["n"]
     print("impact", after["clusters"], after["annotations"], after["seconds"])
+
+
+def test_two_saves_at_once_make_one_version(settings: Settings, model_id: int) -> None:
+    with session_scope(settings) as db:
+        repairs.start_draft(db, model_id, actor="a")
+        base = repairs.load_base(db, model_id)
+        op = repairs.parse_op({"type": "delete", "action": int(np.flatnonzero(~base.deleted)[0])})
+        repairs.apply_draft_op(db, model_id, op, revision=0, actor="a")
+    barrier = threading.Barrier(2)
+    outcome: list[str] = []
+
+    def save(who: str) -> None:
+        try:
+            with session_scope(settings) as db:
+                barrier.wait()
+                repairs.save_draft(db, model_id, revision=1, actor=who)
+            outcome.append("saved")
+        except repairs.RepairConflictError:
+            outcome.append("refused")
+
+    threads = [threading.Thread(target=save, args=(w,)) for w in ("a", "b")]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(30)
+    assert sorted(outcome) == ["refused", "saved"]
+    with session_scope(settings) as db:
+        versions = db.scalars(
+            select(ModelVersion.version).where(ModelVersion.lineage_id == model_id)
+        ).all()
+    assert sorted(versions) == [1, 2]

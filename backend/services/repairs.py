@@ -600,8 +600,14 @@ def draft_view(db: Session, draft: ModelDraft, *, base: BaseActions | None = Non
     }
 
 
+def _lock_version(db: Session, model_id: int) -> None:
+    """Row lock on the version (PostgreSQL; SQLite serialises writers by itself)."""
+    db.execute(select(ModelVersion.id).where(ModelVersion.id == model_id).with_for_update())
+
+
 def start_draft(db: Session, model_id: int, *, actor: str) -> tuple[ModelDraft, bool]:
     """Resume the open draft on this version, or start one. Returns (draft, created)."""
+    _lock_version(db, model_id)  # two first visits at once start one draft, not two
     row = get_version(db, model_id)
     draft = _open_draft(db, model_id)
     if draft is not None:
@@ -748,8 +754,11 @@ def save_draft(
     db: Session, model_id: int, *, revision: int, actor: str, name: str | None = None
 ) -> ModelVersion:
     """Materialise the draft as a new version (parent = base, kind ``repaired``)."""
+    _lock_version(db, model_id)  # saves on one base run one at a time (PostgreSQL)
     draft = require_draft(db, model_id, lock=True)
     _check_revision(draft, revision)
+    # claim the draft first: of two concurrent saves of it only one gets past this
+    _commit_change(db, draft, revision=revision, ops=list(draft.ops), applied=draft.applied)
     row = get_version(db, model_id, with_actions=True)
     newer = newer_version(db, row)
     if newer is not None:
@@ -793,7 +802,6 @@ def save_draft(
     new.behavior_names = {k: v for k, v in new.behavior_names.items() if k in present}
     draft.status = "saved"
     draft.saved_version_id = new.id
-    draft.revision = draft.revision + 1
     record_audit(
         db,
         actor=actor,
