@@ -172,6 +172,27 @@ def behavior_set_distance(
     return float((w * cost).sum() / w.sum())
 
 
+def chamfer_set_distance(
+    behavior_distances: np.ndarray, *, weights_a: np.ndarray, weights_b: np.ndarray
+) -> float:
+    """Symmetric weighted mean of each behavior's best match in the other set.
+
+    Unlike the min-size-normalised assignment, every behavior of both sets is accounted for,
+    so a trial with one generic behavior cannot sit close to every other trial (a hub).
+    """
+    wa = (
+        weights_a / weights_a.sum()
+        if weights_a.sum() > 0
+        else np.full(len(weights_a), 1 / len(weights_a))
+    )
+    wb = (
+        weights_b / weights_b.sum()
+        if weights_b.sum() > 0
+        else np.full(len(weights_b), 1 / len(weights_b))
+    )
+    return float(0.5 * (wa @ behavior_distances.min(axis=1) + wb @ behavior_distances.min(axis=0)))
+
+
 @dataclass
 class TrialBehaviors:
     """Stage-1 result of one trial: its actions (global indices) grouped into behaviors."""
@@ -237,7 +258,9 @@ class TwoStageClustering:
         behavior_graph: str = "none",
         opening_weight: float | None = None,
         shared_behaviors: bool = False,
+        set_distance: str = "hungarian",
     ) -> None:
+        self.set_distance = set_distance
         self.shared_behaviors = shared_behaviors
         self.opening_weight = opening_weight
         self.skill_graph = skill_graph
@@ -364,7 +387,12 @@ class TwoStageClustering:
                 else:
                     weighted = self.discriminative or self.opening_weight is not None
                     w = (weights[ra], weights[rb]) if weighted else (None, None)
-                    v = behavior_set_distance(block, weights_a=w[0], weights_b=w[1])
+                    if self.set_distance == "chamfer":
+                        v = chamfer_set_distance(
+                            block, weights_a=weights[ra], weights_b=weights[rb]
+                        )
+                    else:
+                        v = behavior_set_distance(block, weights_a=w[0], weights_b=w[1])
                 dB[a, b] = dB[b, a] = v
         finite = np.isfinite(dB)
         if not finite.all():

@@ -86,6 +86,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "behavior_graph": "none",
         "opening_weight": 3.0,
         "shared_behaviors": True,
+        "set_distance": "chamfer",
     },
 }
 PRESETS["paper"] = {
@@ -106,6 +107,7 @@ PRESETS["paper"] = {
     "skill_graph": "none",
     "opening_weight": 1.0,
     "shared_behaviors": False,
+    "set_distance": "hungarian",
 }
 
 
@@ -156,6 +158,7 @@ class LearningParams:
     behavior_graph: str | None = None
     opening_weight: float | None = None
     shared_behaviors: bool | None = None
+    set_distance: str | None = None
     random_state: int = 0
     extra: dict[str, Any] = field(default_factory=dict)
 
@@ -211,6 +214,7 @@ class LearningParams:
             behavior_graph=self.behavior_graph,
             opening_weight=self.opening_weight,
             shared_behaviors=self.shared_behaviors,
+            set_distance=self.set_distance,
         )
 
 
