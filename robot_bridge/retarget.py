@@ -476,6 +476,8 @@ class StreamRetargeter:
         self._history: list[np.ndarray] = []
         self._rescale_every = rescale_every
         self._scale_window = scale_window
+        # The last frame after smoothing (NaN where an arm was lost), for views and benchmarks.
+        self.last_filtered_frame = np.full(N_CHANNELS, np.nan)
 
     @property
     def positions_rad(self) -> np.ndarray:
@@ -498,6 +500,7 @@ class StreamRetargeter:
     def update(self, frame: np.ndarray, *, t_s: float) -> StreamResult:
         frame = np.asarray(frame, dtype=np.float64).reshape(N_CHANNELS)
         self._maybe_rescale(frame)
+        self.last_filtered_frame = np.full(N_CHANNELS, np.nan)
         tracked: dict[int, bool] = {}
         clamped = limited = False
         for side, arm in ((1, kin.LEFT), (-1, kin.RIGHT)):
@@ -508,6 +511,7 @@ class StreamRetargeter:
             if not tracked[side]:
                 continue  # hold: keep the last joint target, the filter state waits
             smoothed = self._filters[side](vals, t_s=t_s)
+            self.last_filtered_frame[cols] = smoothed
             full = np.full(N_CHANNELS, np.nan)
             full[cols] = smoothed
             targets = arm_targets(full[None, :], self.scale, side)
