@@ -1,0 +1,202 @@
+"""Segmentation of trials into robot actions (paper §IV-B)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from backend.demonstrations.bundle import Phrase
+from backend.learning.metrics import iou, match_actions
+from backend.learning.recordings import TrialRecording
+from backend.learning.segmentation import (
+    SegmentationParams,
+    calibrate_sessions,
+    interpolate_lost,
+    merge_phrases,
+    segment_trial,
+    trace_trial,
+)
+from tests.learning_fixtures import REST, bump, make_trial
+
+pytest_plugins = ("tests.learning_fixtures",)
+
+PAPER = SegmentationParams(
+    threshold_rule="otsu", use_posture=False, phrase_merge_gap_s=0.0, min_silent_action_s=0.0
+)
+
+
+def _held(n_move: int, n_hold: int, *, amplitude_m: float) -> np.ndarray:
+    """Raise a hand, hold it (a held pose: no speed), lower it."""
+    up = amplitude_m * np.sin(np.linspace(0.0, np.pi / 2, n_move)) ** 2
+    path = np.concatenate([up, np.full(n_hold, amplitude_m), up[::-1]])
+    out = np.zeros((len(path), 12))
+    out[:, 8] = path
+    return out
+
+
+def _spans(
+    trial: TrialRecording, params: SegmentationParams | None = None
+) -> list[tuple[float, float]]:
+    return [(a.start_s, a.end_s) for a in segment_trial(trial, params=params)]
+
+
+def test_gestures_and_phrases_become_actions_with_one_phrase_each() -> None:
+    trial = make_trial(
+        duration_s=20.0,
+        gestures=[(2.0, bump(40, amplitude_m=0.3)), (12.0, bump(30, amplitude_m=0.25))],
+        phrases=[(2.2, 3.4, "do this"), (7.0, 8.0, "good job"), (12.1, 13.0, "like this")],
+    )
+    acts = segment_trial(trial)
+    assert [a.phrase for a in acts] == ["do this", "good job", "like this"]
+    truth = [(2.0, 4.0), (7.0, 8.0), (12.0, 13.5)]
+    for a, t in zip(acts, truth, strict=True):
+        assert iou((a.start_s, a.end_s), t) > 0.8
+        assert a.joints.shape[1] == 12 and np.isfinite(a.joints).all()
+        assert len(a.joints) == pytest.approx((a.end_s - a.start_s) * 20.0, abs=1.5)
+
+
+def test_robot_scale_and_human_scale_segment_alike() -> None:
+    kw = {
+        "duration_s": 16.0,
+        "gestures": [(2.0, bump(40, amplitude_m=0.3)), (9.0, bump(30, amplitude_m=0.3))],
+        "phrases": [(9.2, 10.0, "wave your hand")],
+    }
+    human = _spans(make_trial(**kw, jitter_m=0.004))
+    robot = _spans(make_trial(**kw, jitter_m=0.004, scale=0.21 / 0.62))
+    millimetres = _spans(make_trial(**kw, jitter_m=0.004, scale=1000.0))
+    assert len(human) == 2
+    for other in (robot, millimetres):
+        assert len(other) == len(human)
+        for a, b in zip(human, other, strict=True):
+            assert iou(a, b) > 0.9
+
+
+def test_held_pose_is_one_action_by_default_and_split_by_the_papers_speed_rule() -> None:
+    trial = make_trial(duration_s=14.0, gestures=[(3.0, _held(12, 50, amplitude_m=0.35))])
+    default = _spans(trial)
+    assert len(default) == 1 and iou(default[0], (3.0, 6.7)) > 0.8
+    # Speed alone sees the raise and the lowering but not the 2.5 s hold between them.
+    assert len(_spans(trial, PAPER)) == 2
+
+
+def test_lost_frames_are_interpolated_not_zeroed() -> None:
+    trial = make_trial(duration_s=12.0, gestures=[(3.0, bump(60, amplitude_m=0.3))])
+    frames = trial.robot_joints.copy()
+    frames[70:80] = np.nan  # a burst of lost tracking mid-gesture
+    frames[20, 3] = np.nan  # one lost number at rest
+    lossy = TrialRecording(**{**trial.__dict__, "robot_joints": frames})
+    filled, ok = interpolate_lost(frames)
+    assert ok and np.isfinite(filled).all()
+    # Bridged linearly between the last and next tracked frames, not dropped to 0.
+    expect = np.interp(np.arange(70, 80), [69, 80], frames[[69, 80], 8])
+    np.testing.assert_allclose(filled[70:80, 8], expect)
+    assert filled[20, 3] == pytest.approx(0.5 * (frames[19, 3] + frames[21, 3]))
+    acts = segment_trial(lossy)
+    assert len(acts) == 1 and iou((acts[0].start_s, acts[0].end_s), (3.0, 6.0)) > 0.8
+
+
+def test_two_phrases_in_one_motion_are_split_and_fragments_are_merged() -> None:
+    # One long gesture under two utterances (an S^D and its prompt): two actions.
+    trial = make_trial(
+        duration_s=14.0,
+        gestures=[(2.0, bump(120, amplitude_m=0.3))],
+        phrases=[(2.2, 4.0, "how am i feeling"), (5.0, 7.0, "i am sad")],
+    )
+    acts = segment_trial(trial)
+    assert [a.phrase for a in acts] == ["how am i feeling", "i am sad"]
+    assert acts[0].end_s <= 5.0 and acts[1].start_s >= 4.0
+    # A recogniser split of one utterance (0.1 s pause): one phrase, one action.
+    merged = merge_phrases(
+        [Phrase(1.0, 1.8, "who flies"), Phrase(1.9, 2.6, "a plane")], max_gap_s=0.25
+    )
+    assert [(p.start, p.end, p.text) for p in merged] == [(1.0, 2.6, "who flies a plane")]
+    split = make_trial(duration_s=6.0, phrases=[(1.0, 1.8, "who flies"), (1.9, 2.6, "a plane")])
+    assert [a.phrase for a in segment_trial(split)] == ["who flies a plane"]
+    assert len(segment_trial(split, params=PAPER)) == 2
+
+
+def test_short_silent_motion_is_not_an_action_but_explicit_threshold_is_honoured() -> None:
+    trial = make_trial(
+        duration_s=12.0,
+        gestures=[(2.0, bump(10, amplitude_m=0.2)), (7.0, bump(40, amplitude_m=0.3))],
+        phrases=[(7.2, 8.0, "do this")],
+    )
+    spans = _spans(trial)
+    assert len(spans) == 1 and spans[0][0] >= 6.5  # the 0.5 s fidget at 2 s is dropped
+    huge = SegmentationParams(activity_threshold=1e9, posture_threshold=1e9)
+    assert _spans(trial, huge) == [(7.2, 8.0)]  # speech only
+
+
+def test_no_activity_and_all_lost_joints_give_warnings_not_errors() -> None:
+    quiet = make_trial(duration_s=8.0)
+    tr = trace_trial(quiet)
+    assert tr.spans_s == [] and any("no robot activity" in w for w in tr.warnings)
+    lost = make_trial(duration_s=8.0, phrases=[(1.0, 2.0, "good job"), (3.0, 3.5, "  ")])
+    lost = TrialRecording(
+        **{**lost.__dict__, "robot_joints": np.full_like(lost.robot_joints, np.nan)}
+    )
+    tr = trace_trial(lost)
+    assert any("lost for the whole trial" in w for w in tr.warnings)
+    assert any("empty robot phrase" in w for w in tr.warnings)
+    acts = segment_trial(lost)
+    assert [a.phrase for a in acts] == ["good job"] and acts[0].joints.shape == (0, 12)
+
+
+def test_session_calibration_pools_trials() -> None:
+    trials = [
+        make_trial(
+            duration_s=10.0, gestures=[(2.0, bump(40, amplitude_m=0.3))], trial_index=0, seed=1
+        ),
+        make_trial(duration_s=10.0, trial_index=1, seed=2),  # a trial of pure rest
+    ]
+    cal = calibrate_sessions(trials, params=SegmentationParams())["S-test"]
+    assert cal.activity_threshold > cal.noise_level > 0
+    assert cal.rest_posture is not None and np.allclose(cal.rest_posture, REST, atol=0.01)
+    # With the session's threshold, the rest trial stays empty.
+    assert segment_trial(trials[1], calibration=cal) == []
+
+
+def _msr_trial(
+    gestures: list[dict], *, rest_s: float, seed: int
+) -> tuple[TrialRecording, list[tuple[float, float]]]:
+    """Real gestures between rests: hold the gesture's first / last frame (with the recording's own
+    jitter) and blend to the next gesture's start during the rest."""
+    rng = np.random.default_rng(seed)
+    rate = 20.0
+    n_rest = round(rest_s * rate)
+    chunks, spans, t = [], [], 0.0
+    prev_end = gestures[0]["frames"][0]
+    for g in gestures:
+        f = g["frames"]
+        blend = np.linspace(0.0, 1.0, n_rest)[:, None]
+        ramp = 0.5 - 0.5 * np.cos(np.pi * blend)  # slow, smooth hand-over between rest postures
+        chunks.append(prev_end * (1 - ramp) + f[0] * ramp)
+        t += n_rest / rate
+        chunks.append(f)
+        spans.append((t, t + len(f) / rate))
+        t += len(f) / rate
+        prev_end = f[-1]
+    chunks.append(np.repeat(prev_end[None], n_rest, axis=0))
+    frames = np.concatenate(chunks)
+    frames = frames + rng.normal(0.0, 0.004, frames.shape)
+    trial = make_trial(duration_s=len(frames) / rate, jitter_m=0.0, rest=np.zeros(12))
+    return TrialRecording(**{**trial.__dict__, "robot_joints": frames}), spans
+
+
+def test_real_msr_gestures_between_rests_are_found(msr_gestures) -> None:
+    by_label: dict[str, list[dict]] = {}
+    for g in msr_gestures:
+        by_label.setdefault(g["label"], []).append(g)
+    n_true = n_found = n_match = 0
+    for k in range(8):
+        picks = [by_label[lab][k] for lab in sorted(by_label)]
+        trial, truth = _msr_trial(picks, rest_s=3.0, seed=k)
+        params = SegmentationParams(min_silent_action_s=0.0)  # these gestures are silent
+        cal = calibrate_sessions([trial], params=params)["S-test"]
+        found = [(a.start_s, a.end_s) for a in segment_trial(trial, params=params, calibration=cal)]
+        n_true, n_found = n_true + len(truth), n_found + len(found)
+        n_match += len(match_actions(found, truth))
+    precision, recall = n_match / n_found, n_match / n_true
+    f1 = 2 * precision * recall / (precision + recall)
+    print(f"MSR between rests: precision {precision:.3f} recall {recall:.3f} F1 {f1:.3f}")
+    assert f1 >= 0.90, (precision, recall, f1)  # measured 0.962 (104 gestures)
