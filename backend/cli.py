@@ -413,6 +413,48 @@ def cmd_token_create(args: argparse.Namespace, settings: Settings) -> int:
     return EXIT_OK
 
 
+def cmd_participants(args: argparse.Namespace, settings: Settings) -> int:
+    from backend.db.session import session_scope
+    from backend.services import participants as service
+
+    _migrate(settings)
+    if args.participants_command == "list":
+        with session_scope(settings) as db:
+            rows = [asdict(p) for p in service.list_participants(db)]
+        _out(
+            args,
+            rows,
+            lambda: (
+                "\n".join(f"{r['code']:<16} {r['n_sessions']:>3} sessions" for r in rows)
+                or "no participants stored"
+            ),
+        )
+    elif args.participants_command == "export":
+        with session_scope(settings) as db:
+            doc = service.export_participant(db, args.code, actor=settings.local_user)
+        text = json.dumps(doc, indent=2)
+        if args.out:
+            Path(args.out).write_text(text + "\n")
+            _note(f"wrote everything stored about {args.code} to {args.out}")
+        else:
+            print(text)
+    else:
+        if not args.yes:
+            raise CliError(
+                f"deleting {args.code} removes their sessions and records for good and withdraws "
+                "the models learned from them: pass --yes"
+            )
+        with session_scope(settings) as db:
+            report = asdict(service.delete_participant(db, args.code, actor=settings.local_user))
+        _out(
+            args,
+            report,
+            f"deleted {report['n_sessions']} sessions and {report['n_records']} records; "
+            f"withdrew models {report['withdrawn_model_ids'] or 'none'}",
+        )
+    return EXIT_OK
+
+
 def ensure_local_admin(settings: Settings) -> str:
     """Make sure a local 'admin' exists; returns how to log in (a new password is shown once)."""
     from backend.db.session import session_scope
@@ -574,6 +616,21 @@ def build_parser() -> argparse.ArgumentParser:
     u.set_defaults(func=cmd_users_add)
     u = users.add_parser("list", parents=[common], help="list users")
     u.set_defaults(func=cmd_users_list)
+
+    s = sub.add_parser("participants", help="participants' data: list, export, delete")
+    part = s.add_subparsers(dest="participants_command", required=True, metavar="ACTION")
+    u = part.add_parser("list", parents=[common], help="participants and their session counts")
+    u.set_defaults(func=cmd_participants)
+    u = part.add_parser("export", parents=[common], help="everything stored about one, as JSON")
+    u.add_argument("code", metavar="CODE")
+    u.add_argument("--out", "-o", help="a file (default: standard output)")
+    u.set_defaults(func=cmd_participants)
+    u = part.add_parser(
+        "delete", parents=[common], help="delete one and all derived; withdraw their models"
+    )
+    u.add_argument("code", metavar="CODE")
+    u.add_argument("--yes", action="store_true", help="yes, delete for good")
+    u.set_defaults(func=cmd_participants)
 
     s = sub.add_parser("token", help="API tokens for scripts")
     tokens = s.add_subparsers(dest="token_command", required=True, metavar="ACTION")

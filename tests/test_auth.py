@@ -130,6 +130,31 @@ def test_admin_creates_users_others_may_not(client: TestClient, client_as) -> No
     assert _login(client_as(None), "sam", "long-enough-pw").json()["role"] == "wizard"
 
 
+def test_admin_disables_and_changes_users_but_keeps_one_admin(
+    client: TestClient, client_as, settings
+) -> None:
+    wizard = client_as("wizard")
+    assert wizard.get("/api/v1/sessions").status_code == 200
+    assert wizard.patch("/api/v1/users/test-wizard", json={"role": "admin"}).status_code == 403
+    r = client.patch("/api/v1/users/test-wizard", json={"disabled": True})
+    assert r.status_code == 200 and r.json()["disabled"] is True
+    assert wizard.get("/api/v1/sessions").status_code == 401  # their token stops at once
+    client.patch("/api/v1/users/test-wizard", json={"disabled": False, "role": "therapist"})
+    assert wizard.get("/api/v1/auth/me").json()["role"] == "therapist"
+    r = client.patch("/api/v1/users/test-wizard", json={"password": "a-new-password"})
+    assert r.status_code == 200
+    assert _login(client_as(None), "test-wizard", "a-new-password").status_code == 200
+    assert client.patch("/api/v1/users/nobody", json={"disabled": True}).status_code == 404
+    last = client.patch("/api/v1/users/test-admin", json={"role": "wizard"})
+    assert last.status_code == 422 and "last admin" in last.json()["detail"]
+    assert client.get("/api/v1/auth/me").json()["role"] == "admin"
+    changes = client.get("/api/v1/audit", params={"target_id": "test-wizard"}).json()
+    assert [e["detail"] for e in changes if e["action"] == "user.update"] == [
+        {"role": "therapist", "disabled": False},
+        {"disabled": True},
+    ]
+
+
 def test_the_audit_trail_names_the_authenticated_user(
     client_as, settings, bundle_doc: dict[str, Any]
 ) -> None:

@@ -24,7 +24,9 @@ from backend.db.models import (
 )
 from backend.db.session import engine_for, session_scope
 
-GONE = ("P03", "S-0001", "S-0002")  # the participant deleted and their sessions
+# The participant deleted and their sessions; "-" keeps them from turning up by chance in a
+# base64 or hex hash elsewhere in the store.
+GONE = ("P-03", "S-0001", "S-0002")
 
 
 def _bundle(doc: dict[str, Any], session_id: str, participant: str) -> dict[str, Any]:
@@ -70,9 +72,9 @@ def _model(db: Session, name: str, keys: list[str], *, active: bool) -> ModelVer
 
 @pytest.fixture
 def stored(client: TestClient, settings: Settings, bundle_doc: dict[str, Any]) -> dict[str, int]:
-    """P03 has sessions S-0001 and S-0002, P07 has S-0100; model 'both' learned from S-0001
+    """P-03 has sessions S-0001 and S-0002, P-07 has S-0100; model 'both' learned from S-0001
     and S-0100 (served a suggestion citing S-0001, decided on), model 'other' from S-0100."""
-    for sid, who in (("S-0001", "P03"), ("S-0002", "P03"), ("S-0100", "P07")):
+    for sid, who in (("S-0001", "P-03"), ("S-0002", "P-03"), ("S-0100", "P-07")):
         assert (
             client.post("/api/v1/sessions", json=_bundle(bundle_doc, sid, who)).status_code == 201
         )
@@ -132,20 +134,20 @@ def live_tables(settings: Settings) -> Iterator[tuple[Table, Table]]:
 def test_export_holds_everything_about_one_participant(
     client_as, stored: dict[str, int], bundle_doc: dict[str, Any]
 ) -> None:
-    r = client_as("researcher").get("/api/v1/participants/P03/export")
+    r = client_as("researcher").get("/api/v1/participants/P-03/export")
     assert r.status_code == 200, r.text
     assert "attachment" in r.headers["content-disposition"]
     doc = r.json()
-    assert doc["format"] == "tlfd.participant-export/1" and doc["participant"] == "P03"
+    assert doc["format"] == "tlfd.participant-export/1" and doc["participant"] == "P-03"
     assert [s["session"]["id"] for s in doc["sessions"]] == ["S-0001", "S-0002"]
-    expected = _bundle(bundle_doc, "S-0001", "P03")
+    expected = _bundle(bundle_doc, "S-0001", "P-03")
     expected.pop("future_key")
     assert doc["sessions"][0] == expected  # the whole bundle, annotations included
     assert [(m["name"], m["sessions_used"]) for m in doc["models"]] == [("both", ["S-0001"])]
     assert [a["target_id"] for a in doc["audit"]] == ["S-0001", "S-0002"]
     actions = doc["records"]["model_actions"]
     assert [a["session_key"] for a in actions] == ["S-0001"]
-    assert "P07" not in json.dumps(doc) and "S-0100" not in json.dumps(doc)
+    assert "P-07" not in json.dumps(doc) and "S-0100" not in json.dumps(doc)
     assert client_as("researcher").get("/api/v1/participants/NOPE/export").status_code == 404
 
 
@@ -154,15 +156,15 @@ def test_delete_removes_everything_derived_and_withdraws_models(
 ) -> None:
     live, records = live_tables
     with session_scope(settings) as db:
-        db.execute(live.insert().values(id=1, participant="P03"))
-        db.execute(live.insert().values(id=2, participant="P07"))
+        db.execute(live.insert().values(id=1, participant="P-03"))
+        db.execute(live.insert().values(id=2, participant="P-07"))
         db.execute(records.insert().values(id=1, live_session_id=1, note="child said hi"))
         db.execute(records.insert().values(id=2, live_session_id=2, note="someone else"))
-    exported = client_as("therapist").get("/api/v1/participants/P03/export").json()
+    exported = client_as("therapist").get("/api/v1/participants/P-03/export").json()
     assert [r["note"] for r in exported["records"]["test_live_records"]] == ["child said hi"]
-    assert client_as("researcher").delete("/api/v1/participants/P03").status_code == 403
+    assert client_as("researcher").delete("/api/v1/participants/P-03").status_code == 403
     n_audit_before = len(client.get("/api/v1/audit", params={"limit": 1000}).json())
-    r = client_as("therapist").delete("/api/v1/participants/P03")
+    r = client_as("therapist").delete("/api/v1/participants/P-03")
     assert r.status_code == 200, r.text
     report = r.json()
     assert report["n_sessions"] == 2 and report["n_models_withdrawn"] == 1
@@ -170,7 +172,7 @@ def test_delete_removes_everything_derived_and_withdraws_models(
 
     # their sessions and live records are gone; the other participant's are untouched
     assert [s["id"] for s in client.get("/api/v1/sessions").json()] == ["S-0100"]
-    assert [p["code"] for p in client.get("/api/v1/participants").json()] == ["P07"]
+    assert [p["code"] for p in client.get("/api/v1/participants").json()] == ["P-07"]
     with session_scope(settings) as db:
         assert db.execute(select(live.c.id)).scalars().all() == [2]
         assert db.execute(select(records.c.note)).scalars().all() == ["someone else"]
@@ -206,23 +208,50 @@ def test_delete_removes_everything_derived_and_withdraws_models(
             }
         )
     assert not [g for g in GONE if g in everything]
-    assert "S-0100" in everything and "P07" in everything  # the check does see the store
-    assert client_as("therapist").delete("/api/v1/participants/P03").status_code == 404
-    assert client_as("therapist").get("/api/v1/participants/P07/export").status_code == 200
+    assert "S-0100" in everything and "P-07" in everything  # the check does see the store
+    assert client_as("therapist").delete("/api/v1/participants/P-03").status_code == 404
+    assert client_as("therapist").get("/api/v1/participants/P-07/export").status_code == 200
 
 
 def test_participants_list_counts_sessions(client_as, stored: dict[str, int]) -> None:
     rows = client_as("wizard").get("/api/v1/participants").json()
-    assert [(p["code"], p["n_sessions"]) for p in rows] == [("P03", 2), ("P07", 1)]
+    assert [(p["code"], p["n_sessions"]) for p in rows] == [("P-03", 2), ("P-07", 1)]
 
 
 def test_exporting_is_itself_audited(client_as, stored: dict[str, int]) -> None:
-    client_as("researcher").get("/api/v1/participants/P07/export")
+    client_as("researcher").get("/api/v1/participants/P-07/export")
     (entry,) = (
         client_as("researcher").get("/api/v1/audit", params={"target_type": "participant"}).json()
     )
     assert (entry["action"], entry["actor"], entry["target_id"]) == (
         "participant.export",
         "test-researcher",
-        "P07",
+        "P-07",
     )
+
+
+def test_cli_lists_exports_and_deletes_a_participant(
+    tmp_path, bundle_doc: dict[str, Any], capsys, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from backend.cli import main
+
+    monkeypatch.delenv("DATABASE_URL", raising=False)
+    args = ["--data-dir", str(tmp_path / "data")]
+    f = tmp_path / "s.json"
+    f.write_text(json.dumps(bundle_doc))
+    assert main(["import", str(f), *args]) == 0
+    capsys.readouterr()
+    assert main(["participants", "list", "--json", *args]) == 0
+    out = capsys.readouterr().out
+    assert [(p["code"], p["n_sessions"]) for p in json.loads(out)] == [("P03", 1)]
+    exported = tmp_path / "p03.json"
+    assert main(["participants", "export", "P03", "--out", str(exported), *args]) == 0
+    assert [s["session"]["id"] for s in json.loads(exported.read_text())["sessions"]] == ["S-0001"]
+    assert main(["participants", "delete", "P03", *args]) == 1  # needs --yes
+    assert "pass --yes" in capsys.readouterr().err
+    assert main(["participants", "delete", "P03", "--yes", "--json", *args]) == 0
+    assert json.loads(capsys.readouterr().out)["n_sessions"] == 1
+    assert main(["participants", "delete", "P03", "--yes", *args]) == 1
+    assert "no participant 'P03'" in capsys.readouterr().err
+    assert main(["list", "--json", *args]) == 0
+    assert json.loads(capsys.readouterr().out) == []

@@ -86,6 +86,7 @@ ACCESS: dict[Key, Access] = dict(
         # -- users
         allow("GET", "/api/v1/users"),
         allow("POST", "/api/v1/users"),
+        allow("PATCH", "/api/v1/users/{username}"),
         # -- sessions: everyone reads; researchers and therapists import and delete
         allow("GET", "/api/v1/sessions", *READERS),
         allow("GET", "/api/v1/sessions/{session_id}", *READERS),

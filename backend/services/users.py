@@ -126,6 +126,52 @@ def set_password(db: Session, username: str, password: str, *, actor: str) -> Us
     return user
 
 
+def update_user(
+    db: Session,
+    username: str,
+    *,
+    role: str | None = None,
+    disabled: bool | None = None,
+    password: str | None = None,
+    actor: str,
+) -> User:
+    """Change a user's role, lock them out (``disabled``: their logins and tokens stop working at
+    once) or set a new password. The last enabled admin cannot be demoted or disabled."""
+    user = get_user(db, username)
+    if role is not None and role not in ROLES:
+        raise InvalidUserError(f"role must be one of {', '.join(ROLES)}, not {role!r}")
+    losing_admin = (
+        user.role == "admin"
+        and not user.disabled
+        and ((role is not None and role != "admin") or disabled is True)
+    )
+    if losing_admin:
+        admins = db.scalars(
+            select(User.id).where(User.role == "admin", User.disabled.is_(False))
+        ).all()
+        if len(admins) <= 1:
+            raise InvalidUserError(f"{username!r} is the last admin: make another admin first")
+    changed: dict[str, object] = {}
+    if role is not None and role != user.role:
+        changed["role"] = role
+        user.role = role
+    if disabled is not None and disabled != user.disabled:
+        changed["disabled"] = disabled
+        user.disabled = disabled
+    if password is not None:
+        set_password(db, username, password, actor=actor)
+    if changed:
+        record_audit(
+            db,
+            actor=actor,
+            action="user.update",
+            target_type="user",
+            target_id=username,
+            detail=changed,
+        )
+    return user
+
+
 def ensure_admin(
     db: Session, password: str | None, *, username: str = "admin", actor: str
 ) -> tuple[User, str | None]:

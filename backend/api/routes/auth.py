@@ -53,6 +53,16 @@ class UserIn(BaseModel):
     role: str = Field(description="admin, therapist, wizard or researcher")
 
 
+class UserChange(BaseModel):
+    role: str | None = Field(default=None, description="admin, therapist, wizard or researcher")
+    disabled: bool | None = Field(
+        default=None, description="true: their logins and tokens stop working at once"
+    )
+    password: str | None = Field(
+        default=None, min_length=service.MIN_PASSWORD_LENGTH, max_length=1024
+    )
+
+
 class UserOut(BaseModel):
     username: str
     role: str
@@ -198,6 +208,29 @@ def list_users(db: DbDep) -> list[UserOut]:
 def create_user(body: UserIn, actor: ActorDep, db: DbDep) -> UserOut:
     try:
         user = service.create_user(db, body.username, body.password, body.role, actor=actor)
+        db.commit()
+    except Exception as exc:
+        db.rollback()
+        raise http_error(exc) from exc
+    return _user_out(user)
+
+
+@users_router.patch(
+    "/{username}",
+    response_model=UserOut,
+    responses={404: {"model": ErrorOut}, 422: {"model": ErrorOut}},
+    summary="Change a user's role, disable them, or set a new password (admin)",
+)
+def update_user(username: str, body: UserChange, actor: ActorDep, db: DbDep) -> UserOut:
+    try:
+        user = service.update_user(
+            db,
+            username,
+            role=body.role,
+            disabled=body.disabled,
+            password=body.password,
+            actor=actor,
+        )
         db.commit()
     except Exception as exc:
         db.rollback()
