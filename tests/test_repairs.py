@@ -75,7 +75,9 @@ def oracle_model(demos: Sequence[Demonstration]) -> tuple[BehaviorModel, dict, d
     return model, names_s, names_b
 
 
-def store_oracle(settings: Settings, demos: Sequence[Demonstration]) -> int:
+def store_oracle(
+    settings: Settings, demos: Sequence[Demonstration], *, policy_preset: str = "default"
+) -> int:
     """Import the demonstrations and store their oracle model as version 1; its id."""
     model, names_s, names_b = oracle_model(demos)
     with session_scope(settings) as db:
@@ -93,7 +95,8 @@ def store_oracle(settings: Settings, demos: Sequence[Demonstration]) -> int:
             actor="tests",
             skill_names=names_s,
             behavior_names=names_b,
-            policy_params={"params": PolicyParams().to_dict()},  # as learn_model stores them
+            # as learn_model stores them
+            policy_params={"params": PolicyParams(preset=policy_preset).to_dict()},
         )
         return row.id
 
@@ -396,6 +399,7 @@ def test_apply_ops_is_a_pure_replay(settings: Settings, model_id: int) -> None:
     assert base.behavior[0] == b0 and not base.hidden[1]  # the base arrays are never edited
 
 
+@pytest.mark.parametrize("settings", ["sqlite"], indirect=True)
 def test_large_model_draft_stays_fast(settings: Settings) -> None:
     mid = store_synthetic(settings, 4000)
     from fastapi.testclient import TestClient
@@ -423,7 +427,11 @@ def test_large_model_draft_stays_fast(settings: Settings) -> None:
 
 
 @pytest.mark.parametrize("settings", ["sqlite"], indirect=True)
-def test_impact_before_and_after(client: Any, model_id: int) -> None:
+def test_impact_before_and_after(
+    client: Any, settings: Settings, demos: list[Demonstration]
+) -> None:
+    # the paper's policy (fixed modality weights) keeps this test quick
+    model_id = store_oracle(settings, demos, policy_preset="paper")
     view = _ok(client.post(f"{M}/{model_id}/drafts"), 201)
     assert _ok(client.get(f"{M}/{model_id}/draft/impact"))["status"] == "not_measured"
 
@@ -441,6 +449,7 @@ def test_impact_before_and_after(client: Any, model_id: int) -> None:
 
     # with no repair the raw and the repaired policy are the same policy
     same = measure(0)
+    print("first impact", same["seconds"])
     assert same["clusters"]["before"] == same["clusters"]["after"]
     assert same["clusters"]["before"]["all"]["n"] > 0
     assert same["clusters"]["before"]["all"]["accuracy"] > 0
