@@ -512,33 +512,22 @@ def cmd_serve(args: argparse.Namespace, settings: Settings) -> int:
 
 
 def cmd_demo(args: argparse.Namespace, settings: Settings) -> int:
-    from backend.services.robot import (
-        RobotUnavailableError,
-        start_bridge_process,
-        stop_bridge_process,
-    )
-
     settings = settings.model_copy(
-        update={"host": args.host or settings.host, "port": args.port or settings.port}
+        update={
+            "host": args.host or settings.host,
+            "port": args.port or settings.port,
+            "start_bridge": not args.no_robot,
+        }
     )
     _migrate(settings)
     n = ensure_bundled_dataset(settings)
     if n:
         _note(f"imported {n} simulated sessions into {settings.resolved_database_url}")
-    bridge = None
-    if not args.no_robot:
-        try:
-            bridge = start_bridge_process(settings)
-            _note(f"simulated NAO: 3D view at http://127.0.0.1:{settings.viser_port}/")
-        except RobotUnavailableError as exc:
-            _note(f"warning: {exc}; the console runs without a robot")
+    if settings.start_bridge:
+        _note(f"simulated NAO: 3D view at http://127.0.0.1:{settings.viser_port}/")
     print(f"Transparent LfD Console: http://{settings.host}:{settings.port}/", flush=True)
     print(ensure_local_admin(settings), flush=True)
-    try:
-        _serve(settings)
-    finally:
-        if bridge is not None:
-            stop_bridge_process(bridge)
+    _serve(settings)
     return EXIT_OK
 
 
@@ -606,6 +595,58 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--trials", type=int, default=9, help="trials per session")
     s.add_argument("--gzip", action="store_true")
     s.set_defaults(func=cmd_simulate)
+
+    s = sub.add_parser(
+        "learn",
+        parents=[common],
+        help="learn a model (skills, behaviors, actions) from stored sessions",
+    )
+    s.add_argument(
+        "sessions", nargs="*", metavar="SESSION_ID", help="default: every stored session"
+    )
+    s.add_argument("--preset", default="default", choices=["default", "paper"])
+    s.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="override a learning parameter",
+    )
+    s.add_argument("--name", default="", help="a name for the model")
+    s.set_defaults(func=cmd_learn)
+
+    s = sub.add_parser("models", parents=[common], help="list models, or show one model's tree")
+    s.add_argument("model", nargs="?", type=int, metavar="MODEL_ID")
+    s.set_defaults(func=cmd_models)
+
+    s = sub.add_parser(
+        "evaluate",
+        parents=[common],
+        help="learn from training bundles and score on test bundles (Table I)",
+    )
+    s.add_argument(
+        "--train", nargs="+", required=True, metavar="FILE", help="annotated training bundles"
+    )
+    s.add_argument(
+        "--test", nargs="+", required=True, metavar="FILE", help="annotated test bundles"
+    )
+    s.add_argument("--preset", default="default", choices=["default", "paper"])
+    s.add_argument("--k", type=int, help="neighbors that vote (paper: 1)")
+    s.add_argument(
+        "--threshold", type=float, help="certainty threshold in D_a units (default: calibrated)"
+    )
+    s.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="override a learning parameter",
+    )
+    s.add_argument(
+        "--model", type=int, metavar="MODEL_ID", help="score this stored (e.g. repaired) model"
+    )
+    s.add_argument("--decisions", metavar="FILE", help="write one JSON line per scored decision")
+    s.set_defaults(func=cmd_evaluate)
 
     s = sub.add_parser("users", help="people who may log in, each with one role")
     users = s.add_subparsers(dest="users_command", required=True, metavar="ACTION")
