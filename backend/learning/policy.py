@@ -95,6 +95,7 @@ _PRESETS: dict[str, dict[str, Any]] = {
         "local_scaling": False,
         "missing_phrase_distance": None,
         "history_penalty": None,
+        "term_scale": None,
     },
     "default": {
         "k": 1,
@@ -113,6 +114,7 @@ _PRESETS: dict[str, dict[str, Any]] = {
         "local_scaling": False,
         "missing_phrase_distance": 2.0,
         "history_penalty": "auto",
+        "term_scale": "median",
     },
 }
 PRESETS = tuple(_PRESETS)
@@ -166,6 +168,9 @@ class PolicyParams:
         A number: every entry of the skill competes, its distance increased by this much per
         level its history is softened (same last behavior repeated as often; same last
         behavior; another). ``"auto"``: chosen per skill by leave-one-participant-out accuracy.
+    term_scale:
+        ``term_scale`` of the re-fitted state metric (``"median"``: each term in units of its
+        median, so distances keep their meaning; ``None``: the action metric's).
     missing_phrase_distance:
         Verbal distance between a state where the child spoke and one where it did not, in the
         re-fitted state metric (2 = the farthest two unit vectors can be: saying nothing is a
@@ -200,6 +205,7 @@ class PolicyParams:
     local_scaling: bool | None = None
     missing_phrase_distance: float | None = None
     history_penalty: float | str | None = field(default="preset")
+    term_scale: str | None = field(default="preset")
     response_window_s: float = 6.0
     min_certain_fraction: float = 1.0 / 3.0
     n_neighbors_shown: int = 3
@@ -207,10 +213,11 @@ class PolicyParams:
     def __post_init__(self) -> None:
         if self.preset not in _PRESETS:
             raise ValueError(f"unknown policy preset {self.preset!r}; known: {', '.join(PRESETS)}")
-        if self.history_penalty == "preset":
-            self.history_penalty = _PRESETS[self.preset]["history_penalty"]
+        for name in ("history_penalty", "term_scale"):  # None is a value of these two
+            if getattr(self, name) == "preset":
+                setattr(self, name, _PRESETS[self.preset][name])
         for name, value in _PRESETS[self.preset].items():
-            if name != "history_penalty" and getattr(self, name) is None:
+            if name not in ("history_penalty", "term_scale") and getattr(self, name) is None:
                 setattr(self, name, value)
         if not isinstance(self.k, int) or self.k < 1:
             raise ValueError(f"k must be a positive integer, got {self.k!r}")
@@ -617,6 +624,8 @@ class _StateMetric:
             }
             if params.missing_phrase_distance is not None:
                 cfg["missing_phrase_distance"] = params.missing_phrase_distance
+            if params.term_scale is not None:
+                cfg["term_scale"] = params.term_scale
             self.metric = ActionDistance(**cfg)
             self.metric.fit(self.prepare(states))
         else:
