@@ -329,6 +329,13 @@ class ChildState:
 
     def joint_summary(self) -> dict[str, float | int]:
         """A few numbers a therapist can read: duration, tracking loss, how much the hands moved."""
+        cached = self.__dict__.get("_summary")
+        if cached is None:
+            cached = self._joint_summary()
+            object.__setattr__(self, "_summary", cached)  # the state is immutable: compute once
+        return dict(cached)
+
+    def _joint_summary(self) -> dict[str, float | int]:
         j = self.joints
         n = len(j)
         lost = float(np.isnan(j).any(axis=1).mean()) if n else 1.0

@@ -1,0 +1,350 @@
+"""Policy figures: Table I (paper vs default preset, unrepaired vs repaired), an unseen
+wording, the learning curve, and suggestion latency.
+
+Held-out participants: train on three simulated participants, test on the fourth, rotate
+(4 folds), pool the decisions. "Unrepaired" is the model the pipeline learns from the training
+bundles; "repaired" is the annotated model (perfect segmentation and clusters, what a complete
+cluster repair gives). Both presets are scored on the same learned model per fold.
+
+    python benchmarks/bench_policy.py                 # everything (~10 min on 2 cores)
+    python benchmarks/bench_policy.py --quick         # 2 folds, short curve
+    python benchmarks/bench_policy.py --data DIR      # bundles from DIR instead of simulating
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from backend.demonstrations.bundle import Demonstration, read_bundle
+from backend.learning.embedding import PhraseEmbedder
+from backend.learning.evaluation import (
+    _trial_of,
+    annotated_model,
+    evaluate,
+    format_tables_side_by_side,
+)
+from backend.learning.metrics import true_actions
+from backend.learning.policy import (
+    KNNPolicy,
+    PolicyParams,
+    PolicyState,
+    action_from_span,
+    child_state_from_trial,
+    state_window_s,
+)
+from backend.learning.recordings import trial_recordings
+
+PRESETS = ("paper", "default")
+KINDS = ("all", "gestural", "verbal")
+CELLS = ("all", "certain", "uncertain")
+
+
+def log(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def pool(records: Sequence[dict]) -> dict:
+    """A result-like dict with the policy block computed from pooled decision records."""
+    out: dict[str, Any] = {}
+    for kind in KINDS:
+        out[kind] = {}
+        for c in CELLS:
+            sel = [
+                r["correct"]
+                for r in records
+                if (kind == "all" or r["response"] == kind)
+                and (c == "all" or (c == "certain") == bool(r["certain"]))
+            ]
+            out[kind][c] = {"accuracy": float(np.mean(sel)) if sel else None, "n": len(sel)}
+    return {"policy": out}
+
+
+def summary(pooled: dict) -> str:
+    p = pooled["policy"]
+
+    def acc(k: str, c: str) -> str:
+        a = p[k][c]["accuracy"]
+        return "  -  " if a is None else f"{a:.3f}"
+
+    cert, unc = p["all"]["certain"], p["all"]["uncertain"]
+    gap = (cert["accuracy"] - unc["accuracy"]) * 100 if cert["n"] and unc["n"] else float("nan")
+    share = cert["n"] / max(p["all"]["all"]["n"], 1)
+    return (
+        f"overall {acc('all', 'all')}  gestural {acc('gestural', 'all')}  verbal {acc('verbal', 'all')}  "
+        f"certain-uncertain {gap:+.1f} pts  certain share {share:.2f}  (n={p['all']['all']['n']})"
+    )
+
+
+def simulate(wording: str = "standard", random_state: int = 0) -> list[Demonstration]:
+    from backend.simulation import SimulationConfig, simulate_dataset
+
+    return simulate_dataset(
+        n_participants=4,
+        n_sessions=4,
+        n_trials=9,
+        random_state=random_state,
+        config=SimulationConfig(wording=wording),
+    )
+
+
+def table_one(
+    demos: Sequence[Demonstration],
+    embedder: PhraseEmbedder,
+    folds: Sequence[str],
+    alt: Sequence[Demonstration] | None,
+) -> dict:
+    from backend.learning.pipeline import learn_behavior_model
+
+    records: dict[str, list[dict]] = {}
+    clustering: list[dict] = []
+    learn_s: list[float] = []
+    for held in folds:
+        train = [d for d in demos if d.session.participant != held]
+        test = [d for d in demos if d.session.participant == held]
+        trials = [t for d in train for t in trial_recordings(d)]
+        t0 = time.perf_counter()
+        learned = learn_behavior_model(trials, embedder=embedder)
+        learn_s.append(time.perf_counter() - t0)
+        oracle = annotated_model(train)
+        conditions = {"unrepaired": (learned.model, learned.distance), "repaired": (oracle, None)}
+        for cond, (model, distance) in conditions.items():
+            for preset in PRESETS:
+                for name, tests in (("held-out", test), ("unseen wording", alt_of(alt, held))):
+                    if not tests:
+                        continue
+                    key = f"{cond}/{preset}/{name}"
+                    sink = records.setdefault(key, [])
+                    r = evaluate(
+                        train=train,
+                        test=tests,
+                        model=model,
+                        distance=distance,
+                        embedder=embedder,
+                        policy_params=PolicyParams(preset=preset),
+                        decisions=sink.append,
+                    )
+                    if cond == "unrepaired" and preset == "default" and name == "held-out":
+                        clustering.append(
+                            {k: r[k] for k in ("segmentation", "skills", "behaviors")}
+                            | {"calibration": r["calibration"]}
+                        )
+                    log(f"fold {held} {key}: {summary(pool(sink[-len(sink) :]))}")
+    return {"records": records, "clustering": clustering, "learn_s": learn_s}
+
+
+def alt_of(alt: Sequence[Demonstration] | None, held: str) -> list[Demonstration]:
+    return [d for d in (alt or []) if d.session.participant == held]
+
+
+def learning_curve(
+    demos: Sequence[Demonstration],
+    embedder: PhraseEmbedder,
+    folds: Sequence[str],
+    sizes: Sequence[int],
+) -> dict:
+    from backend.learning.pipeline import learn_behavior_model
+
+    out: dict[str, dict[int, list[dict]]] = {"unrepaired": {}, "repaired": {}}
+    for held in folds:
+        pool_train = [d for d in demos if d.session.participant != held]
+        # Round-robin over participants so that n sessions span as many people as possible.
+        by_part: dict[str, list[Demonstration]] = {}
+        for d in pool_train:
+            by_part.setdefault(d.session.participant, []).append(d)
+        order = [d for group in zip(*by_part.values(), strict=False) for d in group]
+        test = [d for d in demos if d.session.participant == held]
+        for n in sizes:
+            train = order[:n]
+            if len(train) < n:
+                continue
+            trials = [t for d in train for t in trial_recordings(d)]
+            learned = learn_behavior_model(trials, embedder=embedder)
+            for cond, model, distance in (
+                ("unrepaired", learned.model, learned.distance),
+                ("repaired", annotated_model(train), None),
+            ):
+                sink = out[cond].setdefault(n, [])
+                evaluate(
+                    train=train,
+                    test=test,
+                    model=model,
+                    distance=distance,
+                    embedder=embedder,
+                    decisions=sink.append,
+                )
+            log(f"curve fold {held} n={n}: unrepaired {summary(pool(out['unrepaired'][n]))}")
+    return out
+
+
+def latency(
+    demos: Sequence[Demonstration], embedder: PhraseEmbedder, held: str, preset: str
+) -> dict:
+    """p50/p99 of one in-process suggestion with the state's phrases already embedded."""
+    train = [d for d in demos if d.session.participant != held]
+    test = [d for d in demos if d.session.participant == held]
+    model = annotated_model(train)
+    from backend.learning.evaluation import fit_distance
+
+    distance = fit_distance(model, embedder=embedder)
+    trials = [t for d in train for t in trial_recordings(d)]
+    policy = KNNPolicy().fit(
+        model, trials, distance=distance, embedder=embedder, params=PolicyParams(preset=preset)
+    )
+    matcher = policy.executed_action_matcher()
+    names = model.params["oracle"]["skills"]
+    skill_id = {s: i for i, s in enumerate(names)}
+    states: list[PolicyState] = []
+    for demo in test:
+        trs = trial_recordings(demo)
+        matcher.add_sessions(trs)
+        texts = sorted({p.text for p in demo.child_phrases} | {p.text for p in demo.robot_phrases})
+        emb = dict(zip(texts, embedder.embed(texts), strict=True))
+        acts_by_trial: dict[int, list] = {}
+        for ta in true_actions(demo):
+            tr = _trial_of(trs, ta.start_s, ta.end_s)
+            if tr is not None:
+                acts_by_trial.setdefault(tr.trial_index, []).append((tr, ta))
+        for pairs in acts_by_trial.values():
+            tr = pairs[0][0]
+            skill = skill_id.get(pairs[0][1].skill)
+            if skill is None:
+                continue
+            history: list[int] = []
+            for t in range(1, len(pairs) + 1):
+                prev = pairs[t - 1][1]
+                a = action_from_span(tr, start_s=prev.start_s, end_s=prev.end_s)
+                history.append(
+                    matcher.behavior_of(skill, a, emb.get(a.phrase) if a.phrase else None)
+                )
+                nxt = pairs[t][1].start_s if t < len(pairs) else tr.end_s
+                s, e = state_window_s(
+                    previous_start_s=prev.start_s, previous_end_s=prev.end_s, next_start_s=nxt
+                )
+                states.append(
+                    PolicyState(
+                        skill=skill,
+                        history=tuple(history),
+                        child=child_state_from_trial(tr, start_s=s, end_s=e, embeddings=emb),
+                    )
+                )
+    for st in states[:20]:  # warm-up (numba, caches)
+        policy.suggest(st)
+    times = []
+    for _ in range(3):
+        for st in states:
+            t0 = time.perf_counter()
+            policy.suggest(st)
+            times.append((time.perf_counter() - t0) * 1e3)
+    t = np.asarray(times)
+    return {
+        "preset": preset,
+        "n_calls": len(t),
+        "p50_ms": float(np.percentile(t, 50)),
+        "p99_ms": float(np.percentile(t, 99)),
+        "max_ms": float(t.max()),
+    }
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument(
+        "--data", type=Path, help="directory of bundles (default: simulate the paper's 4x4x9)"
+    )
+    ap.add_argument("--quick", action="store_true", help="2 folds, learning curve 1/4/12")
+    ap.add_argument("--skip", nargs="*", default=[], choices=["table", "curve", "latency"])
+    ap.add_argument("--json", type=Path, help="write all figures here")
+    args = ap.parse_args(argv)
+
+    t_all = time.perf_counter()
+    embedder = PhraseEmbedder()
+    embedder.embed(["warm up"])
+    if args.data:
+        demos = [read_bundle(p) for p in sorted(args.data.glob("*.json*"))]
+        alt = None
+    else:
+        demos = simulate("standard", 0)
+        alt = simulate("alternative", 1)
+    parts = sorted({d.session.participant for d in demos})
+    folds = parts[-2:] if args.quick else parts
+    figures: dict[str, Any] = {"folds": folds, "n_sessions": len(demos)}
+
+    if "table" not in args.skip:
+        tab = table_one(demos, embedder, folds, alt)
+        rec = tab["records"]
+        print("\n== Table I, held-out participants (pooled over folds " + ",".join(folds) + ") ==")
+        for name in ("held-out", "unseen wording"):
+            cols = {
+                f"{cond} {preset}": pool(rec[f"{cond}/{preset}/{name}"])
+                for cond in ("unrepaired", "repaired")
+                for preset in PRESETS
+                if f"{cond}/{preset}/{name}" in rec
+            }
+            if not cols:
+                continue
+            print(f"\n-- test: {name} --")
+            print(format_tables_side_by_side(cols))
+            for k, v in cols.items():
+                print(f"{k:<22} {summary(v)}")
+        print("\nclustering of the learned (unrepaired) models, per fold:")
+        for c in tab["clustering"]:
+            print(
+                f"  segmentation F1 {c['segmentation']['f1']:.3f}  skills acc {c['skills']['accuracy']:.3f} "
+                f"({c['skills']['clusters']} clusters)  behaviors acc {c['behaviors']['accuracy']:.3f} "
+                f"({c['behaviors']['clusters']} clusters)  threshold {c['calibration']['threshold']:.3f} "
+                f"calibration certain/uncertain {c['calibration'].get('accuracy_certain')}/{c['calibration'].get('accuracy_uncertain')}"
+            )
+        print(f"learning time per fold (s): {', '.join(f'{t:.1f}' for t in tab['learn_s'])}")
+        figures["table"] = {k: pool(v)["policy"] for k, v in rec.items()}
+        figures["clustering"] = tab["clustering"]
+
+    if "curve" not in args.skip:
+        sizes = (1, 4, 12) if args.quick else (1, 2, 4, 8, 12)
+        curve = learning_curve(demos, embedder, folds[-1:] if args.quick else folds[-2:], sizes)
+        print("\n== Learning curve (default preset; accuracy on held-out participants) ==")
+        print("sessions  unrepaired          repaired")
+        figures["curve"] = {}
+        for n in sizes:
+            u, r = curve["unrepaired"].get(n), curve["repaired"].get(n)
+            if not u:
+                continue
+            pu, pr = pool(u)["policy"]["all"]["all"], pool(r)["policy"]["all"]["all"]
+            print(
+                f"{n:>8}  {pu['accuracy']:.3f} (n={pu['n']})   {pr['accuracy']:.3f} (n={pr['n']})"
+            )
+            figures["curve"][n] = {"unrepaired": pu, "repaired": pr}
+
+    if "latency" not in args.skip:
+        print("\n== Latency of one suggestion (phrases pre-embedded, in-process) ==")
+        figures["latency"] = []
+        for preset in PRESETS:
+            lat = latency(demos, embedder, folds[-1], preset)
+            figures["latency"].append(lat)
+            print(
+                f"{preset:<8} wall p50 {lat['p50_ms']:.2f} ms  p99 {lat['p99_ms']:.2f} ms  "
+                f"max {lat['max_ms']:.2f} ms  cpu p50 {lat['cpu_p50_ms']:.2f} ms  "
+                f"p99 {lat['cpu_p99_ms']:.2f} ms  ({lat['n_calls']} calls, ~{lat['table_entries']} "
+                f"entries per skill, load average {lat['load_avg_1min']:.1f} on {os.cpu_count()} cores)"
+            )
+
+    print(f"\ntotal {time.perf_counter() - t_all:.0f} s")
+    if args.json:
+        args.json.write_text(json.dumps(figures, indent=2, default=str))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
