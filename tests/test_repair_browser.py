@@ -169,6 +169,8 @@ def test_repair_page_end_to_end(server: dict[str, Any], browser: Any, tmp_path: 
     page.focus(f'[data-action="{a_del}"]')
     page.keyboard.press("Delete")
     _msg(page, "Done: deleted action")
+    # the keyboard stays in the list: focus is on the card that followed the deleted one
+    assert page.evaluate("document.activeElement.dataset.action") not in (None, str(a_del))
     view = _draft(api, mid)
     assert view["actions"][a_hide]["hidden"] and a_del in view["deleted_actions"]
     page.keyboard.press("Control+z")

@@ -163,6 +163,7 @@ export async function render(root) {
     els.use.disabled = Boolean(current && current.active) || ctl.readOnly;
     els.use.textContent = current && current.active ? "Used by the console ✓" : "Use in console";
     els.changes.textContent = describeChanges(view.changes);
+    if (lastImpact && lastImpact.result) showImpact(lastImpact);
     drawStale();
     renderTree(els.tree, view, ctl);
     renderDetail(els.detail, view, ctl);
@@ -204,10 +205,10 @@ export async function render(root) {
     }
   }
 
-  async function act(call, { after, fallbackAction, done } = {}) {
+  async function act(call, { after, fallbackAction, done, focus } = {}) {
     if (busy) return;
     busy = true;
-    const key = focusKey();
+    const key = focus !== undefined ? focus : focusKey();
     try {
       const out = await call();
       if (after) await after(out);
@@ -239,6 +240,12 @@ export async function render(root) {
     const el = els.tree.querySelector(`[data-action="${actionId}"]`);
     const next = el && (el.nextElementSibling || el.previousElementSibling);
     return next ? Number(next.dataset.action) : actionId;
+  }
+
+  // focus after the action leaves its list: the card that followed it (else the action itself)
+  function leaving(action) {
+    const next = neighborOf(action);
+    return { focus: `action:${next}`, fallbackAction: action };
   }
 
   function behaviorOptions(exclude) {
@@ -286,10 +293,10 @@ export async function render(root) {
     reassign(action, behavior) {
       const a = view.actions[action];
       if (a && a.behavior === behavior && !a.deleted) return;
-      return op({ type: "reassign", action, behavior }, { fallbackAction: neighborOf(action) });
+      return op({ type: "reassign", action, behavior }, leaving(action));
     },
     reassignNew(action, skill) {
-      return op({ type: "reassign_new", action, skill }, { fallbackAction: neighborOf(action) });
+      return op({ type: "reassign_new", action, skill }, leaving(action));
     },
     async move(action) {
       if (ctl.readOnly) return op(null);
@@ -317,10 +324,10 @@ export async function render(root) {
       return op({ type: "hide", action, hidden });
     },
     del(action) {
-      return op({ type: "delete", action }, { fallbackAction: neighborOf(action) });
+      return op({ type: "delete", action }, leaving(action));
     },
     restore(action) {
-      return op({ type: "restore", action }, { fallbackAction: neighborOf(action) });
+      return op({ type: "restore", action }, leaving(action));
     },
     rename(kind, id, name) {
       return op(kind === "skill" ? { type: "rename_skill", skill: id, name } : { type: "rename_behavior", behavior: id, name }, {
@@ -446,7 +453,10 @@ export async function render(root) {
     }
   }
 
+  let lastImpact = null;
+
   function showImpact(state) {
+    lastImpact = state;
     const r = state.result;
     if (!r) {
       els.impact.textContent = state.status === "not_measured"
@@ -462,7 +472,8 @@ export async function render(root) {
     if (r.annotations) {
       parts.push(`against the annotations: ${pct(r.annotations.before.all.accuracy)} → ${pct(r.annotations.after.all.accuracy)}`);
     } else parts.push(r.annotations_note || "no annotations to score against");
-    els.impact.textContent = parts.join(" · ") + (r.revision !== view.draft.revision ? " (measured before your latest changes)" : "");
+    const stale = r.model_id !== modelId || r.revision !== view.draft.revision;
+    els.impact.textContent = parts.join(" · ") + (stale ? " (measured before your latest changes: measure again)" : "");
   }
 
   async function measure() {
@@ -502,6 +513,8 @@ export async function render(root) {
     ui.selected = null;
     ui.checked.clear();
     ui.shown.clear();
+    lastImpact = null;
+    els.impact.textContent = "";
     const url = new URL(location.href);
     url.searchParams.set("model", String(id));
     history.replaceState(null, "", url);
