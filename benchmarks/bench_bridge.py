@@ -103,46 +103,43 @@ def bench_retargeting(quick: bool) -> dict[str, object]:
 
 
 def bench_teleop_smoothing(
-    quick: bool, *, min_cutoff_hz: float = 1.2, beta: float = 4.0
+    quick: bool, *, min_cutoff_hz: float = 4.0, beta: float = 30.0
 ) -> dict[str, object]:
     """Live path on the MSR gestures replayed at 20 Hz: One-Euro smoothing + warm-started IK.
 
-    Jitter: RMS second difference of the arm joints (rad per frame²), smoothed stream vs the
-    same frames solved one by one without smoothing. Lag: the shift (ms) that best aligns the
-    smoothed hand positions with a zero-phase (lag-free) smoothing of the raw frames.
+    The right hand's tracked positions are compared with a lag-free reference (zero-phase
+    4 Hz low-pass of the same frames): the raw frames' RMS deviation is the tracker jitter,
+    the filtered frames' is what jitter and lag remain; the lag is the shift (ms) that best
+    aligns filtered with reference.
     """
     if not MSR_PATH.exists():
         return {"error": "MSR gestures unavailable"}
     from scipy.signal import butter, filtfilt
 
     gestures = json.loads(MSR_PATH.read_text())["gestures"][:: 8 if quick else 2]
-    arm = np.r_[2:6, 7:11]
-    jit_s, jit_raw, lags, ms = [], [], [], []
+    dev_raw, dev_f, lags, ms = [], [], [], []
     b, a = butter(2, 4.0 / 10.0)
     for g in gestures:
         frames = np.array(g["frames"], dtype=np.float64)
-        scale = rt.estimate_body_scale(frames)
-        smooth = rt.StreamRetargeter(scale=scale, min_cutoff_hz=min_cutoff_hz, beta=beta)
-        raw = rt.StreamRetargeter(scale=scale, min_cutoff_hz=1e6, beta=0.0)  # no smoothing
-        qs, qr, hs = [], [], []
+        live = rt.StreamRetargeter(
+            scale=rt.estimate_body_scale(frames), min_cutoff_hz=min_cutoff_hz, beta=beta
+        )
+        hs = []
         t0 = time.perf_counter()
         for i, f in enumerate(frames):
-            qs.append(smooth.update(f, t_s=i / 20.0).positions_rad)
-            hs.append(smooth.last_filtered_frame[6:9])  # filtered right hand (body frame)
+            live.update(f, t_s=i / 20.0)
+            hs.append(live.last_filtered_frame[6:9])  # filtered right hand (body frame)
         ms.append((time.perf_counter() - t0) / len(frames) * 1e3)
-        for i, f in enumerate(frames):
-            qr.append(raw.update(f, t_s=i / 20.0).positions_rad)
-        qs_a, qr_a = np.array(qs)[:, arm], np.array(qr)[:, arm]
-        jit_s.append(np.sqrt(np.mean(np.diff(qs_a, 2, axis=0) ** 2)))
-        jit_raw.append(np.sqrt(np.mean(np.diff(qr_a, 2, axis=0) ** 2)))
         ref = filtfilt(b, a, frames[:, 6:9], axis=0, padlen=min(len(frames) - 1, 9))
         h = np.array(hs)
+        dev_raw.append(np.sqrt(np.mean(np.sum((frames[:, 6:9] - ref) ** 2, axis=1))))
+        dev_f.append(np.sqrt(np.mean(np.sum((h - ref) ** 2, axis=1))))
         errs = [np.mean((h[k:] - ref[: len(ref) - k]) ** 2) for k in range(0, 5)]
         lags.append(50.0 * int(np.argmin(errs)))
     return {
         "gestures": len(gestures),
-        "joint_jitter_rms_smoothed": round(float(np.median(jit_s)), 4),
-        "joint_jitter_rms_unsmoothed": round(float(np.median(jit_raw)), 4),
+        "hand_deviation_rms_mm_raw": round(float(np.median(dev_raw)) * 1e3, 2),
+        "hand_deviation_rms_mm_filtered": round(float(np.median(dev_f)) * 1e3, 2),
         "hand_lag_ms_median": float(np.median(lags)),
         "hand_lag_ms_p90": float(np.percentile(lags, 90)),
         "retarget_ms_per_live_frame": round(float(np.median(ms)), 2),

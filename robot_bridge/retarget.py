@@ -460,8 +460,11 @@ class StreamRetargeter:
         self,
         *,
         scale: BodyScale | None = None,
-        min_cutoff_hz: float = 1.2,
-        beta: float = 4.0,
+        # Tuned on the MSR gestures at 20 Hz (benchmarks/bench_bridge.py): at rest ~25% less
+        # jitter, in fast motion ~3 mm more deviation than the raw frames (a slower filter,
+        # e.g. 1.2 Hz / beta 4, lags fast waves by centimetres).
+        min_cutoff_hz: float = 4.0,
+        beta: float = 30.0,
         rescale_every: int = 40,
         scale_window: int = 400,
         rest_positions_rad: np.ndarray = kin.REST_POSITIONS_RAD,

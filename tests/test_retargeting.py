@@ -166,7 +166,7 @@ def test_stream_retargeter_holds_through_gaps_and_smooths_jitter() -> None:
 
 
 def test_one_euro_filter_follows_fast_motion_with_little_lag() -> None:
-    f = rt.OneEuroFilter(min_cutoff_hz=1.2, beta=4.0)
+    f = rt.OneEuroFilter(min_cutoff_hz=4.0, beta=30.0)  # StreamRetargeter's defaults
     t = np.arange(0, 3, 0.05)
     x = 0.3 * np.sin(2 * np.pi * 1.0 * t)  # a 1 Hz wave, 0.3 m amplitude
     y = np.array([f(np.array([v]), t_s=ti)[0] for v, ti in zip(x, t, strict=True)])
