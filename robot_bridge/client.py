@@ -27,6 +27,7 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
+from pydantic import ValidationError
 from websockets.asyncio.client import ClientConnection, connect
 from websockets.exceptions import ConnectionClosed
 
@@ -182,7 +183,11 @@ class BridgeClient:
         heart = asyncio.create_task(self._heartbeat(ws))
         try:
             async for raw in ws:
-                msg = p.SERVER_MESSAGE.validate_json(raw)
+                try:
+                    msg = p.SERVER_MESSAGE.validate_json(raw)
+                except ValidationError:  # a newer bridge's message: skip it, keep the link
+                    log.warning("unrecognised bridge message: %.200s", raw)
+                    continue
                 if isinstance(msg, p.Welcome):
                     self.welcome = msg
                     self._connected.set()
@@ -193,13 +198,21 @@ class BridgeClient:
                         fut.set_result(msg)
                 elif isinstance(msg, p.State):
                     self.last_state = msg
-                    if self.on_state is not None:
-                        self.on_state(msg)
-                elif isinstance(msg, p.Event) and self.on_event is not None:
-                    self.on_event(msg)
+                    self._callback(self.on_state, msg)
+                elif isinstance(msg, p.Event):
+                    self._callback(self.on_event, msg)
             self._set_status("disconnected", "bridge closed the connection")
         finally:
             heart.cancel()
+
+    @staticmethod
+    def _callback(fn: Callable[[Any], None] | None, msg: Any) -> None:
+        if fn is None:
+            return
+        try:
+            fn(msg)
+        except Exception:  # the caller's bug must not drop the bridge link
+            log.exception("bridge client callback failed")
 
     async def _heartbeat(self, ws: ClientConnection) -> None:
         with contextlib.suppress(ConnectionClosed):
