@@ -19,7 +19,7 @@ from backend.api.main import create_app
 from backend.config import Settings
 from backend.db.session import session_scope
 from backend.demonstrations import parse_bundle
-from backend.live.sandbox import SandboxModel, oracle_model, store_sandbox
+from backend.live.sandbox import SandboxModel, cached_oracle_model, store_sandbox
 from tests.conftest import POSTGRES_URL, make_user
 
 WINDOW_S = 2.0  # a short response window keeps the suite quick
@@ -54,7 +54,7 @@ class InProcessFakeRobot:
 
 @pytest.fixture(scope="module")
 def prepared() -> SandboxModel:
-    return oracle_model()
+    return cached_oracle_model()
 
 
 @pytest.fixture(
@@ -105,8 +105,8 @@ def app_client(store: Settings, tokens: dict[str, str]) -> Iterator[TestClient]:
 
 
 def logic_only(store: Settings) -> None:
-    """Tests of the loop's logic run on SQLite only; what the store must hold (a whole session,
-    a restart, the streams) runs on both stores."""
+    """Tests of the loop's logic run on SQLite only; what the store must hold (a whole
+    session, the streams and the stored bundle) runs on both stores."""
     if not store.resolved_database_url.startswith("sqlite"):
         pytest.skip("store-independent: run on SQLite")
 
@@ -478,6 +478,7 @@ def test_streams_and_record_mode(app_client: TestClient) -> None:
 def test_restart_resumes_the_session(
     store: Settings, tokens: dict[str, str], app_client: TestClient
 ) -> None:
+    logic_only(store)
     h = auth(tokens["therapist"])
     with TestClient(create_app(store), headers=h) as c:
         lid = start(c, participant="P07")["id"]

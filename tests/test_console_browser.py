@@ -1,0 +1,217 @@
+"""The Console page in headless Chromium (Playwright) against a real server on 127.0.0.1:
+a whole assisted session with the simulated participant, run from the keyboard (N, Enter, a
+number key, Esc, R), a dropped WebSocket and a page reload on the way; then the recorded
+session and the decisions over the API. Saves the screenshot docs/console.png (1280x800)."""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+
+from backend.config import Settings
+from backend.demonstrations import parse_bundle
+from backend.live.sandbox import store_sandbox
+from tests.conftest import make_user
+
+pytestmark = pytest.mark.browser
+
+CHROMIUM = "/usr/bin/chromium"
+ARGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+]
+ROOT = Path(__file__).resolve().parents[1]
+SCREENSHOT = ROOT / "docs" / "console.png"
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
+    """The sandbox store (simulated sessions + their annotated model), a wizard, and uvicorn
+    serving it on 127.0.0.1 (no robot bridge: the console must say so and still record)."""
+    if not Path(CHROMIUM).exists():
+        pytest.skip("no Chromium at /usr/bin/chromium")
+    pytest.importorskip("playwright.sync_api")
+    tmp = tmp_path_factory.mktemp("console-browser")
+    settings = Settings(data_dir=tmp / "data", database_url=f"sqlite:///{tmp / 'store.db'}")
+    model_id = store_sandbox(settings)
+    token = make_user(settings, "wendy", "wizard")
+    port = _free_port()
+    env = {
+        **os.environ,
+        "TLFD_DATA_DIR": str(settings.data_dir),
+        "DATABASE_URL": settings.database_url or "",
+        "HF_HUB_OFFLINE": "1",
+        "TLFD_BRIDGE_PORT": str(_free_port()),  # nothing listens there: the bridge is "down"
+    }
+    proc = subprocess.Popen(
+        [
+            *(sys.executable, "-m", "uvicorn", "backend.api.main:create_app", "--factory"),
+            *("--host", "127.0.0.1", "--port", str(port), "--log-level", "warning"),
+        ],
+        cwd=ROOT,
+        env=env,
+    )
+    base = f"http://127.0.0.1:{port}"
+    try:
+        for _ in range(300):
+            try:
+                if httpx.get(f"{base}/api/v1/health", timeout=1).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            if proc.poll() is not None:
+                pytest.fail(f"the server exited with {proc.returncode}")
+            time.sleep(0.1)
+        api = httpx.Client(base_url=base, headers={"Authorization": f"Bearer {token}"}, timeout=30)
+        yield {"base": base, "api": api, "model": model_id}
+        api.close()
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+
+
+def _state(page: Any) -> dict[str, Any]:
+    return page.evaluate("window.tlfdConsole.state")
+
+
+def _wait_pending(page: Any, timeout_s: float = 25.0) -> dict[str, Any]:
+    """Wait for a suggestion; start the next trial (N) whenever the last one ended."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        st = _state(page)
+        if st["pending"] is not None and st["phase"] == "deciding":
+            return st
+        if st["phase"] == "idle" and st["trial"] is None:
+            page.keyboard.press("n")
+            page.wait_for_function("window.tlfdConsole.state.trial !== null", timeout=10_000)
+        page.wait_for_timeout(100)
+    raise AssertionError(f"no suggestion in {timeout_s} s: {_state(page)['phase']}")
+
+
+def _decided(page: Any, n: int) -> None:
+    page.wait_for_function(f"window.tlfdConsole.state.decisions.length >= {n}", timeout=10_000)
+
+
+def test_console_session_keyboard_only(server: dict[str, Any]) -> None:
+    from playwright.sync_api import sync_playwright
+
+    base, api = server["base"], server["api"]
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+        page = browser.new_page(viewport={"width": 1280, "height": 800})
+        errors: list[str] = []
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        page.goto(f"{base}/login?next=/console")
+        page.fill("#login-user", "wendy")
+        page.fill("#login-password", "password-wendy")
+        page.keyboard.press("Enter")
+        page.wait_for_selector("#cs-skills input")  # the model's skills have loaded
+
+        # choose participant, model, today's skills; a simulated participant; start
+        page.fill("#cs-participant", "P01")
+        page.check("#cs-sim")
+        page.fill("#cs-window", "2")
+        assert page.locator("#cs-skills input:checked").count() == 3
+        page.locator("#cs-start").focus()
+        page.keyboard.press("Enter")
+        page.wait_for_url("**/console?live=*", timeout=30_000)
+        live_id = int(page.url.rsplit("=", 1)[1])
+        page.wait_for_selector(".conn.open")
+        # the bridge is not running: said plainly, and the session goes on
+        banner = page.locator("#cs-robot-banner")
+
+        page.keyboard.press("n")
+        st = _wait_pending(page)
+        assert banner.is_visible() and "Robot not connected" in banner.inner_text()
+        card = page.locator("#cs-suggestion")
+        assert "CERTAIN" in page.locator("#cs-certainty").inner_text()
+        assert page.locator("#cs-evidence .neighbor").count() >= 1
+        assert page.locator("#cs-evidence .neighbor").first.inner_text().count("Wizard then") == 1
+        assert st["pending"]["behavior_name"] in card.inner_text()
+
+        # accept with Enter
+        page.keyboard.press("Enter")
+        _decided(page, 1)
+
+        # override with a number key (alternative 1)
+        st = _wait_pending(page)
+        alt = st["pending"]["alternatives"][0]
+        page.keyboard.press("1")
+        _decided(page, 2)
+        last = _state(page)["decisions"][-1]
+        assert last["accepted"] is False and last["how"] == "alternative"
+        assert last["behavior"] == alt["behavior"]
+
+        # a dropped WebSocket reconnects; the next accept is recorded once
+        st = _wait_pending(page)
+        page.evaluate("window.tlfdConsole.socket.drop()")
+        page.keyboard.press("Enter")  # sent while reconnecting: goes out on reconnect
+        page.wait_for_selector(".conn.open")
+        _decided(page, 3)
+
+        # the screenshot for the README: a pending suggestion with its evidence
+        _wait_pending(page)
+        page.locator("#cs-evidence .neighbor").first.locator("button").first.click()
+        page.wait_for_timeout(600)
+        SCREENSHOT.parent.mkdir(exist_ok=True)
+        page.screenshot(path=str(SCREENSHOT))
+
+        # a reload resumes the live session, pending suggestion and all
+        pending_id = _state(page)["pending"]["suggestion_id"]
+        page.reload()
+        page.wait_for_selector(".conn.open")
+        page.wait_for_function("window.tlfdConsole.state.decisions.length >= 3")
+        assert _state(page)["pending"]["suggestion_id"] == pending_id
+
+        # emergency stop (Esc), then resume (R)
+        page.keyboard.press("Escape")
+        page.wait_for_selector(".console.stopped")
+        assert api.get(f"/api/v1/live/{live_id}").json()["status"] == "stopped"
+        page.keyboard.press("r")
+        page.wait_for_function("!document.querySelector('.console.stopped')")
+        assert api.get(f"/api/v1/live/{live_id}").json()["status"] == "active"
+
+        # end the session (two presses of the button): the data sheet of the child
+        page.click("#cs-end")
+        page.click("#cs-end")
+        page.wait_for_selector("#cs-datasheet table")
+        assert "Export CSV" in page.locator("#cs-datasheet").inner_text()
+        assert not errors, errors
+        browser.close()
+
+    # what was recorded, over the API
+    live = api.get(f"/api/v1/live/{live_id}").json()
+    assert live["status"] == "ended" and live["session_id"]
+    decisions = api.get(
+        f"/api/v1/models/{server['model']}/decisions", params={"live_session_id": live_id}
+    ).json()
+    assert len(decisions) == 3 and len({d["suggestion_id"] for d in decisions}) == 3
+    assert [d["accepted"] for d in decisions] == [True, False, True]
+    assert live["state"]["score"]["accepted"] == 2 and live["state"]["score"]["overridden"] == 1
+    doc = api.get(f"/api/v1/sessions/{live['session_id']}/bundle").json()
+    demo = parse_bundle(doc)
+    kinds = [e.type for e in demo.events]
+    assert "trial_start" in kinds and "emergency_stop" in kinds and "annotations" not in doc
+    assert demo.child_joints.n_frames > 0 and demo.robot_joints.n_frames > 0
