@@ -30,7 +30,9 @@ Two presets:
     silence as far from any phrase as two phrases can be (saying nothing is a response of its
     own), per-skill modality weights and history penalty chosen by leave-one-participant-out
     accuracy (the paper tuned c and d on training data), and child joints in units of the
-    child's own forearm, mirrored-arm invariant (handedness), at 10 Hz.
+    child's own forearm at 5 Hz (as accurate as 10 or 20 Hz here, and 4-16x less DTW work).
+    Mirrored-arm matching (``mirror_invariant``) and local scaling (``local_scaling``) are
+    options that did not pay on the simulated data.
 
 Accepted suggestions can be taught live: :meth:`KNNPolicy.add_online_entry` appends an entry
 with provenance to an online layer over the fitted tables (listed, undone, and folded into the
@@ -102,9 +104,9 @@ _PRESETS: dict[str, dict[str, Any]] = {
         "weighting": "distance",
         "soften_with_count": True,
         "scale_joints": True,
-        "mirror_invariant": True,
+        "mirror_invariant": False,
         "refit_state_metric": True,
-        "state_rate_hz": 10.0,
+        "state_rate_hz": 5.0,
         "state_weighting": "unit_free",
         "gesture_weight": 1.0,
         "verbal_weight": 1.0,
