@@ -1055,12 +1055,15 @@ class KNNPolicy:
         Calibration (``params.threshold is None``): every demonstration entry is asked of the
         policy with the entries of its own participant left out (its own session when the
         skill holds one participant, its own trial when it holds one session). Each answer
-        on a full history gives a pair (nearest distance, right or wrong). The threshold is
+        decided by a full-history neighbor gives a pair (its distance, right or wrong); an
+        answer decided on a softened history is never certain. The threshold is
         the distance that best separates right from wrong answers (Youden's J: share of right
         answers below it minus share of wrong answers below it), among thresholds that keep
         at least ``min_certain_fraction`` of the answers certain. With no wrong answer it is
         the 90th percentile of the distances; with no answer at all it is 0 (nothing is
-        certain without evidence).
+        certain without evidence). The same leave-one-participant-out answers choose each
+        skill's modality weights and history penalty first (``modality_weights="per_skill"``,
+        ``history_penalty="auto"``): the combination with the most right answers.
         """
         self.params_ = params if params is not None else PolicyParams()
         self._distance = distance
