@@ -20,7 +20,7 @@ from robot_bridge.client import BridgeClient, BridgeCommandError, BridgeUnavaila
 from robot_bridge.motion import JointTrajectory, MotionLimiter, MotionLimits
 from robot_bridge.process import BridgeProcess, start_bridge_process
 from robot_bridge.retarget import retarget_trajectory
-from robot_bridge.robot import Behavior, RobotError, RobotMode, Utterance
+from robot_bridge.robot import Behavior, RobotError, RobotEvent, RobotMode, Utterance
 from robot_bridge.sim import SimulatedNao
 
 REPO = Path(__file__).resolve().parents[1]
@@ -85,10 +85,19 @@ def test_simulated_nao_performs_a_gesture_as_the_trajectory_says() -> None:
     frames = _smooth_wave()
     robot = SimulatedNao(speak_aloud=False)
     events: list[tuple[str, str]] = []
-    robot.add_listener(lambda e: events.append((e.kind, e.detail)))
+    spoken: list[tuple[float, str]] = []
+
+    def listen(e: RobotEvent) -> None:
+        events.append((e.kind, e.detail))
+        if e.kind == "speech" and e.detail == "start":
+            spoken.append((robot.state().t_s, e.data["text"]))
+
+    robot.add_listener(listen)
     robot.connect()
     try:
-        report = robot.perform(Behavior("wave", frames, 20.0, (Utterance("look at me"),)))
+        # Two utterances, as a replayed trial carries them: each at its offset into the motion.
+        speech = (Utterance("look at me", 0.0), Utterance("good looking", 1.5))
+        report = robot.perform(Behavior("wave", frames, 20.0, speech))
         traj = JointTrajectory(report.positions_rad, 20.0, start_s=report.starts_at_s)
         # The trajectory is within the joint speed limit, so it can be followed closely.
         assert (
@@ -105,7 +114,9 @@ def test_simulated_nao_performs_a_gesture_as_the_trajectory_says() -> None:
         robot.disconnect()
     assert state.mode is RobotMode.IDLE
     assert ("done", "completed") in events
-    assert ("speech", "start") in events
+    assert [text for _, text in spoken] == ["look at me", "good looking"]
+    for (t, _), u in zip(spoken, speech, strict=True):
+        assert report.starts_at_s + u.start_s <= t <= report.starts_at_s + u.start_s + 0.05
     assert robot.physics_steps > 0
     inside = [(t, q) for t, q in log if traj.start_s <= t <= traj.end_s]
     assert len(inside) > 100
