@@ -478,6 +478,41 @@ def ensure_local_admin(settings: Settings) -> str:
     )
 
 
+# --------------------------------------------------------------------------- backup
+
+
+def cmd_backup(args: argparse.Namespace, settings: Settings) -> int:
+    from backend.services.backup import create_backup
+
+    # No migration first: the archive records the store exactly as it is, at its revision.
+    report = create_backup(settings, args.file)
+    _out(
+        args,
+        asdict(report),
+        lambda: (
+            f"wrote {report.path} ({report.bytes / 1e6:.1f} MB): {report.n_sessions} sessions, "
+            f"{report.counts.get('model_versions', 0)} model versions, "
+            f"{sum(report.counts.values())} rows in {len(report.counts)} tables"
+        ),
+    )
+    return EXIT_OK
+
+
+def cmd_restore(args: argparse.Namespace, settings: Settings) -> int:
+    from backend.services.backup import restore_backup
+
+    report = restore_backup(settings, args.file)
+    _out(
+        args,
+        asdict(report),
+        lambda: (
+            f"restored {report.path} into {settings.resolved_database_url}: "
+            f"{report.n_sessions} sessions, {sum(report.counts.values())} rows"
+        ),
+    )
+    return EXIT_OK
+
+
 # --------------------------------------------------------------------------- service
 
 
@@ -580,6 +615,18 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--gzip", action="store_true", help="write .json.gz files")
     s.add_argument("--no-annotations", action="store_true", help="leave annotations out")
     s.set_defaults(func=cmd_export)
+
+    s = sub.add_parser(
+        "backup", parents=[common], help="write everything stored to one archive (tlfd.backup/1)"
+    )
+    s.add_argument("file", metavar="FILE", help="the archive to write (a .zip)")
+    s.set_defaults(func=cmd_backup)
+
+    s = sub.add_parser(
+        "restore", parents=[common], help="load a backup archive into an empty store"
+    )
+    s.add_argument("file", metavar="FILE")
+    s.set_defaults(func=cmd_restore)
 
     s = sub.add_parser("delete", parents=[common], help="delete stored sessions")
     s.add_argument("sessions", nargs="+", metavar="SESSION_ID")

@@ -281,3 +281,44 @@ def test_a_damaged_archive_is_refused_and_restores_nothing(
     assert all(not rows for rows in dump(target).values())  # all or nothing
     with pytest.raises(backup.BackupError, match="not a tlfd backup"):
         backup.restore_backup(target, next(iter(tmp_path.glob("*.db"))))
+
+
+def test_tlfd_backup_restore_and_export_all_on_the_command_line(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from backend.cli import main
+    from backend.demonstrations import read_bundle
+
+    monkeypatch.delenv("DATABASE_URL", raising=False)
+    monkeypatch.setenv("TLFD_DATA_DIR", str(tmp_path / "unused"))  # main() sets it; undone after
+    a, b = str(tmp_path / "a"), str(tmp_path / "b")
+    bundles = tmp_path / "bundles"
+    sim = ["simulate", "--out", str(bundles), "--participants", "1", "--sessions", "2"]
+    assert main([*sim, "--trials", "3"]) == 0
+    assert main(["import", *map(str, sorted(bundles.iterdir())), "--data-dir", a]) == 0
+    archive = str(tmp_path / "a.tlfd.zip")
+    capsys.readouterr()
+    assert main(["backup", archive, "--data-dir", a, "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["n_sessions"] == 2 and report["counts"]["sessions"] == 2
+
+    assert main(["restore", archive, "--data-dir", b, "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["counts"] == report["counts"]
+    listed = []
+    for where in (a, b):
+        assert main(["list", "--data-dir", where, "--json"]) == 0
+        listed.append(json.loads(capsys.readouterr().out))
+    assert listed[0] == listed[1] and len(listed[0]) == 2  # import times included
+    assert main(["restore", archive, "--data-dir", b]) == 1
+    assert "is not empty" in capsys.readouterr().err
+    assert main(["backup", str(tmp_path / "x.zip"), "--data-dir", str(tmp_path / "none")]) == 1
+    assert "no tlfd store" in capsys.readouterr().err
+
+    # `tlfd export --all` still writes plain bundles, one per session, equal to the originals.
+    out = tmp_path / "export"
+    assert main(["export", "--all", "--out", str(out), "--data-dir", b, "--json"]) == 0
+    written = sorted(Path(p) for p in json.loads(capsys.readouterr().out))
+    assert [p.name for p in written] == [p.name for p in sorted(bundles.iterdir())]
+    for mine, original in zip(written, sorted(bundles.iterdir()), strict=True):
+        assert not zipfile.is_zipfile(mine)
+        assert content_sha256(read_bundle(mine)) == content_sha256(read_bundle(original))

@@ -200,8 +200,12 @@ def create_backup(settings: Settings, path: str | Path) -> BackupReport:
             _snapshot(settings) as conn,
             zipfile.ZipFile(partial, "w", zipfile.ZIP_DEFLATED, compresslevel=6) as zf,
         ):
-            _check_no_unknown_tables(conn)
             revision = _schema_revision(conn)
+            if revision is None:
+                raise BackupError(
+                    f"no tlfd store at {settings.resolved_database_url} (never migrated)"
+                )
+            _check_no_unknown_tables(conn)
             for table in backup_tables():
                 kinds = {c.name: column_kind(c) for c in table.columns}
                 member = _Member(zf, f"tables/{table.name}.jsonl")
