@@ -69,13 +69,22 @@ def labels_at(
     return out.astype(np.int64)
 
 
+MIN_SILHOUETTE = 0.25
+"""Kaufman & Rousseeuw (1990): a mean silhouette at or below 0.25 means no substantial
+structure, so a split that scores less is not made."""
+
+
 def silhouette_cut(
-    distances: np.ndarray, tree: np.ndarray, *, max_clusters: int | None = None
+    distances: np.ndarray,
+    tree: np.ndarray,
+    *,
+    max_clusters: int | None = None,
+    min_silhouette: float = MIN_SILHOUETTE,
 ) -> tuple[int, float]:
     """The number of clusters (2..max) whose HAC cut has the highest mean silhouette, and that score.
 
-    Returns ``(1, 0.0)`` when no cut into two or more clusters has a positive silhouette (a
-    single cluster explains the data best).
+    Returns ``(1, 0.0)`` when no cut into two or more clusters reaches ``min_silhouette``
+    (one cluster explains the data: splitting noise would only cost repairs).
     """
     n = len(distances)
     if n < 3:
@@ -91,7 +100,7 @@ def silhouette_cut(
         s = float(silhouette_score(d, lab, metric="precomputed"))
         if s > best_s:
             best_k, best_s = k, s
-    return best_k, best_s
+    return (best_k, best_s) if best_s > min_silhouette else (1, 0.0)
 
 
 def choose_cut(
@@ -102,8 +111,14 @@ def choose_cut(
     threshold: float | None = None,
     n_clusters: int | None = None,
     max_clusters: int | None = None,
+    score_distances: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Cluster labels for one dendrogram by ``rule`` (see the module docstring)."""
+    """Cluster labels for one dendrogram by ``rule`` (see the module docstring).
+
+    ``score_distances``: the matrix the silhouette is computed on, when the tree was built on
+    a transformed one (shared-neighbour distances build the tree; the silhouette of the cut is
+    judged on the original distances).
+    """
     n = len(distances)
     if n < 2:
         return np.zeros(n, dtype=np.int64)
@@ -114,7 +129,11 @@ def choose_cut(
     if rule == "otsu":
         return labels_at(tree, n, threshold=otsu_threshold(tree[:, 2]) if len(tree) > 1 else np.inf)
     if rule == "silhouette":
-        k, _ = silhouette_cut(distances, tree, max_clusters=max_clusters)
+        k, _ = silhouette_cut(
+            distances if score_distances is None else score_distances,
+            tree,
+            max_clusters=max_clusters,
+        )
         return labels_at(tree, n, n_clusters=k)
     raise ValueError(f"unknown cut rule {rule!r} (otsu, silhouette, threshold, n_clusters)")
 
@@ -303,6 +322,7 @@ class TwoStageClustering:
     def _cluster_behaviors(self, sub: np.ndarray, tau: float) -> np.ndarray:
         if len(sub) < 2:
             return np.zeros(len(sub), dtype=np.int64)
+        orig = sub
         if self.behavior_graph == "snn":
             sub = shared_neighbor_distances(sub)
         tree = linkage_tree(sub, method=self.linkage)
@@ -311,6 +331,7 @@ class TwoStageClustering:
         return choose_cut(
             sub,
             tree,
+            score_distances=orig,
             rule=self.behavior_cut,
             threshold=self.behavior_threshold,
             max_clusters=self.max_behaviors_per_skill,
@@ -407,13 +428,13 @@ class TwoStageClustering:
         if len(live) == 1:
             skill[live] = 0
         elif len(live) > 1:
-            sub = dB[np.ix_(live, live)]
-            if self.skill_graph == "snn":
-                sub = shared_neighbor_distances(sub)
+            orig = dB[np.ix_(live, live)]
+            sub = shared_neighbor_distances(orig) if self.skill_graph == "snn" else orig
             tree = linkage_tree(sub, method=self.linkage)
             lab = choose_cut(
                 sub,
                 tree,
+                score_distances=orig,
                 rule=self.skill_cut,
                 threshold=self.skill_threshold,
                 n_clusters=self.n_skills,

@@ -333,7 +333,7 @@ def learn_behavior_model(
         metric.fit(packed)
         distances = metric.pairwise(packed)
     else:
-        metric.gesture_scale_, metric.verbal_scale_, metric.n_fit_actions_ = 1.0, 1.0, 0
+        metric.fit(metric.prepare([], []))
         distances = np.zeros((0, 0))
     report("distances", 1.0)
     timing["distances"] = time.perf_counter() - t0

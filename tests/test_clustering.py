@@ -1,0 +1,194 @@
+"""Two-stage clustering (paper §IV-C) and learn_behavior_model end to end."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from sklearn.metrics import adjusted_rand_score
+
+from backend.learning.clustering import (
+    TwoStageClustering,
+    behavior_set_distance,
+    chamfer_set_distance,
+    choose_cut,
+    linkage_tree,
+    shared_neighbor_distances,
+)
+from backend.learning.distance import ActionDistance
+from backend.learning.metrics import score_clustering
+from backend.learning.pipeline import PRESETS, LearningParams, learn_behavior_model
+from backend.learning.recordings import PRUNED, TrialRecording, trial_recordings
+from tests.learning_fixtures import bump, make_trial
+
+pytest_plugins = ("tests.learning_fixtures",)
+
+
+def test_behavior_set_distance_is_min_cost_assignment_over_the_smaller_set() -> None:
+    db = np.array([[0.1, 0.9, 0.8], [0.7, 0.2, 0.6]])
+    assert behavior_set_distance(db) == pytest.approx((0.1 + 0.2) / 2)
+    # The assignment is one-to-one: both rows cannot take the cheapest column.
+    db2 = np.array([[0.1, 0.3], [0.1, 0.9]])
+    assert behavior_set_distance(db2) == pytest.approx((0.3 + 0.1) / 2)
+    w = behavior_set_distance(
+        db, weights_a=np.array([3.0, 1.0]), weights_b=np.array([3.0, 1.0, 1.0])
+    )
+    assert w == pytest.approx((3.0 * 0.1 + 1.0 * 0.2) / 4.0)
+    ch = chamfer_set_distance(db, weights_a=np.ones(2), weights_b=np.ones(3))
+    assert ch == pytest.approx(0.5 * ((0.1 + 0.2) / 2 + (0.1 + 0.2 + 0.6) / 3))
+
+
+def test_cuts() -> None:
+    rng = np.random.default_rng(0)
+    pts = np.concatenate([rng.normal(c, 0.05, size=(10, 2)) for c in ((0, 0), (3, 0), (0, 3))])
+    d = np.linalg.norm(pts[:, None] - pts[None], axis=2)
+    truth = np.repeat([0, 1, 2], 10)
+    tree = linkage_tree(d)
+    for rule in ("silhouette", "otsu"):
+        assert adjusted_rand_score(truth, choose_cut(d, tree, rule=rule)) == 1.0
+    assert len(set(choose_cut(d, tree, rule="n_clusters", n_clusters=2))) == 2
+    assert len(set(choose_cut(d, tree, rule="threshold", threshold=100.0))) == 1
+    snn = shared_neighbor_distances(d)
+    assert np.allclose(snn, snn.T) and snn.min() >= 0 and snn.max() <= 1
+    # The shared-neighbour tree, its cut judged by the silhouette on the original distances.
+    lab = choose_cut(snn, linkage_tree(snn), rule="silhouette", score_distances=d)
+    assert adjusted_rand_score(truth, lab) == 1.0
+
+
+def test_two_stage_clustering_recovers_planted_skills_and_behaviors() -> None:
+    # 3 skills x 6 trials; each trial: its skill's S^D (repeated once in half the trials) + a
+    # praise shared by every skill. Distances: same behavior ~0.1, different ~1.
+    rng = np.random.default_rng(1)
+    kinds, trial_of = [], []
+    for k in range(18):
+        s = k % 3
+        acts = [f"sd{s}"] + ([f"sd{s}"] if k % 2 else []) + ["praise"]
+        kinds += acts
+        trial_of += [k] * len(acts)
+    kinds_arr = np.array(kinds)
+    same = kinds_arr[:, None] == kinds_arr[None, :]
+    d = np.where(same, 0.1, 1.0) + rng.uniform(0, 0.05, size=same.shape)
+    d = 0.5 * (d + d.T)
+    np.fill_diagonal(d, 0.0)
+    clus = TwoStageClustering(
+        opening_weight=3.0, skill_graph="none", shared_behaviors=True, set_distance="chamfer"
+    )
+    clus.fit(d, trial_of)
+    skill_truth = [k % 3 for k in range(18)]
+    assert adjusted_rand_score(skill_truth, clus.trial_skill_) == 1.0
+    labels = [f"{skill_truth[t]}/{kind}" for t, kind in zip(trial_of, kinds, strict=True)]
+    assert adjusted_rand_score(labels, clus.behavior_of_action_) == 1.0
+    # Without the S^D weighting, the shared praise pulls skills together in plain D_B.
+    plain = TwoStageClustering(skill_cut="otsu", set_distance="hungarian").fit(d, trial_of)
+    assert plain.skill_distances_.shape == (18, 18)
+
+
+def test_gesture_distance_clusters_real_msr_gestures(msr_gestures) -> None:
+    joints = [g["frames"] for g in msr_gestures]
+    labels = [g["label"] for g in msr_gestures]
+    metric = ActionDistance(weighting="constant").fit([(j, None) for j in joints])
+    d = metric.pairwise([(j, None) for j in joints])
+    nearest = np.where(np.eye(len(d), dtype=bool), np.inf, d).argmin(axis=1)
+    nn_agreement = np.mean([labels[i] == labels[j] for i, j in enumerate(nearest)])
+    snn = shared_neighbor_distances(d)
+    lab13 = choose_cut(snn, linkage_tree(snn), rule="n_clusters", n_clusters=13)
+    ari13 = adjusted_rand_score(labels, lab13)
+    print(f"MSR: 1-NN label agreement {nn_agreement:.3f}, ARI at 13 clusters {ari13:.3f}")
+    assert nn_agreement >= 0.95  # measured 0.967
+    assert ari13 >= 0.50  # measured 0.592
+
+
+@pytest.fixture(scope="module")
+def small_dataset() -> list:
+    from backend.simulation import simulate_dataset
+
+    return simulate_dataset(n_participants=2, n_sessions=2, random_state=3)
+
+
+def test_learn_default_and_paper_presets_on_simulated_sessions(small_dataset, embedder) -> None:
+    trials = [t for d in small_dataset for t in trial_recordings(d)]
+    seen: list[tuple[str, float]] = []
+    out = {}
+    for preset in ("paper", "default"):
+        res = learn_behavior_model(
+            trials,
+            params=LearningParams(preset=preset),
+            embedder=embedder,
+            progress=lambda s, f: seen.append((s, f)),
+        )
+        m = res.model
+        assert len(m.actions) > len(trials)
+        assert set(res.timing_s) >= {"embed", "distances", "clustering", "total"}
+        assert np.isfinite(res.distances).all()
+        assert json.loads(json.dumps(m.params))["learning"]["preset"] == preset
+        assert m.params["sessions"] == sorted({t.session_id for t in trials})
+        assert set(m.trial_skill) == {t.key for t in trials}
+        for b, s in m.skill_of_behavior.items():
+            assert set(m.skill_of_action[m.behavior_of_action == b].tolist()) == {s}
+        out[preset] = score_clustering(small_dataset, m)
+    assert ("clustering", 1.0) in seen and ("segment", 1.0) in seen
+    d, p = out["default"], out["paper"]
+    print(
+        {
+            k: (
+                round(d[k].get("accuracy", d[k].get("f1")), 3),
+                round(p[k].get("accuracy", p[k].get("f1")), 3),
+            )
+            for k in d
+        }
+    )
+    # Floors a little under what was measured on this 36-trial set (see the report).
+    assert d["segmentation"]["f1"] >= 0.95
+    assert d["skills"]["accuracy"] >= 0.65
+    assert d["behaviors"]["accuracy"] >= 0.55
+    assert d["segmentation"]["f1"] > p["segmentation"]["f1"] + 0.2
+    assert d["skills"]["accuracy"] > p["skills"]["accuracy"] + 0.1
+    assert d["behaviors"]["accuracy"] > p["behaviors"]["accuracy"] + 0.1
+
+
+def test_params_round_trip_and_override() -> None:
+    p = LearningParams(preset="paper", gesture_weight=2.0)
+    assert p.weighting == PRESETS["paper"]["weighting"] and p.gesture_weight == 2.0
+    again = LearningParams.from_dict(json.loads(json.dumps(p.to_dict())))
+    assert again == p
+    with pytest.raises(ValueError):
+        LearningParams(preset="nope")
+    with pytest.raises(ValueError):
+        LearningParams.from_dict({"preset": "default", "cut": 3})
+
+
+def test_bad_input_completes_with_warnings_and_no_nan(embedder) -> None:
+    ok = [
+        make_trial(
+            duration_s=10.0,
+            gestures=[(2.0, bump(40, amplitude_m=0.3))],
+            phrases=[(2.1, 3.0, "do this"), (6.0, 7.0, "good job")],
+            trial_index=k,
+            seed=k,
+        )
+        for k in range(4)
+    ]
+    quiet = make_trial(duration_s=8.0, trial_index=4, seed=9)
+    one = make_trial(duration_s=8.0, phrases=[(1.0, 2.0, "good job")], trial_index=5, seed=10)
+    lost = make_trial(
+        duration_s=8.0, phrases=[(1.0, 2.0, "who flies a plane"), (4.0, 4.5, " ")], trial_index=6
+    )
+    lost = TrialRecording(
+        **{**lost.__dict__, "robot_joints": np.full_like(lost.robot_joints, np.nan)}
+    )
+    trials = [*ok, quiet, one, lost]
+    for preset in ("default", "paper"):
+        res = learn_behavior_model(trials, params=LearningParams(preset=preset), embedder=embedder)
+        text = "\n".join(res.warnings)
+        assert "S-test#4: no robot activity" in text
+        assert "S-test#5: only one action" in text
+        assert "S-test#6: robot joints lost for the whole trial" in text
+        assert "S-test#6: empty robot phrase" in text
+        m = res.model
+        assert m.trial_skill[("S-test", 4)] == PRUNED
+        assert np.isfinite(res.distances).all()
+        assert all(np.isfinite(a.joints).all() for a in m.actions)
+        assert "NaN" not in json.dumps(m.params)
+    empty = learn_behavior_model([quiet], embedder=embedder)
+    assert empty.model.actions == [] and empty.model.trial_skill == {("S-test", 4): PRUNED}
