@@ -8,6 +8,9 @@ ends that child by its own pid: SIGTERM, then SIGKILL after a grace period.
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
+import signal
 import subprocess
 import sys
 import threading
@@ -41,6 +44,11 @@ class BridgeProcess:
         return int(self.proc.returncode)
 
 
+def _die_with_parent() -> None:
+    with contextlib.suppress(Exception):
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+
+
 def parse_ready_line(line: str) -> tuple[str, str | None] | None:
     """``(ws_url, viser_url)`` from a ready line, else None."""
     if not line.startswith(READY_PREFIX):
@@ -61,8 +69,13 @@ def start_bridge_process(
     extra_args: tuple[str, ...] = (),
     timeout_s: float = 30.0,
     cwd: str | None = None,
+    die_with_parent: bool = False,
 ) -> BridgeProcess:
-    """Spawn ``python -m robot_bridge`` (127.0.0.1; port 0 = a free port) and wait until ready."""
+    """Spawn ``python -m robot_bridge`` (127.0.0.1; port 0 = a free port) and wait until ready.
+
+    ``die_with_parent`` (Linux): the bridge gets SIGTERM when this process dies, however it
+    dies, so a killed service never leaves a robot bridge behind.
+    """
     cmd = [sys.executable, "-m", "robot_bridge", "--port", str(port), "--robot", robot]
     cmd += ["--viser-port", str(-1 if viser_port is None else viser_port)]
     cmd += ["--watchdog-s", str(watchdog_s)]
@@ -71,7 +84,14 @@ def start_bridge_process(
     if not audio:
         cmd.append("--no-audio")
     cmd += list(extra_args)
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, bufsize=1, cwd=cwd)
+    proc = subprocess.Popen(
+        cmd,
+        stdout=subprocess.PIPE,
+        text=True,
+        bufsize=1,
+        cwd=cwd,
+        preexec_fn=_die_with_parent if die_with_parent else None,
+    )
     lines: list[str] = []
     found: list[tuple[str, str | None]] = []
     ready = threading.Event()

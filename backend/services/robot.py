@@ -9,18 +9,13 @@ message the console shows: the robot never hangs a request.
 from __future__ import annotations
 
 import contextlib
-import ctypes
-import os
-import signal
-import subprocess
-import sys
-import threading
-import time
 from dataclasses import dataclass
 from typing import Any
 
 from backend.config import Settings
 from robot_bridge.client import BridgeClient, BridgeCommandError, BridgeError
+from robot_bridge.process import BridgeProcess
+from robot_bridge.process import start_bridge_process as start_robot_bridge
 
 
 class RobotUnavailableError(RuntimeError):
@@ -131,44 +126,18 @@ class RobotLink:
         )
 
 
-def _die_with_parent() -> None:
-    # Linux: the bridge gets SIGTERM when the service process dies, however it dies.
-    with contextlib.suppress(Exception):
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+def start_bridge_process(settings: Settings) -> BridgeProcess:
+    """Start the configured robot bridge as a child of the service (for `tlfd demo`)."""
+    try:
+        return start_robot_bridge(
+            port=settings.bridge_port,
+            viser_port=settings.viser_port,
+            robot=settings.robot,
+            die_with_parent=True,
+        )
+    except RuntimeError as exc:
+        raise RobotUnavailableError(f"the robot bridge did not start: {exc}") from exc
 
 
-def start_bridge_process(settings: Settings, *, wait_s: float = 30.0) -> subprocess.Popen[str]:
-    """Start the simulated NAO bridge as a child process (for `tlfd demo`) and wait until it is ready."""
-    cmd = [
-        sys.executable, "-m", "robot_bridge", "--port", str(settings.bridge_port),
-        "--viser-port", str(settings.viser_port), "--robot", settings.robot,
-    ]  # fmt: skip
-    proc = subprocess.Popen(
-        cmd, stdout=subprocess.PIPE, text=True, start_new_session=True, preexec_fn=_die_with_parent
-    )
-    deadline = time.monotonic() + wait_s
-    assert proc.stdout is not None
-    while time.monotonic() < deadline:
-        line = proc.stdout.readline()
-        if not line:
-            if proc.poll() is not None:
-                raise RobotUnavailableError(
-                    f"the robot bridge exited with status {proc.returncode}"
-                )
-            continue
-        if line.startswith("tlfd-bridge ready"):
-            # Keep draining its output so a chatty bridge never blocks on a full pipe.
-            threading.Thread(target=proc.stdout.read, daemon=True).start()
-            return proc
-    stop_bridge_process(proc)
-    raise RobotUnavailableError(f"the robot bridge did not start within {wait_s:g} s")
-
-
-def stop_bridge_process(proc: subprocess.Popen[str]) -> None:
-    if proc.poll() is None:
-        os.kill(proc.pid, signal.SIGTERM)
-        try:
-            proc.wait(timeout=5)
-        except subprocess.TimeoutExpired:
-            os.kill(proc.pid, signal.SIGKILL)
-            proc.wait()
+def stop_bridge_process(bridge: BridgeProcess) -> None:
+    bridge.stop()
