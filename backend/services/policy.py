@@ -228,8 +228,11 @@ def suggest(
     live_session_id: int | None = None,
 ) -> dict[str, Any]:
     """Ask the policy for the next behavior and store the suggestion with its evidence."""
-    fitted = registry.get(db, version_id)
     row = get_version(db, version_id)
+    if row.status != "ready":  # withdrawn while its policy sat in the cache
+        registry.forget(version_id)
+        raise ModelWithdrawnError(version_id)
+    fitted = registry.get(db, version_id)
     state = PolicyState(
         skill=skill,
         history=tuple(history),
