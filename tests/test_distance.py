@@ -48,7 +48,9 @@ def test_paper_weighting_is_eq_3_and_4(embedder) -> None:
     j1 = np.cumsum(rng.normal(size=(30, 12)), axis=0) * 0.01
     j2 = np.cumsum(rng.normal(size=(45, 12)), axis=0) * 0.01
     e1, e2 = embedder.embed(["good job", "how am i feeling"])
-    metric = ActionDistance(weighting="paper", missing_phrase_distance=1.0)
+    metric = ActionDistance(
+        weighting="paper", term_scale="median", dtw_normalization="min", missing_phrase_distance=1.0
+    )
     metric.gesture_scale_, metric.verbal_scale_, metric.n_fit_actions_ = 0.5, 0.8, 2
     d = metric.pairwise([(j1, e1)], [(j2, e2)])[0, 0]
     from backend.learning.distance import mean_activity
@@ -80,15 +82,16 @@ def test_unit_free_weighting_does_not_depend_on_joint_units(embedder) -> None:
     d_m = ActionDistance().fit(metres).pairwise(metres)
     d_mm = ActionDistance().fit(millimetres).pairwise(millimetres)
     np.testing.assert_allclose(d_m, d_mm, rtol=1e-9)
-    p_m = ActionDistance(weighting="paper").fit(metres).pairwise(metres)
-    p_mm = ActionDistance(weighting="paper").fit(millimetres).pairwise(millimetres)
+    paper = {"weighting": "paper", "term_scale": "median", "dtw_normalization": "min"}
+    p_m = ActionDistance(**paper).fit(metres).pairwise(metres)
+    p_mm = ActionDistance(**paper).fit(millimetres).pairwise(millimetres)
     assert not np.allclose(p_m, p_mm, rtol=1e-3)  # eq. 4 mixes a speed with a count
 
 
 def test_one_to_many_matches_pairwise_and_handles_missing_modalities(embedder) -> None:
     acts = _actions(embedder, 1.0)
     acts.append((np.zeros((0, 12)), embedder.embed(["good job"])[0]))  # tracking lost
-    metric = ActionDistance().fit(acts)
+    metric = ActionDistance(term_scale="median").fit(acts)
     full = metric.pairwise(acts)
     assert np.isfinite(full).all() and np.allclose(full, full.T) and np.all(np.diag(full) == 0)
     table = metric.prepare([a[0] for a in acts], [a[1] for a in acts])
