@@ -34,6 +34,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from scipy import sparse
 from scipy.cluster.hierarchy import fcluster, linkage
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial.distance import squareform
@@ -212,6 +213,33 @@ def chamfer_set_distance(
     return float(0.5 * (wa @ behavior_distances.min(axis=1) + wb @ behavior_distances.min(axis=0)))
 
 
+def _chamfer_matrix(db: np.ndarray, weights: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """:func:`chamfer_set_distance` between all trials at once (behaviors grouped by trial)."""
+    k = len(offsets) - 1
+    out = np.full((k, k), np.inf)
+    nonempty = np.flatnonzero(np.diff(offsets) > 0)
+    if len(nonempty) == 0:
+        return np.zeros((k, k))
+    starts = offsets[nonempty]
+    # best[i, t]: distance of behavior i to its best match in (non-empty) trial t.
+    best = np.minimum.reduceat(db, starts, axis=1)
+    w = np.where(weights > 0, weights, 0.0)
+    sums = np.add.reduceat(w, starts)
+    counts = np.diff(offsets)[nonempty]
+    w_norm = np.where(
+        np.repeat(sums, counts) > 0,
+        w / np.repeat(np.where(sums > 0, sums, 1.0), counts),
+        1.0 / np.repeat(counts, counts),
+    )
+    one_way = np.add.reduceat(w_norm[:, None] * best, starts, axis=0)  # (trials a, trials b)
+    sub = 0.5 * (one_way + one_way.T)
+    out[np.ix_(nonempty, nonempty)] = sub
+    empty = np.flatnonzero(np.diff(offsets) == 0)
+    out[np.ix_(empty, empty)] = 0.0
+    np.fill_diagonal(out, 0.0)
+    return out
+
+
 @dataclass
 class TrialBehaviors:
     """Stage-1 result of one trial: its actions (global indices) grouped into behaviors."""
@@ -366,10 +394,11 @@ class TwoStageClustering:
         db = np.zeros((n_b, n_b))
         if n_b:
             # Mean over member pairs via a membership matrix: M D M^T / (|a| |b|).
-            m = np.zeros((n_b, n))
-            for i, b in enumerate(beh):
-                m[i, b] = 1.0 / len(b)
-            db = m @ d @ m.T
+            rows = np.concatenate([np.full(len(b), i) for i, b in enumerate(beh)])
+            cols = np.concatenate(beh)
+            vals = np.concatenate([np.full(len(b), 1.0 / len(b)) for b in beh])
+            m = sparse.csr_matrix((vals, (rows, cols)), shape=(n_b, n))
+            db = np.asarray((m @ (m @ d).T).T)
         weights = np.ones(n_b)
         if self.discriminative and n_b and k_trials > 1:
             present = np.zeros((n_b, k_trials), dtype=bool)
@@ -393,28 +422,26 @@ class TwoStageClustering:
         self.behavior_weights_ = [weights[owner == k] for k in range(k_trials)]
         offsets = np.zeros(k_trials + 1, dtype=np.int64)
         np.cumsum([len(t.behaviors()) for t in tb], out=offsets[1:])
-        dB = np.zeros((k_trials, k_trials))
-        for a in range(k_trials):
-            ra = slice(offsets[a], offsets[a + 1])
-            for b in range(a + 1, k_trials):
-                rb = slice(offsets[b], offsets[b + 1])
-                block = db[ra, rb]
-                if block.size == 0:
-                    v = (
-                        0.0
-                        if offsets[a + 1] == offsets[a] and offsets[b + 1] == offsets[b]
-                        else np.inf
-                    )
-                else:
-                    weighted = self.discriminative or self.opening_weight is not None
-                    w = (weights[ra], weights[rb]) if weighted else (None, None)
-                    if self.set_distance == "chamfer":
-                        v = chamfer_set_distance(
-                            block, weights_a=weights[ra], weights_b=weights[rb]
+        if self.set_distance == "chamfer":
+            dB = _chamfer_matrix(db, weights, offsets)
+        else:
+            dB = np.zeros((k_trials, k_trials))
+            weighted = self.discriminative or self.opening_weight is not None
+            for a in range(k_trials):
+                ra = slice(offsets[a], offsets[a + 1])
+                for b in range(a + 1, k_trials):
+                    rb = slice(offsets[b], offsets[b + 1])
+                    block = db[ra, rb]
+                    if block.size == 0:
+                        v = (
+                            0.0
+                            if offsets[a + 1] == offsets[a] and offsets[b + 1] == offsets[b]
+                            else np.inf
                         )
                     else:
+                        w = (weights[ra], weights[rb]) if weighted else (None, None)
                         v = behavior_set_distance(block, weights_a=w[0], weights_b=w[1])
-                dB[a, b] = dB[b, a] = v
+                    dB[a, b] = dB[b, a] = v
         finite = np.isfinite(dB)
         if not finite.all():
             # A trial without actions is as far as the farthest pair (it will be pruned).
