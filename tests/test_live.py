@@ -474,6 +474,31 @@ def test_streams_and_record_mode(app_client: TestClient) -> None:
     ]
     assert ev == [("trial_start", None), ("prompt_level", 3), ("reward", "video")]
 
+    # the stored session replayed as a stand-in live participant and wizard
+    lid2 = c.post("/api/v1/live", json={"mode": "record", "participant": "P06"}).json()["id"]
+    for source in ("participant", "wizard"):
+        r = c.post(
+            f"/api/v1/live/{lid2}/replay", json={"session_id": key, "source": source, "speed": 1}
+        )
+        assert r.status_code == 200, r.text
+    assert r.json()["frames"] == 40
+    view = wait_live(
+        c,
+        lid2,
+        lambda v: (
+            v["state"]["sources"].get("participant", {}).get("messages", 0) >= 32
+            and v["state"]["sources"].get("wizard", {}).get("messages", 0) >= 41
+        ),
+    )
+    assert view["state"]["trial"] is not None  # the replayed wizard toggled a trial
+    demo2 = parse_bundle(
+        c.get(
+            f"/api/v1/sessions/{cmd(c, lid2, {'kind': 'end'}).json()['session_id']}/bundle"
+        ).json()
+    )
+    assert demo2.child_joints.n_frames == demo.child_joints.n_frames
+    assert [p.text for p in demo2.robot_phrases] == ["how am i feeling"]
+
 
 def test_restart_resumes_the_session(
     store: Settings, tokens: dict[str, str], app_client: TestClient

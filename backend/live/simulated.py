@@ -21,6 +21,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import math
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -227,7 +228,8 @@ class ReplayDriver:
         self.source = source
         self.speed = speed
         first = min([t for t, _ in frames[:1]] + [p.start for p in phrases[:1]] + [0.0])
-        self.offset = runtime.clock() - first / speed
+        # on the session's 20 Hz grid, so a replayed stream is stored frame for frame
+        self.offset = math.ceil((runtime.clock() - first / speed) * 20.0) / 20.0
         self.frames = list(frames)
         self.phrases = sorted(phrases, key=lambda p: p.end)
         self.events = [e for e in events if e.type in ("trial_start", "prompt_level", "reward")]

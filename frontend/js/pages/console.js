@@ -129,6 +129,9 @@ function runLive(root, live) {
   let clockOffset = live.clock_s - performance.now() / 1000; // session clock = now + offset
   let socket = null;
   const skeleton = new SkeletonView(ui.canvas, { label: "Participant (live, mirrored)" });
+  const wizardView = new SkeletonView(ui.wizardCanvas, { label: "Wizard (the robot imitates)", color: "#b35900" });
+  ui.wizardCanvas.hidden = live.mode !== "record";
+  wizardView.draw();
   const evidenceView = new SkeletonView(ui.evidenceCanvas, { label: "Evidence replay" });
   skeleton.draw();
   evidenceView.draw("press Replay on a neighbor");
@@ -348,6 +351,8 @@ function runLive(root, live) {
       }
     } else if (msg.type === "frames" && msg.source === "participant") {
       skeleton.push(msg.frames);
+    } else if (msg.type === "frames" && msg.source === "wizard") {
+      wizardView.push(msg.frames);
     } else if (msg.type === "phrase") {
       const li = h("li", { class: msg.source }, h("span", { class: "who" }, msg.source === "participant" ? "Participant" : "Wizard"), ` ${quoted(msg.phrase.text)} `,
         h("span", { class: "muted" }, `${msg.phrase.start.toFixed(1)} s`));
@@ -416,6 +421,7 @@ function buildLive(root, live) {
     evidence: h("ol", { class: "neighbors", id: "cs-evidence" }),
     evidenceCanvas: h("canvas", { width: 340, height: 150, class: "replay" }),
     canvas: h("canvas", { width: 300, height: 170, id: "cs-skeleton" }),
+    wizardCanvas: h("canvas", { width: 300, height: 170, id: "cs-wizard-skeleton" }),
     phrases: h("ul", { class: "phrases", id: "cs-phrases" }),
     decisions: h("tbody", {}),
   };
@@ -431,7 +437,7 @@ function buildLive(root, live) {
         h("div", { class: "controls" }, ui.newTrial, ui.nextSkill),
         h("div", { class: "controls", role: "group", "aria-label": "Prompt level" }, ui.prompts),
         h("div", { class: "controls", role: "group", "aria-label": "Manding rewards" }, ui.rewards),
-        h("h3", {}, "Participant"), ui.canvas, ui.phrases),
+        h("h3", {}, "Participant"), ui.canvas, ui.wizardCanvas, ui.phrases),
       h("div", { class: "center" },
         ui.card,
         h("section", { class: "card" }, h("h3", {}, "Alternatives in this skill (number keys)"), ui.alternatives,
@@ -465,6 +471,7 @@ function renderBar(ui, session, state, socket) {
   const stopped = session.status === "stopped";
   ui.page.classList.toggle("stopped", stopped);
   ui.resume.disabled = !stopped;
+  ui.resume.hidden = !stopped; // shown when there is something to resume
   ui.stop.disabled = stopped;
   ui.auto.checked = !!session.options?.auto_accept_s;
   if (session.options?.auto_accept_s) ui.autoS.value = session.options.auto_accept_s;
