@@ -52,35 +52,32 @@ Segment = tuple[np.ndarray, np.ndarray | None]
 
 @numba.njit(cache=True, nogil=True)
 def _dtw_pair(
-    xt: np.ndarray, x0: int, x1: int, yt: np.ndarray, y0: int, y1: int, buf: np.ndarray
+    x: np.ndarray, x0: int, x1: int, y: np.ndarray, y0: int, y1: int, buf: np.ndarray
 ) -> float:
-    """tslearn's dtw of frames ``xt[:, x0:x1]`` and ``yt[:, y0:y1]`` (channels-first layout):
-    sqrt of the min-cost warping path of squared Euclidean frame distances."""
+    """tslearn's dtw of frames ``x[x0:x1]`` and ``y[y0:y1]``: sqrt of the min-cost warping path
+    of squared Euclidean frame distances (two rolling rows, no window)."""
     n, m = x1 - x0, y1 - y0
-    d = xt.shape[0]
+    d = x.shape[1]
     prev = buf[0]
     cur = buf[1]
-    cost = buf[2]
     for j in range(m + 1):
         prev[j] = np.inf
     prev[0] = 0.0
     for i in range(n):
-        # One cost row first (contiguous over j, so it vectorises), then the DP recursion.
-        for j in range(m):
-            cost[j] = 0.0
-        for k in range(d):
-            xv = xt[k, x0 + i]
-            for j in range(m):
-                diff = xv - yt[k, y0 + j]
-                cost[j] += diff * diff
         cur[0] = np.inf
+        xi = x[x0 + i]
         for j in range(m):
+            yj = y[y0 + j]
+            s = 0.0
+            for k in range(d):
+                diff = xi[k] - yj[k]
+                s += diff * diff
             best = prev[j]
             if prev[j + 1] < best:
                 best = prev[j + 1]
             if cur[j] < best:
                 best = cur[j]
-            cur[j + 1] = cost[j] + best
+            cur[j + 1] = s + best
         prev, cur = cur, prev
     return math.sqrt(prev[m])
 
@@ -99,7 +96,7 @@ def _dtw_pairs(
     out = np.empty(n_pairs)
     chunk = (n_pairs + n_chunks - 1) // n_chunks
     for c in numba.prange(n_chunks):
-        buf = np.empty((3, max_len + 1))
+        buf = np.empty((2, max_len + 1))
         for p in range(c * chunk, min((c + 1) * chunk, n_pairs)):
             i, j = pairs[p, 0], pairs[p, 1]
             out[p] = _dtw_pair(data_a, off_a[i], off_a[i + 1], data_b, off_b[j], off_b[j + 1], buf)
@@ -107,15 +104,15 @@ def _dtw_pairs(
 
 
 def _pack(segments: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-    """Stack segments channels-first: ``data[:, offsets[i]:offsets[i + 1]]`` is segment ``i``."""
+    """Stack segments: ``data[offsets[i]:offsets[i + 1]]`` is segment ``i`` (row-major frames)."""
     lengths = np.array([len(s) for s in segments], dtype=np.int64)
     offsets = np.zeros(len(segments) + 1, dtype=np.int64)
     np.cumsum(lengths, out=offsets[1:])
     dim = segments[0].shape[1] if len(segments) else 12
     if len(segments) and offsets[-1]:
-        data = np.ascontiguousarray(np.concatenate(segments).T, dtype=np.float64)
+        data = np.ascontiguousarray(np.concatenate(segments), dtype=np.float64)
     else:
-        data = np.zeros((dim, 0))
+        data = np.zeros((0, dim))
     return data, offsets
 
 
@@ -183,8 +180,8 @@ class ActionSet:
     """Actions packed for fast D_a queries (build with :meth:`ActionDistance.prepare`)."""
 
     segments: tuple[np.ndarray, ...]
-    data: np.ndarray  # all segments stacked channels-first, (d, sum of lengths)
-    offsets: np.ndarray  # segment i is data[:, offsets[i]:offsets[i + 1]]
+    data: np.ndarray  # all segments stacked, (sum of lengths, d)
+    offsets: np.ndarray  # segment i is data[offsets[i]:offsets[i + 1]]
     lengths: np.ndarray
     has_joints: np.ndarray
     embeddings: np.ndarray

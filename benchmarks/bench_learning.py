@@ -1,0 +1,221 @@
+"""Learning benchmark: quality (default vs paper preset), real gestures, DTW speed, scaling.
+
+    python benchmarks/bench_learning.py [--quick] [--sections quality,msr,dtw,speed,scaling]
+
+Prints one block per section; every figure is measured in this run. Quality uses the spec's
+metrics (backend.learning.metrics.score_clustering) on simulated sessions of the paper's
+size (4 participants x 4 sessions x 9 trials = 144 trials) for several seeds and two
+differently configured simulations (NAO-scale robot motion; a wizard with other wording).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+import tracemalloc
+from pathlib import Path
+
+import numpy as np
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from backend.learning.clustering import choose_cut, linkage_tree, shared_neighbor_distances
+from backend.learning.distance import ActionDistance, dtw_matrix, warm_up
+from backend.learning.embedding import PhraseEmbedder
+from backend.learning.metrics import score_clustering
+from backend.learning.pipeline import LearningParams, learn_behavior_model
+from backend.learning.recordings import trial_recordings
+from backend.simulation import SimulationConfig, simulate_dataset
+
+MSR = Path("/work/shared/data/msr-action3d-arm-gestures.json")
+
+
+def _trials(demos: list) -> list:
+    return [t for d in demos for t in trial_recordings(d)]
+
+
+def _row(name: str, s: dict, t: float) -> str:
+    seg, sk, bh = s["segmentation"], s["skills"], s["behaviors"]
+    return (
+        f"{name:<34} segF1 {seg['f1']:.3f} | skills acc {sk['accuracy']:.3f} ari {sk['ari']:.3f} "
+        f"n={sk['clusters']:>2}/{sk['true_labels']} | behaviors acc {bh['accuracy']:.3f} ari {bh['ari']:.3f} "
+        f"n={bh['clusters']:>3}/{bh['true_labels']} | {t:5.1f} s"
+    )
+
+
+def quality(embedder: PhraseEmbedder, seeds: list[int]) -> None:
+    print("== quality: spec metrics, default vs paper preset (144 trials each)")
+    configs = [(f"seed {s}", s, None) for s in seeds]
+    configs += [
+        ("seed 0, NAO-scale robot", 0, SimulationConfig(robot_scale=True)),
+        ("seed 0, alternative wording", 0, SimulationConfig(wording="alternative")),
+        ("seed 5, 2 wizards, mixed wording", 5, SimulationConfig(wording="mixed", n_wizards=2)),
+    ]
+    means: dict[str, list[tuple[float, float, float]]] = {"default": [], "paper": []}
+    for name, seed, cfg in configs:
+        demos = simulate_dataset(random_state=seed, config=cfg)
+        trials = _trials(demos)
+        for preset in ("default", "paper"):
+            res = learn_behavior_model(
+                trials, params=LearningParams(preset=preset), embedder=embedder
+            )
+            s = score_clustering(demos, res.model)
+            means[preset].append(
+                (s["segmentation"]["f1"], s["skills"]["accuracy"], s["behaviors"]["accuracy"])
+            )
+            print(_row(f"{name} [{preset}]", s, res.timing_s["total"]), flush=True)
+    for preset, rows in means.items():
+        a = np.array(rows)
+        print(
+            f"mean over {len(rows)} datasets [{preset}]: segF1 {a[:, 0].mean():.3f}  skills acc {a[:, 1].mean():.3f}  behaviors acc {a[:, 2].mean():.3f}"
+        )
+
+
+def msr() -> None:
+    print("== real gestures: MSR Action3D arm gestures, gesture part of D_a")
+    doc = json.loads(MSR.read_text())
+    joints = [np.asarray(g["frames"], dtype=np.float64) for g in doc["gestures"]]
+    labels = [g["label"] for g in doc["gestures"]]
+    from sklearn.metrics import adjusted_rand_score
+
+    for name, kw in [
+        (
+            "paper (DTW / min length)",
+            {"weighting": "constant", "term_scale": "median", "dtw_normalization": "min"},
+        ),
+        ("default (DTW / (n+m))", {"weighting": "constant"}),
+    ]:
+        metric = ActionDistance(**kw).fit([(j, None) for j in joints])
+        t0 = time.perf_counter()
+        d = metric.pairwise([(j, None) for j in joints])
+        el = time.perf_counter() - t0
+        nearest = np.where(np.eye(len(d), dtype=bool), np.inf, d).argmin(axis=1)
+        nn = np.mean([labels[i] == labels[j] for i, j in enumerate(nearest)])
+        plain13 = adjusted_rand_score(
+            labels, choose_cut(d, linkage_tree(d), rule="n_clusters", n_clusters=13)
+        )
+        snn = shared_neighbor_distances(d)
+        tree = linkage_tree(snn)
+        snn13 = adjusted_rand_score(labels, choose_cut(snn, tree, rule="n_clusters", n_clusters=13))
+        sil = choose_cut(snn, tree, rule="silhouette", score_distances=d, max_clusters=60)
+        print(
+            f"{name:<26} 1-NN label agreement {nn:.3f} | ARI HAC-average k=13 {plain13:.3f} | "
+            f"SNN+average k=13 {snn13:.3f} | SNN+silhouette k={len(set(sil))} ARI {adjusted_rand_score(labels, sil):.3f} | {len(d)} gestures, D in {el:.2f} s"
+        )
+
+
+def dtw_speed(embedder: PhraseEmbedder) -> None:
+    print("== DTW: this kernel vs dtaidistance C distance_matrix_fast, same pairs, one run")
+    import tslearn.metrics
+    from dtaidistance import dtw_ndim
+
+    demos = simulate_dataset(random_state=0)
+    res = learn_behavior_model(_trials(demos), embedder=embedder)
+    segs = [np.ascontiguousarray(a.joints) for a in res.model.actions if len(a.joints)]
+    n = len(segs)
+    reps = {"ours": [], "dtaidistance": []}
+    for _ in range(3):
+        t0 = time.perf_counter()
+        ours = dtw_matrix(segs)
+        reps["ours"].append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        ref = dtw_ndim.distance_matrix_fast(segs, ndim=12, parallel=True)
+        reps["dtaidistance"].append(time.perf_counter() - t0)
+    iu = np.triu_indices(n, k=1)
+    t_ours, t_dtai = min(reps["ours"]), min(reps["dtaidistance"])
+    print(
+        f"{n} action segments, {len(iu[0])} pairs, mean length {np.mean([len(s) for s in segs]):.0f} frames"
+    )
+    print(
+        f"ours {t_ours:.3f} s | dtaidistance {t_dtai:.3f} s | ratio ours/dtai {t_ours / t_dtai:.2f} (best of 3)"
+    )
+    print(f"max |ours - dtaidistance| = {np.abs(ours[iu] - ref[iu]).max():.2e}")
+    sub = segs[:60]
+    t0 = time.perf_counter()
+    ts = tslearn.metrics.cdist_dtw(sub)
+    t_ts = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    mine = dtw_matrix(sub)
+    t_m = time.perf_counter() - t0
+    print(
+        f"tslearn cdist_dtw on 60 segments {t_ts:.3f} s vs ours {t_m:.3f} s ({t_ts / t_m:.0f}x); max diff {np.abs(ts - mine).max():.2e}"
+    )
+    # Live policy: one query against a few hundred table entries.
+    metric = res.distance
+    table = metric.prepare([a.joints for a in res.model.actions[:300]], [None] * 300)
+    q = (res.model.actions[0].joints, None)
+    metric.one_to_many(q, table)
+    times = []
+    for _ in range(50):
+        t0 = time.perf_counter()
+        metric.one_to_many(q, table)
+        times.append(time.perf_counter() - t0)
+    print(
+        f"one_to_many vs 300 entries: p50 {1000 * np.median(times):.2f} ms, p90 {1000 * np.percentile(times, 90):.2f} ms"
+    )
+
+
+def speed(embedder: PhraseEmbedder) -> None:
+    print("== learning time, 144 trials, warm (process, numba and model already loaded)")
+    trials = _trials(simulate_dataset(random_state=0))
+    learn_behavior_model(trials, embedder=embedder)  # warm: numba kernels, embedding cache
+    runs = []
+    for _ in range(3):
+        res = learn_behavior_model(trials, embedder=embedder)
+        runs.append(res.timing_s)
+    best = min(runs, key=lambda r: r["total"])
+    print("best of 3: " + ", ".join(f"{k} {v:.2f} s" for k, v in best.items()))
+    cold = learn_behavior_model(trials, embedder=PhraseEmbedder())  # fresh phrase cache
+    print("fresh phrase cache: " + ", ".join(f"{k} {v:.2f} s" for k, v in cold.timing_s.items()))
+
+
+def scaling(embedder: PhraseEmbedder, factors: list[int]) -> None:
+    print("== scaling with data size (default preset, one run each, ratios to 1x)")
+    base_t = base_m = None
+    for f in factors:
+        demos = simulate_dataset(n_participants=4 * f, random_state=0)
+        trials = _trials(demos)
+        learn_behavior_model(trials[:9], embedder=embedder)
+        tracemalloc.start()
+        res = learn_behavior_model(trials, embedder=embedder)
+        _, peak = tracemalloc.get_traced_memory()
+        tracemalloc.stop()
+        t = res.timing_s["total"]
+        base_t, base_m = base_t or t, base_m or peak
+        stages = ", ".join(f"{k} {v:.2f}" for k, v in res.timing_s.items() if k != "total")
+        print(
+            f"{f:>2}x: {len(trials):>5} trials {len(res.model.actions):>5} actions | total {t:7.2f} s ({t / base_t:5.1f}x) | "
+            f"peak traced memory {peak / 2**20:7.1f} MiB ({peak / base_m:5.1f}x) | {stages}",
+            flush=True,
+        )
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true", help="one seed, scaling up to 4x")
+    ap.add_argument("--sections", default="quality,msr,dtw,speed,scaling")
+    args = ap.parse_args()
+    sections = set(args.sections.split(","))
+    t0 = time.perf_counter()
+    warm_up()
+    embedder = PhraseEmbedder()
+    embedder.embed(["warm up"])
+    print(f"start-up (numba kernels + embedding model): {time.perf_counter() - t0:.2f} s")
+    if "quality" in sections:
+        quality(embedder, [0] if args.quick else [0, 1, 2, 3])
+    if "msr" in sections:
+        msr()
+    if "dtw" in sections:
+        dtw_speed(embedder)
+    if "speed" in sections:
+        speed(embedder)
+    if "scaling" in sections:
+        scaling(embedder, [1, 2, 4] if args.quick else [1, 2, 4, 10])
+
+
+if __name__ == "__main__":
+    main()
