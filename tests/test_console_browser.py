@@ -9,6 +9,7 @@ import os
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -34,7 +35,11 @@ ARGS = [
     "--no-first-run",
 ]
 ROOT = Path(__file__).resolve().parents[1]
-SCREENSHOT = ROOT / "docs" / "console.png"
+# The README's picture is refreshed with TLFD_CONSOLE_SCREENSHOT=docs/console.png; a plain run
+# leaves the tracked file alone.
+SCREENSHOT = Path(
+    os.environ.get("TLFD_CONSOLE_SCREENSHOT", Path(tempfile.gettempdir()) / "tlfd-console.png")
+)
 
 
 def _free_port() -> int:
