@@ -20,12 +20,23 @@ Where to cut each dendrogram is chosen from the data (:func:`choose_cut`), per l
 ``"threshold"``
     an explicit height; ``"n_clusters"``: an explicit count.
 
-Default refinements of D_B (``discriminative=True``): a behavior that nearly every trial
-shares (verbal praise: every skill ends with it) says nothing about which skill a trial
-teaches, yet in the plain D_B it matches across skills as well as within them and drowns the
-S^D. Each behavior is weighted by an inverse trial frequency, ``w_b = log(K / n_b)`` with
-``n_b`` the number of trials holding a behavior within the same-behavior threshold of ``b``
-(the stage-1 cut), and D_B becomes the weighted mean of the matched pairs' D_b.
+Refinements the default preset switches on (see :class:`TwoStageClustering`):
+
+* ``opening_weight``: the behavior holding the trial's first action (the S^D, which names
+  the skill) weighs that many times the others in D_B; praise and rewards, shared by every
+  skill, no longer drown it.
+* ``set_distance="chamfer"``: D_B as the symmetric weighted mean of each behavior's best
+  match in the other trial, so every behavior of both trials counts (with the min-size
+  normalisation a trial holding one generic behavior sits close to all others: a hub).
+* ``skill_graph="snn"``: the skill tree is built on shared-nearest-neighbour distances of
+  D_B (robust to skills whose trials vary a lot), its cut judged on D_B itself.
+* ``shared_behaviors``: actions whose ``sqrt(n)`` nearest actions lie mostly in other skills,
+  spread over at least half of them, are one behavior per skill (praise in many wordings).
+* ``discriminative``: inverse-trial-frequency weights ``log(K / n_b)`` (off by default: with
+  praise worded a dozen ways each wording is as rare as an S^D).
+
+Silhouette cuts make no split scoring 0.25 or less (Kaufman & Rousseeuw's "no substantial
+structure").
 """
 
 from __future__ import annotations

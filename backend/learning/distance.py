@@ -11,21 +11,26 @@
 optimal warping path, no window. It is computed here by a numba kernel that runs over many
 pairs in parallel (it returns the same values as ``tslearn.metrics.dtw``; tests check that).
 
-Two weightings are implemented:
+Weightings (``weighting``):
 
-``weighting="paper"``
+``"paper"``
     eq. 4 as written: G = avg(g_1) + avg(g_2) (mean joint speed, units of the joints per second),
-    V = 1 if either action has a phrase. ``c`` and ``d`` are ``gesture_weight / gesture_scale_``
-    and ``verbal_weight / verbal_scale_`` (unit-median scaling: each term's median over the
-    fitted actions becomes 1). G carries the joints' unit and V does not, so alpha/beta move if
-    the joints are given in millimetres, and a held pose (low speed) loses its gesture weight.
+    V = 1 if either action has a phrase. G carries the joints' unit and V does not, so
+    alpha/beta move if the joints are given in millimetres, and a held pose (low speed) loses
+    its gesture weight.
+``"unit_free"`` (default)
+    eq. 4 with a dimensionless G: the share of each action's frames spent gesturing (moving or
+    holding a pose away from rest, ``gesture_share`` from the segmentation), or, when that is
+    not given, the mean speed in units of its fitted median.
+``"constant"``
+    alpha = c, beta = d * V.
 
-``weighting="unit_free"`` (default)
-    each modality is measured in units of its own robust scale (the median of the term over
-    pairs of fitted actions) and the two are added with constant weights ``c = gesture_weight``,
-    ``d = verbal_weight``: D_a is invariant to the joints' unit and body size, and a held pose
-    keeps its full weight. Rest-versus-rest gesture distances are small in these units, so the
-    "attention" the paper wants from eq. 4 (ignore gesture when the robot is at rest) remains.
+Term scales (``term_scale``): ``"median"`` (unit-median scaling, c = gesture_weight / median
+gesture term, d = verbal_weight / median phrase distance: the ``paper`` preset),
+``"quantile"`` (default: each term replaced by its empirical CDF over the fitted pairs,
+bounded and unit-free; the heavy-tailed DTW no longer swamps the phrase term) or ``"mixed"``.
+DTW normalisation (``dtw_normalization``): ``"min"`` (eq. 3) or ``"sum"`` (default,
+``n + m``, Sakoe & Chiba's symmetric normalisation).
 
 An action without a phrase is compared verbally to one with a phrase at
 ``missing_phrase_distance`` (1 = the zero vector of the literal reading, sqrt(2) = an

@@ -14,14 +14,26 @@ Two presets (:data:`PRESETS`); any field of :class:`LearningParams` overrides it
     dendrogram cut at the Otsu threshold of its merge heights, one-phrase-per-action splitting
     of recogniser fragments.
 ``default``
-    the same pipeline with what breaks in the paper's method fixed: held poses count as
-    activity (posture away from the session's rest, not only speed), recogniser fragments
-    of one utterance are merged, short silent motions (fidgets) are not actions, D_a is
-    unit-free (each term in units of its median, constant weights, so a slow held pose keeps
-    its gesture weight and millimetres give the same model as metres), joints are taken
-    relative to the session's rest posture in units of the demonstrator's forearm, D_B weighs
-    behaviors by inverse trial frequency (praise, shared by all skills, no longer drowns the
-    S^D), and the skill and behavior dendrograms are each cut where the silhouette is highest.
+    the same pipeline with what breaks in the paper's method repaired, each repair scale-free:
+
+    * segmentation: held poses count as activity (smoothed posture farther from the
+      session's rest posture than a threshold fitted like the speed one), thresholds are
+      calibrated per session (log-Otsu of speed, floored at ``noise_factor`` times the
+      tracker-noise speed estimated from the smoothing residual), recogniser fragments
+      less than 0.25 s apart are one phrase, silent motion under 1 s is a fidget;
+    * D_a: eq. 4 made unit-free (G = the share of the action's frames spent gesturing, so a
+      held pose keeps its weight and millimetres give the same model as metres), the DTW
+      term as its rank among all pairs (its tail no longer swamps the phrase term) and
+      normalised by ``n + m`` (Sakoe & Chiba), joints relative to the session's rest
+      posture in units of the demonstrator's forearm;
+    * D_B: the behavior holding the trial's first action (the S^D: a DTT trial opens with
+      it) weighs ``opening_weight`` times the others, and every behavior of both trials is
+      matched to its best counterpart (``set_distance="chamfer"``) so a trial with one
+      generic behavior is not near every other (a hub);
+    * cuts: skills on the shared-nearest-neighbour graph of D_B, behaviors on D_a, each at
+      the highest mean silhouette (none below 0.25); actions whose nearest neighbours lie
+      mostly in other skills, spread over at least half of them (praise), form one behavior
+      per skill instead of being split by wording.
 """
 
 from __future__ import annotations
