@@ -241,19 +241,25 @@ def latency(
                 )
     for st in states[:20]:  # warm-up (numba, caches)
         policy.suggest(st)
-    times = []
+    times, cpu = [], []
     for _ in range(3):
         for st in states:
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             policy.suggest(st)
             times.append((time.perf_counter() - t0) * 1e3)
-    t = np.asarray(times)
+            cpu.append((time.process_time() - c0) * 1e3)
+    t, c = np.asarray(times), np.asarray(cpu)
+    # Wall time depends on what else the machine runs: report its load and the CPU time too.
     return {
         "preset": preset,
         "n_calls": len(t),
         "p50_ms": float(np.percentile(t, 50)),
         "p99_ms": float(np.percentile(t, 99)),
         "max_ms": float(t.max()),
+        "cpu_p50_ms": float(np.percentile(c, 50)),
+        "cpu_p99_ms": float(np.percentile(c, 99)),
+        "load_avg_1min": os.getloadavg()[0],
+        "table_entries": int(np.mean([len(policy.table(s)) for s in policy.skills_])),
     }
 
 

@@ -46,11 +46,13 @@ from __future__ import annotations
 import itertools
 import math
 import uuid
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, fields, replace
 from datetime import UTC, datetime
 from typing import Any, Literal
 
+import numba
 import numpy as np
 
 from backend.learning.distance import ActionDistance, ActionSet
@@ -897,7 +899,8 @@ class ExecutedActionMatcher:
                 )
             dim = e.shape[0]
             table = _with_width(table, dim)
-        d = self.distance.pairwise(_with_width(self.distance.prepare([j], [e]), dim), table)[0]
+        with _one_thread():
+            d = self.distance.pairwise(_with_width(self.distance.prepare([j], [e]), dim), table)[0]
         k = int(np.argmin(d))
         return int(idx[k]), float(d[k])
 
@@ -1447,7 +1450,8 @@ class KNNPolicy:
             raise PolicyInputError(
                 f"skill {state.skill} has no table entries (no demonstrated trial)"
             )
-        gpart, vpart = self._metric.parts(self._metric.query(state.child), table.states)
+        with _one_thread():
+            gpart, vpart = self._metric.parts(self._metric.query(state.child), table.states)
         wg, wv = self.modality_weights_[state.skill]
         dist_all = (wg * gpart + wv * vpart)[0] / table.spread
         levels = self._levels(table, state.history)
@@ -1632,6 +1636,19 @@ class KNNPolicy:
         if skill not in self._tables:
             raise PolicyInputError(f"skill {skill} is not in the model")
         return list(self._tables[skill].entries)
+
+
+@contextmanager
+def _one_thread() -> Iterator[None]:
+    """Run numba kernels on the calling thread: one query's few dozen DTWs finish before a
+    parallel region would even get its threads scheduled (0.4 ms against 8 ms measured on a
+    busy 2-core machine)."""
+    n = numba.get_num_threads()
+    numba.set_num_threads(1)
+    try:
+        yield
+    finally:
+        numba.set_num_threads(n)
 
 
 _LEVEL_NAMES: dict[int, HistoryMatch] = {0: "full", 1: "softened", 2: "softened", 3: "none"}
