@@ -13,7 +13,7 @@ from fastapi.staticfiles import StaticFiles
 
 from backend import __version__
 from backend.api.access import authorize
-from backend.api.errors import ApiError, api_error_handler
+from backend.api.errors import ApiError, api_error_handler, install_request_error_handlers
 from backend.api.routes import (
     audit,
     auth,
@@ -77,6 +77,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     app.state.settings = settings
     app.add_exception_handler(ApiError, api_error_handler)
+    install_request_error_handlers(app)
     app.include_router(health.router, prefix="/api/v1")
     for module in (
         sessions,

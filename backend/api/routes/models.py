@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from fastapi import APIRouter, Request, status
+from fastapi import APIRouter, HTTPException, Request, status
 from pydantic import BaseModel, Field
 
 from backend.api.deps import ActorDep, DbDep, SettingsDep
@@ -43,7 +43,10 @@ def learn(
 
     try:
         params = {**body.params, "preset": body.preset}
-        LearningParams.from_dict(params)  # refuse bad parameters now, not in the job
+        try:
+            LearningParams.from_dict(params)  # refuse bad parameters now, not in the job
+        except (TypeError, ValueError) as exc:  # an unknown preset or parameter, a bad value
+            raise HTTPException(422, detail=f"learning parameters: {exc}") from exc
         if body.sessions:
             missing = sorted(set(body.sessions) - set(session_ids(db)))
             if missing:
