@@ -29,10 +29,11 @@ Two presets:
     count p_t; same last behavior; another), the D_a scales re-fitted on child states with
     silence as far from any phrase as two phrases can be (saying nothing is a response of its
     own), per-skill modality weights and history penalty chosen by leave-one-participant-out
-    accuracy (the paper tuned c and d on training data), and child joints in units of the
-    child's own forearm at 5 Hz (as accurate as 10 or 20 Hz here, and 4-16x less DTW work).
-    Mirrored-arm matching (``mirror_invariant``) and local scaling (``local_scaling``) are
-    options that did not pay on the simulated data.
+    accuracy (the paper tuned c and d on training data), and the child's joints at 5 Hz (as
+    accurate as 10 or 20 Hz here, and 4-16x less DTW work). Forearm-unit joints
+    (``scale_joints``: a window's forearm estimate is noisy), mirrored-arm matching
+    (``mirror_invariant``), K > 1 and local scaling (``local_scaling``) are options that did
+    not pay on the simulated data.
 
 Accepted suggestions can be taught live: :meth:`KNNPolicy.add_online_entry` appends an entry
 with provenance to an online layer over the fitted tables (listed, undone, and folded into the
@@ -105,7 +106,7 @@ _PRESETS: dict[str, dict[str, Any]] = {
         "k": 1,
         "weighting": "distance",
         "soften_with_count": True,
-        "scale_joints": True,
+        "scale_joints": False,
         "mirror_invariant": False,
         "refit_state_metric": True,
         "state_rate_hz": 5.0,
