@@ -6,7 +6,7 @@ Held-out participants: train on three simulated participants, test on the fourth
 bundles; "repaired" is the annotated model (perfect segmentation and clusters, what a complete
 cluster repair gives). Both presets are scored on the same learned model per fold.
 
-    python benchmarks/bench_policy.py                 # everything (~10 min on 2 cores)
+    python benchmarks/bench_policy.py                 # everything (2.5-10 min on 2 cores)
     python benchmarks/bench_policy.py --quick         # 2 folds, short curve
     python benchmarks/bench_policy.py --data DIR      # bundles from DIR instead of simulating
 """
