@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The whole test suite, from a fresh machine: installs what is missing (the project, Chromium,
 # PostgreSQL), starts a throwaway PostgreSQL server on 127.0.0.1, runs pytest, stops the server.
-# Usage: ./scripts/test.sh [pytest args...]
+# Usage: ./scripts/test.sh [pytest args...]   (without arguments it also runs the 10 s load benchmark)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export HF_HUB_OFFLINE=1 TRANSFORMERS_OFFLINE=1 PYTHONUNBUFFERED=1
@@ -16,7 +16,7 @@ fi
 
 # torch first, pinned: 2.13.0 is the CPU build on disk; an unpinned one pulls a CUDA build.
 python -c "import torch" 2>/dev/null || python -m pip install -q "torch==2.13.0"
-python -c "import backend, pytest, playwright, dtaidistance" 2>/dev/null && pip show -q tlfd >/dev/null 2>&1 \
+python -c "import backend, pytest, playwright, dtaidistance, schemathesis" 2>/dev/null && pip show -q tlfd >/dev/null 2>&1 \
   || python -m pip install -q -e ".[test]"
 
 # A throwaway PostgreSQL for the tests marked `postgres`, unless one is given.
@@ -51,3 +51,10 @@ fi
 
 ruff check .
 python -m pytest "$@"
+
+# The full run (no pytest arguments, as CI runs it) ends with a short load run: 50 suggestion
+# clients, one request a second each for 10 s, against the real service; any failed request
+# fails the run. Its figures are printed, not asserted (benchmarks/bench_load.py).
+if [ $# -eq 0 ]; then
+  python benchmarks/bench_load.py --seconds 10 --clients 50
+fi
