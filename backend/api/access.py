@@ -148,6 +148,9 @@ ACCESS: dict[Key, Access] = dict(
         allow("GET", "/api/v1/participants/{code}/datasheet", *READERS),
         # -- the robot: wizards and therapists drive it; anyone logged in may stop it (safety)
         allow("GET", "/api/v1/robot/status", *READERS),
+        # the 3D view (viser on 127.0.0.1) reached through the app, behind the login
+        allow("GET", "/robot-view/", *READERS),
+        allow("WS", "/robot-view", *READERS),
         allow("POST", "/api/v1/robot/perform", WIZARD, THERAPIST),
         allow("POST", "/api/v1/robot/replay-trial", WIZARD, THERAPIST),
         allow("POST", "/api/v1/robot/resume", WIZARD, THERAPIST),

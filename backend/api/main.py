@@ -25,6 +25,7 @@ from backend.api.routes import (
     participants,
     repairs,
     robot,
+    robot_view,
     sessions,
     suggestions,
 )
@@ -91,6 +92,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         audit,
         participants,
         live,
+        robot_view,
     ):
         app.include_router(module.router)
     app.include_router(auth.users_router)

@@ -1,5 +1,6 @@
 // The shell: picks the page from the URL and loads its module.
 import { api } from "./api.js";
+import { mountRobotView } from "./robot_view.js";
 
 const pages = {
   "": () => import("./pages/sessions.js"),
@@ -23,6 +24,7 @@ async function main() {
   const load = pages[name] || pages[""];
   const mod = await load();
   await mod.render(root);
+  if (name === "console" || name === "repair") mountRobotView(document.getElementById("robot-view-host"));
 }
 
 main();
