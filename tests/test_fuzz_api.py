@@ -3,13 +3,13 @@ operation in it, and checks that none gets a server error and every response mat
 schema. In-process (ASGI) on a migrated SQLite store with 2 small simulated sessions and an
 oracle model, as an admin with a bearer token.
 
-All 58 operations of the schema are fuzzed (about 3,000 requests: schemathesis's example,
-coverage and fuzzing phases), nothing is excluded. The operations that start jobs (POST /api/v1/models, /api/v1/evaluations,
-/draft/impact) run on the 2 small sessions, with at most 2 jobs waiting at a time (the rest
-get 429), so the run stays within a few minutes. The WebSocket routes are not in the OpenAPI
-schema (tests/test_live.py covers them). Without a robot bridge, the robot operations answer
-503 "robot not connected", the documented answer of a service whose robot is away; that is the
-only 5xx accepted, and only from them.
+Every operation of the schema is fuzzed (59 today, about 3,000 requests over schemathesis's
+example, coverage and fuzzing phases); nothing is excluded. The operations that start jobs
+(POST /api/v1/models, /api/v1/evaluations, /draft/impact) run on the 2 small sessions, with
+at most 2 jobs waiting at a time (the rest get 429), so the run stays within a few minutes. The WebSocket routes are not in the OpenAPI
+schema (tests/test_live.py covers them). Without a robot bridge, the robot operations and the
+robot's 3D view answer 503 saying the robot (view) is not running, the documented answer of a
+service whose robot is away; that is the only 5xx accepted, and only from them.
 """
 
 from __future__ import annotations
@@ -46,7 +46,8 @@ from tests.conftest import make_user
 pytestmark = pytest.mark.slow
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 ADMIN = "fuzz-admin"
-EXAMPLES = 20  # per operation, in the fuzzing phase: the whole run takes about a minute here
+EXAMPLES = 25  # per operation, in the fuzzing phase: the whole run takes 1-2 minutes here
+ROBOT_PATHS = ("/api/v1/robot/", "/robot-view")
 
 
 def _free_port() -> int:
@@ -123,7 +124,7 @@ schema = schemathesis.pytest.from_fixture("api_schema")
 def test_no_server_errors_and_responses_match_the_schema(case: Any, fuzzed: Fuzzed) -> None:
     fuzzed.keep_admin()
     response = case.call(headers={"Authorization": f"Bearer {fuzzed.token}"})
-    if response.status_code == 503 and case.path.startswith("/api/v1/robot/"):
+    if response.status_code == 503 and case.path.startswith(ROBOT_PATHS):
         assert "robot" in response.text.lower(), response.text  # not connected, and says so
         case.validate_response(response, checks=[response_schema_conformance])
         return
