@@ -29,7 +29,11 @@ Refinements the default preset switches on (see :class:`TwoStageClustering`):
   match in the other trial, so every behavior of both trials counts (with the min-size
   normalisation a trial holding one generic behavior sits close to all others: a hub).
 * ``skill_graph="snn"``: the skill tree is built on shared-nearest-neighbour distances of
-  D_B (robust to skills whose trials vary a lot), its cut judged on D_B itself.
+  D_B (robust to skills whose trials vary a lot); ``skill_neighbors="multiscale"`` averages
+  them over neighbourhood sizes 4..sqrt(n) (:func:`skill_graph_distances`);
+  ``skill_score="graph"`` judges the cut's silhouette on those SNN distances, the geometry
+  the tree was built on (``"distances"``: on D_B, which under-splits: D_B's within-skill
+  spread hides skills that SNN separates, 8-10 of 12 skills found on simulated data).
 * ``shared_behaviors``: actions whose ``sqrt(n)`` nearest actions lie mostly in other skills,
   spread over at least half of them, are one behavior per skill (praise in many wordings).
 * ``discriminative``: inverse-trial-frequency weights ``log(K / n_b)`` (off by default: with
@@ -175,6 +179,24 @@ def shared_neighbor_distances(
     return out
 
 
+def skill_graph_distances(
+    distances: np.ndarray, *, n_neighbors: int | str | None = None
+) -> np.ndarray:
+    """Shared-neighbour distances for the skill tree.
+
+    ``n_neighbors``: an int, ``None`` (``round(sqrt(n))``) or ``"multiscale"``: the mean of the
+    SNN distances over every neighbourhood size from 4 to ``round(sqrt(n))``. One size is a
+    guess at the cluster size (with ``sqrt(n)`` trials per skill a neighbourhood must spill
+    into other skills); averaging over the range needs no such guess.
+    """
+    n = len(distances)
+    if n_neighbors == "multiscale":
+        hi = max(4, round(np.sqrt(n)))
+        ks = range(min(4, hi), hi + 1)
+        return np.mean([shared_neighbor_distances(distances, n_neighbors=k) for k in ks], axis=0)
+    return shared_neighbor_distances(distances, n_neighbors=n_neighbors)
+
+
 def behavior_distance(distances: np.ndarray, members_a: np.ndarray, members_b: np.ndarray) -> float:
     """D_b: the mean D_a over all pairs of actions of two behaviors."""
     return float(distances[np.ix_(members_a, members_b)].mean())
@@ -317,7 +339,11 @@ class TwoStageClustering:
         opening_weight: float | None = None,
         shared_behaviors: bool = False,
         set_distance: str = "hungarian",
+        skill_score: str = "distances",
+        skill_neighbors: int | str | None = None,
     ) -> None:
+        self.skill_score = skill_score
+        self.skill_neighbors = skill_neighbors
         self.set_distance = set_distance
         self.shared_behaviors = shared_behaviors
         self.opening_weight = opening_weight
@@ -467,12 +493,16 @@ class TwoStageClustering:
             skill[live] = 0
         elif len(live) > 1:
             orig = dB[np.ix_(live, live)]
-            sub = shared_neighbor_distances(orig) if self.skill_graph == "snn" else orig
+            sub = (
+                skill_graph_distances(orig, n_neighbors=self.skill_neighbors)
+                if self.skill_graph == "snn"
+                else orig
+            )
             tree = linkage_tree(sub, method=self.linkage)
             lab = choose_cut(
                 sub,
                 tree,
-                score_distances=orig,
+                score_distances=orig if self.skill_score == "distances" else sub,
                 rule=self.skill_cut,
                 threshold=self.skill_threshold,
                 n_clusters=self.n_skills,

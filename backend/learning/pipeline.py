@@ -30,7 +30,9 @@ Two presets (:data:`PRESETS`); any field of :class:`LearningParams` overrides it
       it) weighs ``opening_weight`` times the others, and every behavior of both trials is
       matched to its best counterpart (``set_distance="chamfer"``) so a trial with one
       generic behavior is not near every other (a hub);
-    * cuts: skills on the shared-nearest-neighbour graph of D_B, behaviors on D_a, each at
+    * cuts: skills on the shared-nearest-neighbour graph of D_B (averaged over neighbourhood
+      sizes 4..sqrt(n), so no cluster size is presumed), the cut's silhouette judged on that
+      same graph (judged on D_B it under-split: 8-10 of 12 skills); behaviors on D_a; each at
       the highest mean silhouette (none below 0.25); actions whose nearest neighbours lie
       mostly in other skills, spread over at least half of them (praise), form one behavior
       per skill instead of being split by wording.
@@ -99,6 +101,8 @@ PRESETS: dict[str, dict[str, Any]] = {
         "opening_weight": 3.0,
         "shared_behaviors": True,
         "set_distance": "chamfer",
+        "skill_score": "graph",
+        "skill_neighbors": "multiscale",
     },
 }
 PRESETS["paper"] = {
@@ -120,6 +124,8 @@ PRESETS["paper"] = {
     "opening_weight": 1.0,
     "shared_behaviors": False,
     "set_distance": "hungarian",
+    "skill_score": "distances",
+    "skill_neighbors": None,
 }
 
 
@@ -171,6 +177,8 @@ class LearningParams:
     opening_weight: float | None = None
     shared_behaviors: bool | None = None
     set_distance: str | None = None
+    skill_score: str | None = None
+    skill_neighbors: int | str | None = None
     random_state: int = 0
     extra: dict[str, Any] = field(default_factory=dict)
 
@@ -227,6 +235,8 @@ class LearningParams:
             opening_weight=self.opening_weight,
             shared_behaviors=self.shared_behaviors,
             set_distance=self.set_distance,
+            skill_score=self.skill_score,
+            skill_neighbors=self.skill_neighbors,
         )
 
 
