@@ -58,6 +58,41 @@ def list_jobs(db: Session, *, limit: int = 100) -> list[Job]:
     return list(db.scalars(select(Job).order_by(Job.id.desc()).limit(limit)))
 
 
+def complete_job(db: Session, job_id: int, result: dict[str, Any]) -> None:
+    """Mark a job succeeded inside the caller's transaction, so its result (a stored model, say)
+    and its status land together: a crash leaves neither or both."""
+    db.execute(
+        update(Job)
+        .where(Job.id == job_id)
+        .values(status="succeeded", progress=1.0, stage="done", result=result, updated_at=utcnow())
+    )
+
+
+class JobProgress:
+    """The progress callback a job's function gets: ``progress(stage, fraction)``; ``job_id``
+    names the job, for work that completes it in its own transaction (:func:`complete_job`)."""
+
+    def __init__(self, settings: Settings, job_id: int) -> None:
+        self._settings = settings
+        self.job_id = job_id
+        self._last = (0.0, "")
+
+    def __call__(self, stage: str, fraction: float) -> None:
+        now = time.monotonic()
+        # Throttle writes: a stage change or a quarter second, whichever comes first.
+        if stage == self._last[1] and now - self._last[0] < 0.25:
+            return
+        self._last = (now, stage)
+        with session_scope(self._settings) as db:
+            db.execute(
+                update(Job)
+                .where(Job.id == self.job_id)
+                .values(
+                    stage=stage, progress=float(min(max(fraction, 0.0), 1.0)), updated_at=utcnow()
+                )
+            )
+
+
 class JobRunner:
     """Runs jobs one at a time (learning is CPU-bound on 2 cores) and records their progress."""
 
@@ -84,25 +119,7 @@ class JobRunner:
         return job_id
 
     def _run(self, job_id: int, fn: JobFn) -> None:
-        last = [0.0, ""]
-
-        def progress(stage: str, fraction: float) -> None:
-            now = time.monotonic()
-            # Throttle writes: a stage change or a quarter second, whichever comes first.
-            if stage == last[1] and now - last[0] < 0.25:
-                return
-            last[0], last[1] = now, stage
-            with session_scope(self._settings) as db:
-                db.execute(
-                    update(Job)
-                    .where(Job.id == job_id)
-                    .values(
-                        stage=stage,
-                        progress=float(min(max(fraction, 0.0), 1.0)),
-                        updated_at=utcnow(),
-                    )
-                )
-
+        progress = JobProgress(self._settings, job_id)
         try:
             with session_scope(self._settings) as db:
                 db.execute(
@@ -112,17 +129,7 @@ class JobRunner:
                 )
             result = fn(progress)
             with session_scope(self._settings) as db:
-                db.execute(
-                    update(Job)
-                    .where(Job.id == job_id)
-                    .values(
-                        status="succeeded",
-                        progress=1.0,
-                        stage="done",
-                        result=result,
-                        updated_at=utcnow(),
-                    )
-                )
+                complete_job(db, job_id, result)
         except Exception as exc:
             detail = f"{type(exc).__name__}: {exc}"
             traceback.print_exc()

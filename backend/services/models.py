@@ -27,6 +27,7 @@ from backend.learning.recordings import (
 )
 from backend.services.audit import record_audit
 from backend.services.embedding import shared_embedder
+from backend.services.jobs import complete_job
 from backend.services.sessions import content_sha256, load_demonstrations, session_ids
 
 ProgressFn = Callable[[str, float], None]
@@ -56,6 +57,16 @@ class LearnedVersion:
     warnings: list[str]
     timing_s: dict[str, float]
 
+    def as_job_result(self) -> dict[str, Any]:
+        return {
+            "model_id": self.id,
+            "n_skills": self.n_skills,
+            "n_behaviors": self.n_behaviors,
+            "n_actions": self.n_actions,
+            "warnings": self.warnings,
+            "timing_s": self.timing_s,
+        }
+
 
 def load_trials(
     db: Session, session_keys: Sequence[str] | None
@@ -75,8 +86,10 @@ def learn_model(
     name: str = "",
     actor: str,
     progress: ProgressFn | None = None,
+    job_id: int | None = None,
 ) -> LearnedVersion:
-    """Learn a model from stored sessions (all of them by default) and store it as version 1 of a new line."""
+    """Learn a model from stored sessions (all of them by default) and store it as version 1 of a
+    new line. With ``job_id``, the job is marked succeeded in the same transaction as the model."""
     from backend.learning.pipeline import LearningParams, learn_behavior_model
     from backend.learning.policy import PolicyParams
 
@@ -111,7 +124,7 @@ def learn_model(
             policy_params={"params": PolicyParams(preset=learning_params.preset).to_dict()},
         )
         model = result.model
-        return LearnedVersion(
+        learned = LearnedVersion(
             id=row.id,
             n_skills=len(model.skills()),
             n_behaviors=len(model.skill_of_behavior),
@@ -119,6 +132,9 @@ def learn_model(
             warnings=list(result.warnings),
             timing_s=dict(result.timing_s),
         )
+        if job_id is not None:
+            complete_job(db, job_id, learned.as_job_result())
+        return learned
 
 
 def _typical_phrase(phrases: Sequence[str | None]) -> str:

@@ -10,7 +10,9 @@ from pydantic import BaseModel, Field
 from backend.api.deps import ActorDep, DbDep, SettingsDep
 from backend.api.errors import http_error
 from backend.api.schemas import ErrorOut, JobStarted
+from backend.config import Settings
 from backend.services import models as service
+from backend.services.jobs import JobProgress
 from backend.services.sessions import session_ids
 
 router = APIRouter(prefix="/api/v1/models", tags=["models"])
@@ -64,8 +66,13 @@ def learn(
 
 
 def _learn_job(
-    settings, body: LearnRequest, params: dict[str, Any], actor: str, progress
-) -> dict[str, Any]:  # type: ignore[no-untyped-def]
+    settings: Settings,
+    body: LearnRequest,
+    params: dict[str, Any],
+    actor: str,
+    progress: JobProgress,
+) -> dict[str, Any]:
+    # The job completes in the model's own transaction: a crash leaves no model or a done job.
     learned = service.learn_model(
         settings,
         session_keys=body.sessions,
@@ -73,15 +80,9 @@ def _learn_job(
         name=body.name,
         actor=actor,
         progress=progress,
+        job_id=progress.job_id,
     )
-    return {
-        "model_id": learned.id,
-        "n_skills": learned.n_skills,
-        "n_behaviors": learned.n_behaviors,
-        "n_actions": learned.n_actions,
-        "warnings": learned.warnings,
-        "timing_s": learned.timing_s,
-    }
+    return learned.as_job_result()
 
 
 @router.get("", summary="List model versions")
