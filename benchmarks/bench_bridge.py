@@ -36,7 +36,9 @@ from robot_bridge import retarget as rt  # noqa: E402
 from robot_bridge.client import BridgeClient  # noqa: E402
 from robot_bridge.process import start_bridge_process  # noqa: E402
 
-MSR_PATH = Path("/work/shared/data/msr-action3d-arm-gestures.json")
+MSR_PATH = (
+    Path(__file__).resolve().parents[2] / "shared" / "data" / "msr-action3d-arm-gestures.json"
+)
 ARMS = ((1, kin.LEFT), (-1, kin.RIGHT))
 
 

@@ -31,7 +31,7 @@ from backend.learning.pipeline import LearningParams, learn_behavior_model
 from backend.learning.recordings import trial_recordings
 from backend.simulation import SimulationConfig, simulate_dataset
 
-MSR = Path("/work/shared/data/msr-action3d-arm-gestures.json")
+MSR = Path(__file__).resolve().parents[2] / "shared" / "data" / "msr-action3d-arm-gestures.json"
 
 
 def _trials(demos: list) -> list:

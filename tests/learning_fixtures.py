@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import os
 from collections.abc import Sequence
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,7 +14,8 @@ from backend.learning.embedding import PhraseEmbedder
 from backend.learning.recordings import TrialRecording
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
-MSR_PATH = Path("/work/shared/data/msr-action3d-arm-gestures.json")
+from tests.shared_data import MSR_PATH
+
 REST = np.array([0.2, 0.05, -0.55, 0.22, -0.02, -0.25, -0.2, 0.05, -0.55, -0.22, -0.02, -0.25])
 
 

@@ -4,7 +4,6 @@ and the measured hand error on the real MSR Action3D arm gestures."""
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pybullet
@@ -12,8 +11,8 @@ import pytest
 
 from robot_bridge import kinematics as kin
 from robot_bridge import retarget as rt
+from tests.shared_data import MSR_PATH
 
-MSR_PATH = Path("/work/shared/data/msr-action3d-arm-gestures.json")
 ARMS = ((1, kin.LEFT), (-1, kin.RIGHT))
 
 

@@ -24,7 +24,7 @@ from robot_bridge.robot import Behavior, RobotError, RobotEvent, RobotMode, Utte
 from robot_bridge.sim import SimulatedNao
 
 REPO = Path(__file__).resolve().parents[1]
-MSR_PATH = Path("/work/shared/data/msr-action3d-arm-gestures.json")
+from tests.shared_data import MSR_PATH  # noqa: E402
 
 
 def _gesture(label: str) -> np.ndarray:
