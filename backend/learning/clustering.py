@@ -36,6 +36,9 @@ Refinements the default preset switches on (see :class:`TwoStageClustering`):
   spread hides skills that SNN separates, 8-10 of 12 skills found on simulated data).
 * ``shared_behaviors``: actions whose ``sqrt(n)`` nearest actions lie mostly in other skills,
   spread over at least half of them, are one behavior per skill (praise in many wordings).
+* ``opening_split``: a stage-3 behavior holding S^D and prompt is split along its own
+  dendrogram where one subtree is significantly richer in trial-opening actions
+  (:func:`split_by_opening`).
 * ``discriminative``: inverse-trial-frequency weights ``log(K / n_b)`` (off by default: with
   praise worded a dozen ways each wording is as rare as an S^D).
 
@@ -341,7 +344,11 @@ class TwoStageClustering:
         set_distance: str = "hungarian",
         skill_score: str = "distances",
         skill_neighbors: int | str | None = None,
+        opening_split: bool = False,
+        opening_alpha: float = 0.01,
     ) -> None:
+        self.opening_split = opening_split
+        self.opening_alpha = opening_alpha
         self.skill_score = skill_score
         self.skill_neighbors = skill_neighbors
         self.set_distance = set_distance
@@ -526,6 +533,10 @@ class TwoStageClustering:
             spread_wide = foreign_skill_count(d, skill_of_action) >= 0.5 * min(k, n_skills - 1)
             shared = (spread >= 0.5) & spread_wide & (skill_of_action >= 0)
             self.cross_skill_spread_ = spread
+        opens = np.zeros(n, dtype=bool)
+        for idx in trials:
+            if len(idx):
+                opens[int(idx.min())] = True
         behavior_of_action = np.full(n, -1, dtype=np.int64)
         next_id = 0
         for s in range(int(skill.max(initial=-1)) + 1):
@@ -540,6 +551,10 @@ class TwoStageClustering:
                     lab = np.zeros(len(idx), dtype=np.int64)
                 else:
                     lab = self._cluster_behaviors(d[np.ix_(idx, idx)], tau)
+                    if self.opening_split:
+                        lab = split_by_opening(
+                            d[np.ix_(idx, idx)], lab, opens[idx], linkage_method=self.linkage
+                        )
                 behavior_of_action[idx] = lab + next_id
                 next_id += int(lab.max(initial=-1)) + 1
         self.skill_of_action_ = skill_of_action
@@ -575,6 +590,60 @@ def foreign_skill_count(
         nb = skill_of_action[nearest[i]]
         out[i] = len(set(nb[(nb != skill_of_action[i]) & (nb >= 0)].tolist()))
     return out
+
+
+def split_by_opening(
+    distances: np.ndarray,
+    labels: np.ndarray,
+    opens: np.ndarray,
+    *,
+    alpha: float = 0.01,
+    linkage_method: str = "average",
+    max_rounds: int = 3,
+) -> np.ndarray:
+    """Split behavior clusters whose two halves differ in whether they open the trial.
+
+    DTT fixes the order of a trial: it opens with the S^D, a prompt never opens it. A cluster
+    holding the S^D and the prompt of a skill (same gesture, or similar words) has a top split
+    of its own dendrogram that separates mostly-opening from never-opening actions; the split
+    is made when Fisher's exact test on that 2x2 table (half x opens) rejects independence at
+    ``alpha``. Position only validates a split the distances propose, so a re-delivered S^D
+    (error correction) stays with the S^D it resembles.
+    """
+    from scipy.stats import fisher_exact
+
+    labels = labels.copy()
+    for _ in range(max_rounds):
+        changed = False
+        for c in range(int(labels.max(initial=-1)) + 1):
+            m = np.flatnonzero(labels == c)
+            if len(m) < 4 or opens[m].all() or not opens[m].any():
+                continue
+            tree = linkage_tree(distances[np.ix_(m, m)], method=linkage_method)
+            # Every subtree of the cluster's dendrogram against the rest: the most
+            # significant opening / non-opening split the distances offer.
+            o = opens[m]
+            n_open = int(o.sum())
+            members = [[i] for i in range(len(m))]
+            best_p, best = 1.0, None
+            for row in tree[:-1]:
+                node = members[int(row[0])] + members[int(row[1])]
+                members.append(node)
+                if len(m) - len(node) < 2:
+                    continue
+                k_open = int(o[node].sum())
+                rest = len(m) - len(node)
+                table = [[k_open, len(node) - k_open], [n_open - k_open, rest - n_open + k_open]]
+                p_val = fisher_exact(table)[1]
+                if p_val < best_p:
+                    best_p, best = p_val, node
+            if best is not None and best_p < alpha:
+                labels[m[best]] = labels.max() + 1
+                changed = True
+        if not changed:
+            break
+    _, out = np.unique(labels, return_inverse=True)
+    return out.astype(np.int64)
 
 
 def _prune_and_relabel(labels: np.ndarray, min_size: int) -> np.ndarray:

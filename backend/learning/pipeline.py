@@ -35,7 +35,9 @@ Two presets (:data:`PRESETS`); any field of :class:`LearningParams` overrides it
       same graph (judged on D_B it under-split: 8-10 of 12 skills); behaviors on D_a; each at
       the highest mean silhouette (none below 0.25); actions whose nearest neighbours lie
       mostly in other skills, spread over at least half of them (praise), form one behavior
-      per skill instead of being split by wording.
+      per skill instead of being split by wording; a behavior cluster is split along its own
+      dendrogram where the split separates trial-opening from never-opening actions
+      (Fisher's exact test, p < 0.01): the S^D opens a DTT trial, a prompt never does.
 """
 
 from __future__ import annotations
@@ -103,6 +105,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "set_distance": "chamfer",
         "skill_score": "graph",
         "skill_neighbors": "multiscale",
+        "opening_split": True,
     },
 }
 PRESETS["paper"] = {
@@ -126,6 +129,7 @@ PRESETS["paper"] = {
     "set_distance": "hungarian",
     "skill_score": "distances",
     "skill_neighbors": None,
+    "opening_split": False,
 }
 
 
@@ -179,6 +183,7 @@ class LearningParams:
     set_distance: str | None = None
     skill_score: str | None = None
     skill_neighbors: int | str | None = None
+    opening_split: bool | None = None
     random_state: int = 0
     extra: dict[str, Any] = field(default_factory=dict)
 
@@ -237,6 +242,7 @@ class LearningParams:
             set_distance=self.set_distance,
             skill_score=self.skill_score,
             skill_neighbors=self.skill_neighbors,
+            opening_split=self.opening_split,
         )
 
 
