@@ -55,6 +55,12 @@ def quality(embedder: PhraseEmbedder, seeds: list[int]) -> None:
         ("seed 0, alternative wording", 0, SimulationConfig(wording="alternative")),
         ("seed 5, 2 wizards, mixed wording", 5, SimulationConfig(wording="mixed", n_wizards=2)),
     ]
+    n_main = len(configs)
+    # Held out: never looked at while the default preset was designed.
+    configs += [
+        ("held out: seed 7", 7, None),
+        ("held out: seed 11, 2 wizards, mixed", 11, SimulationConfig(wording="mixed", n_wizards=2)),
+    ]
     means: dict[str, list[tuple[float, float, float]]] = {"default": [], "paper": []}
     for name, seed, cfg in configs:
         demos = simulate_dataset(random_state=seed, config=cfg)
@@ -69,10 +75,13 @@ def quality(embedder: PhraseEmbedder, seeds: list[int]) -> None:
             )
             print(_row(f"{name} [{preset}]", s, res.timing_s["total"]), flush=True)
     for preset, rows in means.items():
-        a = np.array(rows)
-        print(
-            f"mean over {len(rows)} datasets [{preset}]: segF1 {a[:, 0].mean():.3f}  skills acc {a[:, 1].mean():.3f}  behaviors acc {a[:, 2].mean():.3f}"
-        )
+        for label, a in (
+            (f"{n_main} datasets", np.array(rows[:n_main])),
+            ("2 held-out datasets", np.array(rows[n_main:])),
+        ):
+            print(
+                f"mean over {label} [{preset}]: segF1 {a[:, 0].mean():.3f}  skills acc {a[:, 1].mean():.3f}  behaviors acc {a[:, 2].mean():.3f}"
+            )
 
 
 def msr() -> None:

@@ -39,6 +39,10 @@ Refinements the default preset switches on (see :class:`TwoStageClustering`):
 * ``opening_split``: a stage-3 behavior holding S^D and prompt is split along its own
   dendrogram where one subtree is significantly richer in trial-opening actions
   (:func:`split_by_opening`).
+* ``behavior_cap="trial"``: stage 3's silhouette search for a skill goes up to the most
+  stage-1 behaviors one of its trials shows, plus ``behavior_cap_slack`` (alternative
+  consequences, e.g. one reward of three per trial), not to a fixed 12: tight wording
+  variants no longer win the silhouette as separate behaviors.
 * ``discriminative``: inverse-trial-frequency weights ``log(K / n_b)`` (off by default: with
   praise worded a dozen ways each wording is as rare as an S^D).
 
@@ -345,9 +349,13 @@ class TwoStageClustering:
         skill_score: str = "distances",
         skill_neighbors: int | str | None = None,
         opening_split: bool = False,
+        behavior_cap: str = "fixed",
+        behavior_cap_slack: int = 0,
         opening_alpha: float = 0.01,
     ) -> None:
         self.opening_split = opening_split
+        self.behavior_cap = behavior_cap
+        self.behavior_cap_slack = behavior_cap_slack
         self.opening_alpha = opening_alpha
         self.skill_score = skill_score
         self.skill_neighbors = skill_neighbors
@@ -391,7 +399,9 @@ class TwoStageClustering:
             f"stage-1 cut must be otsu, log_otsu or threshold, got {self.action_cut!r}"
         )
 
-    def _cluster_behaviors(self, sub: np.ndarray, tau: float) -> np.ndarray:
+    def _cluster_behaviors(
+        self, sub: np.ndarray, tau: float, max_clusters: int | None = None
+    ) -> np.ndarray:
         if len(sub) < 2:
             return np.zeros(len(sub), dtype=np.int64)
         orig = sub
@@ -406,8 +416,21 @@ class TwoStageClustering:
             score_distances=orig,
             rule=self.behavior_cut,
             threshold=self.behavior_threshold,
-            max_clusters=self.max_behaviors_per_skill,
+            max_clusters=max_clusters or self.max_behaviors_per_skill,
         )
+
+    def _trial_behavior_count(self, idx: np.ndarray, trial_of_action: np.ndarray) -> int:
+        """The most stage-1 behaviors any one trial shows among the actions ``idx``."""
+        best = 1
+        pos = {int(a): i for t in self.trial_behaviors_ for i, a in enumerate(t.actions)}
+        owner = {int(a): k for k, t in enumerate(self.trial_behaviors_) for a in t.actions}
+        seen: dict[int, set[int]] = {}
+        for a in idx.tolist():
+            k = owner[a]
+            seen.setdefault(k, set()).add(int(self.trial_behaviors_[k].labels[pos[a]]))
+        for labs in seen.values():
+            best = max(best, len(labs))
+        return best
 
     # ------------------------------------------------------------------ fit
 
@@ -550,7 +573,15 @@ class TwoStageClustering:
                 if g == 1:
                     lab = np.zeros(len(idx), dtype=np.int64)
                 else:
-                    lab = self._cluster_behaviors(d[np.ix_(idx, idx)], tau)
+                    cap = None
+                    if self.behavior_cap == "trial":
+                        cap = self.max_behaviors_per_skill
+                        cap = min(
+                            cap,
+                            self._trial_behavior_count(idx, trial_of_action)
+                            + self.behavior_cap_slack,
+                        )
+                    lab = self._cluster_behaviors(d[np.ix_(idx, idx)], tau, cap)
                     if self.opening_split:
                         lab = split_by_opening(
                             d[np.ix_(idx, idx)], lab, opens[idx], linkage_method=self.linkage

@@ -37,7 +37,10 @@ Two presets (:data:`PRESETS`); any field of :class:`LearningParams` overrides it
       mostly in other skills, spread over at least half of them (praise), form one behavior
       per skill instead of being split by wording; a behavior cluster is split along its own
       dendrogram where the split separates trial-opening from never-opening actions
-      (Fisher's exact test, p < 0.01): the S^D opens a DTT trial, a prompt never does.
+      (Fisher's exact test, p < 0.01): the S^D opens a DTT trial, a prompt never does; a
+      skill's silhouette search stops at one more behavior than its richest trial shows in
+      stage 1 (``behavior_cap="trial"``): a skill's behaviors are what its trials do, wording
+      variants of one behavior are not new behaviors.
 """
 
 from __future__ import annotations
@@ -106,6 +109,8 @@ PRESETS: dict[str, dict[str, Any]] = {
         "skill_score": "graph",
         "skill_neighbors": "multiscale",
         "opening_split": True,
+        "behavior_cap": "trial",
+        "behavior_cap_slack": 1,
     },
 }
 PRESETS["paper"] = {
@@ -130,6 +135,8 @@ PRESETS["paper"] = {
     "skill_score": "distances",
     "skill_neighbors": None,
     "opening_split": False,
+    "behavior_cap": "fixed",
+    "behavior_cap_slack": 0,
 }
 
 
@@ -184,6 +191,8 @@ class LearningParams:
     skill_score: str | None = None
     skill_neighbors: int | str | None = None
     opening_split: bool | None = None
+    behavior_cap: str | None = None
+    behavior_cap_slack: int | None = None
     random_state: int = 0
     extra: dict[str, Any] = field(default_factory=dict)
 
@@ -243,6 +252,8 @@ class LearningParams:
             skill_score=self.skill_score,
             skill_neighbors=self.skill_neighbors,
             opening_split=self.opening_split,
+            behavior_cap=self.behavior_cap,
+            behavior_cap_slack=self.behavior_cap_slack,
         )
 
 
