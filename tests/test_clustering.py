@@ -15,6 +15,8 @@ from backend.learning.clustering import (
     choose_cut,
     linkage_tree,
     shared_neighbor_distances,
+    skill_graph_distances,
+    split_by_opening,
 )
 from backend.learning.distance import ActionDistance
 from backend.learning.metrics import score_clustering
@@ -54,6 +56,36 @@ def test_cuts() -> None:
     # The shared-neighbour tree, its cut judged by the silhouette on the original distances.
     lab = choose_cut(snn, linkage_tree(snn), rule="silhouette", score_distances=d)
     assert adjusted_rand_score(truth, lab) == 1.0
+
+
+def test_multiscale_snn_and_split_by_opening() -> None:
+    rng = np.random.default_rng(1)
+    pts = np.concatenate([rng.normal(c, 0.05, size=(12, 2)) for c in ((0, 0), (3, 0), (0, 3))])
+    d = np.linalg.norm(pts[:, None] - pts[None], axis=2)
+    ms = skill_graph_distances(d, n_neighbors="multiscale")
+    assert np.allclose(ms, ms.T) and ms.min() >= 0 and ms.max() <= 1
+    truth = np.repeat([0, 1, 2], 12)
+    # The default judges the cut on both geometries; the graph alone shatters blobs larger
+    # than sqrt(n) (it splits one of these three).
+    lab = choose_cut(ms, linkage_tree(ms), rule="silhouette", score_distances=[d, ms])
+    assert adjusted_rand_score(truth, lab) == 1.0
+    big = np.concatenate(
+        [rng.normal(c, 0.3, size=(36, 2)) for c in ((0, 0), (4, 0), (0, 4), (4, 4))]
+    )
+    db = np.linalg.norm(big[:, None] - big[None], axis=2)
+    msb = skill_graph_distances(db, n_neighbors="multiscale")
+    lab = choose_cut(msb, linkage_tree(msb), rule="silhouette", score_distances=[db, msb])
+    assert adjusted_rand_score(np.repeat([0, 1, 2, 3], 36), lab) == 1.0
+    # One cluster holding an S^D (opens its trial) and a prompt (never does), both tight:
+    # split where the dendrogram and the opening flags agree; a cluster whose halves open
+    # trials alike is left whole.
+    x = np.concatenate([rng.normal(0, 0.05, 10), rng.normal(1, 0.05, 10)])
+    dd = np.abs(x[:, None] - x[None])
+    one = np.zeros(20, dtype=np.int64)
+    opens = np.repeat([True, False], 10)
+    assert adjusted_rand_score(opens, split_by_opening(dd, one, opens)) == 1.0
+    mixed = np.tile([True, False], 10)
+    assert len(set(split_by_opening(dd, one, mixed).tolist())) == 1
 
 
 def test_two_stage_clustering_recovers_planted_skills_and_behaviors() -> None:

@@ -31,9 +31,12 @@ Refinements the default preset switches on (see :class:`TwoStageClustering`):
 * ``skill_graph="snn"``: the skill tree is built on shared-nearest-neighbour distances of
   D_B (robust to skills whose trials vary a lot); ``skill_neighbors="multiscale"`` averages
   them over neighbourhood sizes 4..sqrt(n) (:func:`skill_graph_distances`);
-  ``skill_score="graph"`` judges the cut's silhouette on those SNN distances, the geometry
-  the tree was built on (``"distances"``: on D_B, which under-splits: D_B's within-skill
-  spread hides skills that SNN separates, 8-10 of 12 skills found on simulated data).
+  ``skill_score`` says where the cut's silhouette is judged: ``"distances"`` (D_B: under-
+  splits, D_B's within-skill spread hides skills SNN separates, 8-10 of 12 found on
+  simulated data), ``"graph"`` (the SNN distances the tree was built on: splits better, but
+  shatters clusters much larger than the neighbourhoods, ARI 0.06-0.2 on two or four blobs
+  of 36-72 points) or ``"both"`` (the mean of the two silhouettes: a cut must hold in both
+  geometries; the default).
 * ``shared_behaviors``: actions whose ``sqrt(n)`` nearest actions lie mostly in other skills,
   spread over at least half of them, are one behavior per skill (praise in many wordings).
 * ``opening_split``: a stage-3 behavior holding S^D and prompt is split along its own
@@ -98,7 +101,7 @@ structure, so a split that scores less is not made."""
 
 
 def silhouette_cut(
-    distances: np.ndarray,
+    distances: np.ndarray | Sequence[np.ndarray],
     tree: np.ndarray,
     *,
     max_clusters: int | None = None,
@@ -106,21 +109,27 @@ def silhouette_cut(
 ) -> tuple[int, float]:
     """The number of clusters (2..max) whose HAC cut has the highest mean silhouette, and that score.
 
+    ``distances`` may be several matrices over the same items: the score of a cut is then the
+    mean of its silhouettes on each (a cut must hold in every geometry).
     Returns ``(1, 0.0)`` when no cut into two or more clusters reaches ``min_silhouette``
     (one cluster explains the data: splitting noise would only cost repairs).
     """
-    n = len(distances)
+    mats = [distances] if isinstance(distances, np.ndarray) else list(distances)
+    n = len(mats[0])
     if n < 3:
         return 1, 0.0
     hi = min(n - 1, max_clusters or n - 1)
     best_k, best_s = 1, 0.0
-    d = 0.5 * (distances + distances.T)
-    np.fill_diagonal(d, 0.0)
+    sym = []
+    for m in mats:
+        d = 0.5 * (m + m.T)
+        np.fill_diagonal(d, 0.0)
+        sym.append(d)
     for k in range(2, hi + 1):
         lab = labels_at(tree, n, n_clusters=k)
         if len(np.unique(lab)) < 2:
             continue
-        s = float(silhouette_score(d, lab, metric="precomputed"))
+        s = float(np.mean([silhouette_score(d, lab, metric="precomputed") for d in sym]))
         if s > best_s:
             best_k, best_s = k, s
     return (best_k, best_s) if best_s > min_silhouette else (1, 0.0)
@@ -134,7 +143,7 @@ def choose_cut(
     threshold: float | None = None,
     n_clusters: int | None = None,
     max_clusters: int | None = None,
-    score_distances: np.ndarray | None = None,
+    score_distances: np.ndarray | Sequence[np.ndarray] | None = None,
 ) -> np.ndarray:
     """Cluster labels for one dendrogram by ``rule`` (see the module docstring).
 
@@ -532,7 +541,9 @@ class TwoStageClustering:
             lab = choose_cut(
                 sub,
                 tree,
-                score_distances=orig if self.skill_score == "distances" else sub,
+                score_distances={"distances": orig, "graph": sub, "both": [orig, sub]}[
+                    self.skill_score
+                ],
                 rule=self.skill_cut,
                 threshold=self.skill_threshold,
                 n_clusters=self.n_skills,

@@ -31,8 +31,9 @@ Two presets (:data:`PRESETS`); any field of :class:`LearningParams` overrides it
       matched to its best counterpart (``set_distance="chamfer"``) so a trial with one
       generic behavior is not near every other (a hub);
     * cuts: skills on the shared-nearest-neighbour graph of D_B (averaged over neighbourhood
-      sizes 4..sqrt(n), so no cluster size is presumed), the cut's silhouette judged on that
-      same graph (judged on D_B it under-split: 8-10 of 12 skills); behaviors on D_a; each at
+      sizes 4..sqrt(n)), the cut's silhouette the mean of its silhouettes on D_B and on that
+      graph (on D_B alone it under-split, 8-10 of 12 skills; on the graph alone it shatters
+      skills much larger than sqrt(n) trials); behaviors on D_a; each at
       the highest mean silhouette (none below 0.25); actions whose nearest neighbours lie
       mostly in other skills, spread over at least half of them (praise), form one behavior
       per skill instead of being split by wording; a behavior cluster is split along its own
@@ -106,7 +107,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "opening_weight": 3.0,
         "shared_behaviors": True,
         "set_distance": "chamfer",
-        "skill_score": "graph",
+        "skill_score": "both",
         "skill_neighbors": "multiscale",
         "opening_split": True,
         "behavior_cap": "trial",
