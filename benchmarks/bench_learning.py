@@ -5,7 +5,9 @@
 Prints one block per section; every figure is measured in this run. Quality uses the spec's
 metrics (backend.learning.metrics.score_clustering) on simulated sessions of the paper's
 size (4 participants x 4 sessions x 9 trials = 144 trials) for several seeds and two
-differently configured simulations (NAO-scale robot motion; a wizard with other wording).
+differently configured simulations (NAO-scale robot motion; a wizard with other wording; two
+wizards with mixed wording), plus two held-out datasets (seed 7; seed 11 with two wizards)
+that were not looked at while the default preset was designed, averaged apart.
 """
 
 from __future__ import annotations
