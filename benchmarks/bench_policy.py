@@ -9,6 +9,7 @@ cluster repair gives). Both presets are scored on the same learned model per fol
     python benchmarks/bench_policy.py                 # everything (2.5-10 min on 2 cores)
     python benchmarks/bench_policy.py --quick         # 2 folds, short curve
     python benchmarks/bench_policy.py --data DIR      # bundles from DIR instead of simulating
+    python benchmarks/bench_policy.py --seed 5        # another simulated dataset
 """
 
 from __future__ import annotations
@@ -273,6 +274,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="2 folds, learning curve 1/4/12")
     ap.add_argument("--skip", nargs="*", default=[], choices=["table", "curve", "latency"])
     ap.add_argument("--json", type=Path, help="write all figures here")
+    ap.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help="simulator seed of the dataset (the unseen-wording test sessions use seed + 1)",
+    )
     args = ap.parse_args(argv)
 
     t_all = time.perf_counter()
@@ -282,8 +289,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         demos = [read_bundle(p) for p in sorted(args.data.glob("*.json*"))]
         alt = None
     else:
-        demos = simulate("standard", 0)
-        alt = simulate("alternative", 1)
+        demos = simulate("standard", args.seed)
+        alt = simulate("alternative", args.seed + 1)
     parts = sorted({d.session.participant for d in demos})
     folds = parts[-2:] if args.quick else parts
     figures: dict[str, Any] = {"folds": folds, "n_sessions": len(demos)}

@@ -122,7 +122,10 @@ def test_an_unseen_history_still_yields_an_uncertain_suggestion(fitted_policy: K
     assert s.history_match in ("softened", "none")
     assert not s.certain
     assert s.behavior in fitted_policy.behaviors_of_skill_[skill]
-    assert all(n.history_match == s.history_match for n in s.neighbors)
+    # The nearest neighbor decided it; the others may match the history less well but the
+    # child's response better (the default preset's response features), never fully.
+    assert s.neighbors[0].history_match == s.history_match
+    assert all(n.history_match != "full" for n in s.neighbors)
 
 
 def test_calibration_separates_right_from_wrong(fitted_policy: KNNPolicy) -> None:
@@ -130,7 +133,8 @@ def test_calibration_separates_right_from_wrong(fitted_policy: KNNPolicy) -> Non
     assert cal["method"].startswith("leave-one-")
     assert cal["n"] > 50
     assert fitted_policy.threshold_ == pytest.approx(cal["threshold"])
-    assert cal["certain_fraction"] >= fitted_policy.params_.min_certain_fraction - 1e-9
+    # certain_fraction is reported to 4 decimals
+    assert cal["certain_fraction"] >= fitted_policy.params_.min_certain_fraction - 1e-4
     assert cal["accuracy_certain"] > cal["accuracy_uncertain"]
 
 

@@ -101,6 +101,7 @@ _PRESETS: dict[str, dict[str, Any]] = {
         "missing_phrase_distance": None,
         "history_penalty": None,
         "term_scale": None,
+        "response_features": False,
     },
     "default": {
         "k": 1,
@@ -120,11 +121,18 @@ _PRESETS: dict[str, dict[str, Any]] = {
         "missing_phrase_distance": 2.0,
         "history_penalty": "auto",
         "term_scale": "median",
+        "response_features": True,
     },
 }
 PRESETS = tuple(_PRESETS)
 _PENALTIES = (0.1, 0.3, 1.0, 3.0)  # history_penalty="auto" candidates, in D_a units
 _WEIGHT_RATIOS = (1 / 30, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0)  # d / c candidates of per-skill attention
+# Weight of the response features per kind of skill, in D_a units: for skills answered in words
+# a different response (silence against speech, an answer that matches the behaviors' words
+# against one that does not) costs as much as the largest history penalty, so the child's
+# response dominates the state distance. Skills answered by moving have no such feature yet
+# (hand travel alone did not separate right from wrong gestures on the simulated data).
+_RESPONSE_WEIGHT = {"verbal": 3.0, "motion": 0.0}
 
 
 @dataclass
@@ -180,6 +188,12 @@ class PolicyParams:
         Verbal distance between a state where the child spoke and one where it did not, in the
         re-fitted state metric (2 = the farthest two unit vectors can be: saying nothing is a
         response of its own); ``None`` keeps the action metric's.
+    response_features:
+        Compare states also on what the child's response was relative to the skill's own
+        behaviors, before D_a: did the child speak, did the child move (hand travel in forearm
+        units), and how near the child's phrases come in meaning to each behavior's phrases
+        (the prompt says the answer, the S^D asks for it, a reward names what was asked for).
+        Their weight is chosen per skill by leave-one-participant-out accuracy.
     soften_when_far:
         When the nearest full-history entry is beyond the threshold, answer from the softened
         history (the paper) rather than from the full-history vote.
@@ -209,6 +223,7 @@ class PolicyParams:
     modality_weights: str | None = None
     local_scaling: bool | None = None
     missing_phrase_distance: float | None = None
+    response_features: bool | None = None
     history_penalty: float | str | None = field(default="preset")
     term_scale: str | None = field(default="preset")
     response_window_s: float = 6.0
@@ -1007,6 +1022,83 @@ class _SkillTable:
     entries: list[TableEntry]
     states: ActionSet
     spread: np.ndarray = field(default_factory=lambda: np.ones(0))
+    response: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+
+
+class _ResponseFeatures:
+    """What the child's response was, relative to the skill's own behaviors (no labels needed).
+
+    ``[spoke, match]``: whether the child said anything, and the best cosine similarity
+    between one of the child's phrases and one of the phrases of the skill's behaviors other
+    than the trial opener (0 when silent). The prompt says the answer ("say sad", "a pilot"),
+    praise repeats it, a reward names what was asked for ("here is the song"): a right answer
+    is near one of them, a wrong one is not, and silence is far from both. Meaning, not
+    strings: a wizard who words the prompt differently still means the same answer.
+    """
+
+    def __init__(self, banks: dict[int, np.ndarray]) -> None:
+        self.banks = banks
+
+    def __call__(self, skill: int, child: ChildState) -> np.ndarray:
+        f = np.zeros(2)
+        if child.phrases:
+            f[0] = 1.0
+            bank = self.banks.get(skill)
+            q = np.stack([e for _, e in child.phrases])
+            if bank is not None and len(bank) and bank.shape[1] == q.shape[1]:
+                f[1] = max(0.0, float((q @ bank.T).max()))
+        return f
+
+    def many(self, skill: int, children: Sequence[ChildState]) -> np.ndarray:
+        if not children:
+            return np.zeros((0, 2))
+        return np.stack([self(skill, c) for c in children])
+
+    @staticmethod
+    def distance(query: np.ndarray, table: np.ndarray) -> np.ndarray:
+        """Euclidean distance between feature rows, ``(q, n)``."""
+        if table.size == 0 or query.size == 0:
+            return np.zeros((len(query), len(table)))
+        d = query[:, None, :] - table[None, :, :]
+        return np.sqrt((d * d).sum(axis=2))
+
+    @staticmethod
+    def summary(f: np.ndarray) -> dict[str, float | int]:
+        """The features as the console shows them next to a neighbor."""
+        out: dict[str, float | int] = {"spoke": int(f[0] > 0.5)}
+        if f[0] > 0.5:
+            out["answer_match"] = round(float(f[1]), 3)
+        return out
+
+
+def _behavior_phrase_banks(
+    model: BehaviorModel, skills: Sequence[int], embedder: Any
+) -> dict[int, np.ndarray]:
+    """Per skill, the distinct phrases of its behaviors other than the trial opener (the
+    behavior most of its trials start with), as unit vectors ``(n, dim)``."""
+    texts_of: dict[int, list[str]] = {}
+    for s in skills:
+        firsts = [
+            int(model.behavior_of_action[ix[0]])
+            for key, sk in model.trial_skill.items()
+            if sk == s and (ix := model.actions_of_trial(key))
+        ]
+        opener = max(set(firsts), key=firsts.count) if firsts else None
+        idx = np.flatnonzero(
+            (model.skill_of_action == s)
+            & (model.behavior_of_action != PRUNED)
+            & (model.behavior_of_action != (PRUNED if opener is None else opener))
+        )
+        texts = sorted({model.actions[i].phrase for i in idx if model.actions[i].phrase})
+        if texts:
+            texts_of[s] = texts
+    every = sorted({t for ts in texts_of.values() for t in ts})
+    if not every:
+        return {}
+    vecs = np.asarray(embedder.embed(every), dtype=np.float64)
+    vecs = vecs / np.maximum(np.linalg.norm(vecs, axis=1, keepdims=True), 1e-9)
+    row = {t: i for i, t in enumerate(every)}
+    return {s: vecs[[row[t] for t in ts]] for s, ts in texts_of.items()}
 
 
 def _now() -> str:
@@ -1128,10 +1220,19 @@ class KNNPolicy:
         skills = model.skills()
         self.skills_ = skills
         self.behaviors_of_skill_ = {s: [*model.behaviors_of_skill(s), END] for s in skills}
+        self._response = _ResponseFeatures(
+            _behavior_phrase_banks(model, skills, embedder)
+            if self.params_.response_features
+            else {}
+        )
         self._tables: dict[int, _SkillTable] = {}
         for s in skills:
             rows = [e for e in entries if e.skill == s]
-            self._tables[s] = _SkillTable(rows, self._metric.prepare([e.child for e in rows]))
+            self._tables[s] = _SkillTable(
+                rows,
+                self._metric.prepare([e.child for e in rows]),
+                response=self._response.many(s, [e.child for e in rows]),
+            )
         self.n_entries_ = {s: len(self._tables[s].entries) for s in skills}
         self._all_behaviors = {
             b for bs in self.behaviors_of_skill_.values() for b in bs if b != END
@@ -1225,19 +1326,35 @@ class KNNPolicy:
         The paper tuned c and d on a small subset of the training data; here they are chosen
         per skill from a short grid of ratios d/c (``c + d = 2``, so distances stay in the
         same units for one pooled threshold). Ties keep the ratio nearest 1.
+
+        With ``response_features``, the response features join D_a with a fixed weight per
+        kind of skill (answered in words in at least 30% of its table's states, or not; see
+        ``_RESPONSE_WEIGHT``), and (c, d) and the penalty are chosen with them in. Choosing
+        that weight by leave-one-participant-out too was tried: on two training participants
+        per fold it preferred no features where held-out participants, another seed and an
+        unseen wording all gained from them.
         """
-        self._parts: dict[int, tuple[np.ndarray, np.ndarray, list[Any], str]] = {}
+        self._parts: dict[int, tuple[np.ndarray, np.ndarray, list[Any], str, np.ndarray]] = {}
         self.modality_weights_: dict[int, tuple[float, float]] = {}
         self.history_penalty_: dict[int, float | None] = {}
+        self.response_weight_: dict[int, float] = {}
+        self.response_kind_: dict[int, str] = {}
         base = (float(self.params_.gesture_weight), float(self.params_.verbal_weight))
         for s, table in self._tables.items():
             if not table.entries:
                 self.modality_weights_[s] = base
                 self.history_penalty_[s] = self._fixed_penalty()
+                self.response_weight_[s] = 0.0
                 continue
             gpart, vpart = self._table_parts(table)
+            rpart = _ResponseFeatures.distance(table.response, table.response)
             how, groups = self._calibration_groups(table.entries)
-            self._parts[s] = (gpart, vpart, groups, how)
+            self._parts[s] = (gpart, vpart, groups, how, rpart)
+            spoke = table.response[:, 0] if table.response.shape[1] else np.zeros(0)
+            kind = "verbal" if len(spoke) and float(spoke.mean()) >= 0.3 else "motion"
+            self.response_kind_[s] = kind
+            rw = _RESPONSE_WEIGHT[kind] if self.params_.response_features else 0.0
+            self.response_weight_[s] = rw
             best, best_w, best_p = -1.0, base, self._fixed_penalty()
             ratios = sorted(_WEIGHT_RATIOS, key=lambda r: abs(math.log(r)))
             if self.params_.modality_weights != "per_skill":
@@ -1246,7 +1363,7 @@ class KNNPolicy:
                 w = (2.0 / (1.0 + ratio), 2.0 * ratio / (1.0 + ratio))
                 if self.params_.modality_weights != "per_skill":
                     w = base
-                dmat = w[0] * gpart + w[1] * vpart
+                dmat = w[0] * gpart + w[1] * vpart + rw * rpart
                 for pen in self._penalty_grid():
                     _, right = self._loo_decisions(table, dmat, groups, penalty=pen)
                     acc = float(np.mean(right)) if right else 0.0
@@ -1256,9 +1373,14 @@ class KNNPolicy:
             self.modality_weights_[s] = best_w
         for s, table in self._tables.items():
             if s in self._parts:
-                gpart, vpart, groups, _ = self._parts[s]
-                wg, wv = self.modality_weights_[s]
-                self._scaled(table, wg * gpart + wv * vpart, groups)  # sets table.spread
+                gpart, vpart, groups, _, rpart = self._parts[s]
+                self._scaled(table, self._combine(s, gpart, vpart, rpart), groups)  # sets spread
+
+    def _combine(
+        self, s: int, gpart: np.ndarray, vpart: np.ndarray, rpart: np.ndarray
+    ) -> np.ndarray:
+        wg, wv = self.modality_weights_[s]
+        return wg * gpart + wv * vpart + self.response_weight_.get(s, 0.0) * rpart
 
     def _fixed_penalty(self) -> float | None:
         p = self.params_.history_penalty
@@ -1301,10 +1423,9 @@ class KNNPolicy:
         for s, table in self._tables.items():
             if s not in self._parts or sum(e.source == "demonstration" for e in table.entries) < 2:
                 continue
-            gpart, vpart, groups, how = self._parts[s]
+            gpart, vpart, groups, how, rpart = self._parts[s]
             groups_used.add(how)
-            wg, wv = self.modality_weights_[s]
-            dmat = (wg * gpart + wv * vpart) / table.spread[None, :]
+            dmat = self._combine(s, gpart, vpart, rpart) / table.spread[None, :]
             d_s, r_s = self._loo_decisions(table, dmat, groups, penalty=self.history_penalty_[s])
             dists += d_s
             right += r_s
@@ -1430,6 +1551,9 @@ class KNNPolicy:
         return [(name, np.asarray(ix, dtype=np.int64)) for name, ix in levels if ix]
 
     def _neighbor(self, entry: TableEntry, dist: float, match: HistoryMatch) -> Neighbor:
+        summary = entry.child.joint_summary()
+        if self.params_.response_features:
+            summary |= self._response.summary(self._response(entry.skill, entry.child))
         return Neighbor(
             entry_id=entry.entry_id,
             session_id=entry.session_id,
@@ -1437,7 +1561,7 @@ class KNNPolicy:
             start_s=entry.start_s,
             end_s=entry.end_s,
             phrases=entry.child.texts,
-            joint_summary=entry.child.joint_summary(),
+            joint_summary=summary,
             behavior=entry.behavior,
             distance=dist,
             history_match=match,
@@ -1453,8 +1577,12 @@ class KNNPolicy:
             )
         with _one_thread():
             gpart, vpart = self._metric.parts(self._metric.query(state.child), table.states)
-        wg, wv = self.modality_weights_[state.skill]
-        dist_all = (wg * gpart + wv * vpart)[0] / table.spread
+        rpart = np.zeros_like(gpart)
+        if self.response_weight_.get(state.skill, 0.0) > 0:
+            rpart = _ResponseFeatures.distance(
+                self._response(state.skill, state.child)[None, :], table.response
+            )
+        dist_all = self._combine(state.skill, gpart, vpart, rpart)[0] / table.spread
         levels = self._levels(table, state.history)
         penalty = self.history_penalty_.get(state.skill)
         if penalty is not None:
@@ -1556,6 +1684,9 @@ class KNNPolicy:
         # Re-pack the skill's states (tens of entries): cheaper than it sounds, and ActionSet
         # stays the distance module's own business.
         table.states = self._metric.prepare([e.child for e in table.entries])
+        table.response = np.vstack(
+            [table.response, self._response(entry.skill, entry.child)[None, :]]
+        )
         # A taught entry has no demonstrated twin yet: it takes its behavior's typical spread.
         same = [
             sp
@@ -1616,6 +1747,7 @@ class KNNPolicy:
         table.entries = [table.entries[i] for i in keep]
         table.states = table.states.subset(keep)
         table.spread = table.spread[keep]
+        table.response = table.response[keep]
         return entry
 
     def executed_action_matcher(self) -> ExecutedActionMatcher:
