@@ -29,7 +29,11 @@ Two presets:
     count p_t; same last behavior; another), the D_a scales re-fitted on child states with
     silence as far from any phrase as two phrases can be (saying nothing is a response of its
     own), per-skill modality weights and history penalty chosen by leave-one-participant-out
-    accuracy (the paper tuned c and d on training data), and the child's joints at 5 Hz (as
+    accuracy (the paper tuned c and d on training data), for skills answered in words the
+    child's response before D_a (did the child speak, how near in meaning its words come to
+    what the skill's prompt, praise and rewards say, with a weight that outweighs any history
+    penalty: right answer, wrong answer and silence decide the wizard's next behavior), and
+    the child's joints at 5 Hz (as
     accurate as 10 or 20 Hz here, and 4-16x less DTW work). Forearm-unit joints
     (``scale_joints``: a window's forearm estimate is noisy), mirrored-arm matching
     (``mirror_invariant``), K > 1 and local scaling (``local_scaling``) are options that did
@@ -1028,30 +1032,38 @@ class _SkillTable:
 class _ResponseFeatures:
     """What the child's response was, relative to the skill's own behaviors (no labels needed).
 
-    ``[spoke, match]``: whether the child said anything, and the best cosine similarity
-    between one of the child's phrases and one of the phrases of the skill's behaviors other
-    than the trial opener (0 when silent). The prompt says the answer ("say sad", "a pilot"),
+    ``[spoke, match, match_b...]``: whether the child said anything, the best cosine
+    similarity between one of the child's phrases and one of the phrases of the skill's
+    behaviors other than the trial opener, and that similarity per such behavior (0 when
+    silent; the per-behavior part tells "the song" from "the video" when each has a reward). The prompt says the answer ("say sad", "a pilot"),
     praise repeats it, a reward names what was asked for ("here is the song"): a right answer
     is near one of them, a wrong one is not, and silence is far from both. Meaning, not
     strings: a wizard who words the prompt differently still means the same answer.
     """
 
-    def __init__(self, banks: dict[int, np.ndarray]) -> None:
+    def __init__(self, banks: dict[int, tuple[np.ndarray, np.ndarray]]) -> None:
         self.banks = banks
 
+    def width(self, skill: int) -> int:
+        bank = self.banks.get(skill)
+        return 2 + (len(np.unique(bank[1])) if bank is not None else 0)
+
     def __call__(self, skill: int, child: ChildState) -> np.ndarray:
-        f = np.zeros(2)
+        f = np.zeros(self.width(skill))
         if child.phrases:
             f[0] = 1.0
             bank = self.banks.get(skill)
             q = np.stack([e for _, e in child.phrases])
-            if bank is not None and len(bank) and bank.shape[1] == q.shape[1]:
-                f[1] = max(0.0, float((q @ bank.T).max()))
+            if bank is not None and len(bank[0]) and bank[0].shape[1] == q.shape[1]:
+                sims = np.maximum((q @ bank[0].T).max(axis=0), 0.0)
+                f[1] = float(sims.max())
+                for k, b in enumerate(np.unique(bank[1])):
+                    f[2 + k] = float(sims[bank[1] == b].max())
         return f
 
     def many(self, skill: int, children: Sequence[ChildState]) -> np.ndarray:
         if not children:
-            return np.zeros((0, 2))
+            return np.zeros((0, self.width(skill)))
         return np.stack([self(skill, c) for c in children])
 
     @staticmethod
@@ -1073,10 +1085,11 @@ class _ResponseFeatures:
 
 def _behavior_phrase_banks(
     model: BehaviorModel, skills: Sequence[int], embedder: Any
-) -> dict[int, np.ndarray]:
+) -> dict[int, tuple[np.ndarray, np.ndarray]]:
     """Per skill, the distinct phrases of its behaviors other than the trial opener (the
-    behavior most of its trials start with), as unit vectors ``(n, dim)``."""
-    texts_of: dict[int, list[str]] = {}
+    behavior most of its trials start with), as unit vectors ``(n, dim)`` with each phrase's
+    behavior ``(n,)``."""
+    texts_of: dict[int, list[tuple[str, int]]] = {}
     for s in skills:
         firsts = [
             int(model.behavior_of_action[ix[0]])
@@ -1089,16 +1102,25 @@ def _behavior_phrase_banks(
             & (model.behavior_of_action != PRUNED)
             & (model.behavior_of_action != (PRUNED if opener is None else opener))
         )
-        texts = sorted({model.actions[i].phrase for i in idx if model.actions[i].phrase})
+        texts = sorted(
+            {
+                (model.actions[i].phrase, int(model.behavior_of_action[i]))
+                for i in idx
+                if model.actions[i].phrase
+            }
+        )
         if texts:
             texts_of[s] = texts
-    every = sorted({t for ts in texts_of.values() for t in ts})
+    every = sorted({t for ts in texts_of.values() for t, _ in ts})
     if not every:
         return {}
     vecs = np.asarray(embedder.embed(every), dtype=np.float64)
     vecs = vecs / np.maximum(np.linalg.norm(vecs, axis=1, keepdims=True), 1e-9)
     row = {t: i for i, t in enumerate(every)}
-    return {s: vecs[[row[t] for t in ts]] for s, ts in texts_of.items()}
+    return {
+        s: (vecs[[row[t] for t, _ in ts]], np.array([b for _, b in ts]))
+        for s, ts in texts_of.items()
+    }
 
 
 def _now() -> str:
