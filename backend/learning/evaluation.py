@@ -65,7 +65,8 @@ def bundle_sha256(demo: Demonstration) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
-def _check_annotated(demos: Sequence[Demonstration], role: str) -> None:
+def check_annotated(demos: Sequence[Demonstration], role: str) -> None:
+    """Refuse bundles that cannot be scored: none given, or without annotated trials and actions."""
     if not demos:
         raise EvaluationInputError(f"no {role} bundles given")
     for d in demos:
@@ -88,7 +89,7 @@ def annotated_model(demos: Sequence[Demonstration]) -> BehaviorModel:
     skill ids number the true skill labels, behavior ids the ``skill/behavior`` labels (both
     in sorted order). Used for the "repaired" condition and as a test oracle.
     """
-    _check_annotated(demos, "training")
+    check_annotated(demos, "training")
     skills = sorted({str(t["skill"]) for d in demos for t in d.annotations["trials"]})
     labels = sorted(
         {f"{a['skill']}/{a['behavior']}" for d in demos for a in d.annotations["actions"]}
@@ -210,8 +211,8 @@ def evaluate(
         When a bundle has no annotations or ``model`` was learned from other sessions.
     """
     t_start = time.perf_counter()
-    _check_annotated(train, "training")
-    _check_annotated(test, "test")
+    check_annotated(train, "training")
+    check_annotated(test, "test")
     report = progress or (lambda stage, frac: None)
     params = (
         policy_params

@@ -14,10 +14,10 @@ ProgressFn = Callable[[str, float], None]
 
 def check_evaluable(train: Sequence[Demonstration], test: Sequence[Demonstration]) -> None:
     """Refuse, before any work, bundles that cannot be scored (no annotations)."""
-    from backend.learning.evaluation import _check_annotated
+    from backend.learning.evaluation import check_annotated
 
-    _check_annotated(train, "training")
-    _check_annotated(test, "test")
+    check_annotated(train, "training")
+    check_annotated(test, "test")
 
 
 def run_evaluation(
