@@ -22,9 +22,13 @@ SettingsDep = Annotated[Settings, Depends(get_app_settings)]
 
 
 def get_db(settings: SettingsDep) -> Iterator[Session]:
+    """A session per request; whatever the handler did not commit is rolled back if it fails."""
     db = open_session(settings)
     try:
         yield db
+    except Exception:
+        db.rollback()
+        raise
     finally:
         db.close()
 

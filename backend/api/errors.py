@@ -77,6 +77,20 @@ def http_error(exc: BaseException) -> HTTPException:
     raise exc
 
 
+async def domain_error_handler(_request: Request, exc: Exception) -> JSONResponse:
+    """A domain error raised by a service, answered with its status from the table."""
+    err = http_error(exc)
+    assert isinstance(err, ApiError)
+    return await api_error_handler(_request, err)
+
+
+def install_domain_error_handlers(app: FastAPI) -> None:
+    """Answer every error type in :data:`STATUS_OF_ERROR` (routers register theirs at import),
+    so routes just call their service: no try/except per route."""
+    for kind in STATUS_OF_ERROR:
+        app.add_exception_handler(kind, domain_error_handler)
+
+
 async def api_error_handler(_request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, ApiError)
     body: dict[str, object] = {"detail": exc.detail}

@@ -13,7 +13,12 @@ from fastapi.staticfiles import StaticFiles
 
 from backend import __version__
 from backend.api.access import authorize
-from backend.api.errors import ApiError, api_error_handler, install_request_error_handlers
+from backend.api.errors import (
+    ApiError,
+    api_error_handler,
+    install_domain_error_handlers,
+    install_request_error_handlers,
+)
 from backend.api.routes import (
     audit,
     auth,
@@ -96,6 +101,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     ):
         app.include_router(module.router)
     app.include_router(auth.users_router)
+    install_domain_error_handlers(app)  # after the routers: they add their error types
 
     app.mount("/static", StaticFiles(directory=FRONTEND_DIR), name="static")
 

@@ -11,7 +11,6 @@ from pydantic import BaseModel, Field, ValidationError
 
 from backend.api.access import SESSION_COOKIE
 from backend.api.deps import ActorDep, CurrentUserDep, DbDep, SettingsDep
-from backend.api.errors import http_error
 from backend.api.schemas import ErrorOut
 from backend.db.auth_models import ApiToken, User
 from backend.services import users as service
@@ -184,12 +183,8 @@ def create_token(
     summary="Revoke one of your API tokens",
 )
 def revoke_token(token_id: int, user: CurrentUserDep, db: DbDep) -> Response:
-    try:
-        service.revoke_token(db, token_id, owner=user)
-        db.commit()
-    except Exception as exc:
-        db.rollback()
-        raise http_error(exc) from exc
+    service.revoke_token(db, token_id, owner=user)
+    db.commit()
     return Response(status_code=status.HTTP_204_NO_CONTENT)
 
 
@@ -206,12 +201,8 @@ def list_users(db: DbDep) -> list[UserOut]:
     summary="Create a user with one role (admin)",
 )
 def create_user(body: UserIn, actor: ActorDep, db: DbDep) -> UserOut:
-    try:
-        user = service.create_user(db, body.username, body.password, body.role, actor=actor)
-        db.commit()
-    except Exception as exc:
-        db.rollback()
-        raise http_error(exc) from exc
+    user = service.create_user(db, body.username, body.password, body.role, actor=actor)
+    db.commit()
     return _user_out(user)
 
 
@@ -222,17 +213,13 @@ def create_user(body: UserIn, actor: ActorDep, db: DbDep) -> UserOut:
     summary="Change a user's role, disable them, or set a new password (admin)",
 )
 def update_user(username: str, body: UserChange, actor: ActorDep, db: DbDep) -> UserOut:
-    try:
-        user = service.update_user(
-            db,
-            username,
-            role=body.role,
-            disabled=body.disabled,
-            password=body.password,
-            actor=actor,
-        )
-        db.commit()
-    except Exception as exc:
-        db.rollback()
-        raise http_error(exc) from exc
+    user = service.update_user(
+        db,
+        username,
+        role=body.role,
+        disabled=body.disabled,
+        password=body.password,
+        actor=actor,
+    )
+    db.commit()
     return _user_out(user)

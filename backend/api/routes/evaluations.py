@@ -8,7 +8,6 @@ from fastapi import APIRouter, Request, status
 from pydantic import BaseModel, Field, model_validator
 
 from backend.api.deps import ActorDep, DbDep, SettingsDep
-from backend.api.errors import http_error
 from backend.api.schemas import ErrorOut, JobStarted
 from backend.demonstrations import parse_bundle
 from backend.services.evaluation import check_evaluable, run_evaluation
@@ -54,36 +53,33 @@ class EvaluationRequest(BaseModel):
 def start_evaluation(
     body: EvaluationRequest, request: Request, db: DbDep, settings: SettingsDep, actor: ActorDep
 ) -> JobStarted:
-    try:
-        train = (
-            load_demonstrations(db, body.train_sessions, include_annotations=True)
-            if body.train_sessions
-            else []
-        )
-        test = (
-            load_demonstrations(db, body.test_sessions, include_annotations=True)
-            if body.test_sessions
-            else []
-        )
-        train += [parse_bundle(b) for b in body.train]
-        test += [parse_bundle(b) for b in body.test]
-        check_evaluable(train, test)
-        job_id = request.app.state.jobs.submit(
-            kind="evaluate",
-            params=body.model_dump(exclude={"train", "test"})
-            | {"n_train": len(train), "n_test": len(test)},
-            actor=actor,
-            fn=lambda progress: run_evaluation(
-                settings,
-                train=train,
-                test=test,
-                preset=body.preset,
-                k=body.k,
-                threshold=body.threshold,
-                model_id=body.model_id,
-                progress=progress,
-            ),
-        )
-    except Exception as exc:
-        raise http_error(exc) from exc
+    train = (
+        load_demonstrations(db, body.train_sessions, include_annotations=True)
+        if body.train_sessions
+        else []
+    )
+    test = (
+        load_demonstrations(db, body.test_sessions, include_annotations=True)
+        if body.test_sessions
+        else []
+    )
+    train += [parse_bundle(b) for b in body.train]
+    test += [parse_bundle(b) for b in body.test]
+    check_evaluable(train, test)
+    job_id = request.app.state.jobs.submit(
+        kind="evaluate",
+        params=body.model_dump(exclude={"train", "test"})
+        | {"n_train": len(train), "n_test": len(test)},
+        actor=actor,
+        fn=lambda progress: run_evaluation(
+            settings,
+            train=train,
+            test=test,
+            preset=body.preset,
+            k=body.k,
+            threshold=body.threshold,
+            model_id=body.model_id,
+            progress=progress,
+        ),
+    )
     return JobStarted(job_id=job_id, status_url=f"/api/v1/jobs/{job_id}")

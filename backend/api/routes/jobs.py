@@ -5,7 +5,6 @@ from __future__ import annotations
 from fastapi import APIRouter
 
 from backend.api.deps import DbDep
-from backend.api.errors import http_error
 from backend.api.schemas import ErrorOut, JobOut
 from backend.db.models import Job
 from backend.services import jobs as service
@@ -40,7 +39,4 @@ def list_jobs(db: DbDep) -> list[JobOut]:
     summary="One job's progress",
 )
 def get_job(job_id: int, db: DbDep) -> JobOut:
-    try:
-        return job_out(service.get_job(db, job_id))
-    except Exception as exc:
-        raise http_error(exc) from exc
+    return job_out(service.get_job(db, job_id))

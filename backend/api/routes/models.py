@@ -8,7 +8,6 @@ from fastapi import APIRouter, HTTPException, Request, status
 from pydantic import BaseModel, Field
 
 from backend.api.deps import ActorDep, DbDep, SettingsDep
-from backend.api.errors import http_error
 from backend.api.schemas import ErrorOut, JobStarted
 from backend.config import Settings
 from backend.services import models as service
@@ -43,25 +42,22 @@ def learn(
 ) -> JobStarted:
     from backend.learning.pipeline import LearningParams
 
+    params = {**body.params, "preset": body.preset}
     try:
-        params = {**body.params, "preset": body.preset}
-        try:
-            LearningParams.from_dict(params)  # refuse bad parameters now, not in the job
-        except (TypeError, ValueError) as exc:  # an unknown preset or parameter, a bad value
-            raise HTTPException(422, detail=f"learning parameters: {exc}") from exc
-        if body.sessions:
-            missing = sorted(set(body.sessions) - set(session_ids(db)))
-            if missing:
-                raise service.NothingToLearnError(f"unknown sessions: {', '.join(missing)}")
-        runner = request.app.state.jobs
-        job_id = runner.submit(
-            kind="learn",
-            params=body.model_dump(),
-            actor=actor,
-            fn=lambda progress: _learn_job(settings, body, params, actor, progress),
-        )
-    except Exception as exc:
-        raise http_error(exc) from exc
+        LearningParams.from_dict(params)  # refuse bad parameters now, not in the job
+    except (TypeError, ValueError) as exc:  # an unknown preset or parameter, a bad value
+        raise HTTPException(422, detail=f"learning parameters: {exc}") from exc
+    if body.sessions:
+        missing = sorted(set(body.sessions) - set(session_ids(db)))
+        if missing:
+            raise service.NothingToLearnError(f"unknown sessions: {', '.join(missing)}")
+    runner = request.app.state.jobs
+    job_id = runner.submit(
+        kind="learn",
+        params=body.model_dump(),
+        actor=actor,
+        fn=lambda progress: _learn_job(settings, body, params, actor, progress),
+    )
     return JobStarted(job_id=job_id, status_url=f"/api/v1/jobs/{job_id}")
 
 
@@ -96,10 +92,7 @@ def list_models(db: DbDep) -> list[dict[str, Any]]:
     summary="A model as target skills -> behaviors -> actions",
 )
 def get_model(model_id: int, db: DbDep) -> dict[str, Any]:
-    try:
-        return service.model_tree(db, model_id)
-    except Exception as exc:
-        raise http_error(exc) from exc
+    return service.model_tree(db, model_id)
 
 
 @router.get(
@@ -108,10 +101,7 @@ def get_model(model_id: int, db: DbDep) -> dict[str, Any]:
     summary="One action with its joint segment (metres, demonstrator's body frame)",
 )
 def get_action(model_id: int, action_id: int, db: DbDep) -> dict[str, Any]:
-    try:
-        return service.model_action(db, model_id, action_id)
-    except Exception as exc:
-        raise http_error(exc) from exc
+    return service.model_action(db, model_id, action_id)
 
 
 @router.post(
@@ -121,9 +111,5 @@ def get_action(model_id: int, action_id: int, db: DbDep) -> dict[str, Any]:
     summary="Make this version the one the console uses",
 )
 def activate(model_id: int, db: DbDep, actor: ActorDep) -> None:
-    try:
-        service.activate_version(db, model_id, actor=actor)
-        db.commit()
-    except Exception as exc:
-        db.rollback()
-        raise http_error(exc) from exc
+    service.activate_version(db, model_id, actor=actor)
+    db.commit()

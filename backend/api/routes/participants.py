@@ -10,7 +10,6 @@ from fastapi.responses import JSONResponse
 from pydantic import BaseModel
 
 from backend.api.deps import ActorDep, DbDep
-from backend.api.errors import http_error
 from backend.api.schemas import ErrorOut
 from backend.services import participants as service
 
@@ -42,12 +41,8 @@ def list_participants(db: DbDep) -> list[ParticipantOut]:
     summary="Everything stored about one participant, as one JSON document",
 )
 def export_participant(db: DbDep, actor: ActorDep, code: str = Code) -> JSONResponse:
-    try:
-        doc: dict[str, Any] = service.export_participant(db, code, actor=actor)
-        db.commit()
-    except Exception as exc:
-        db.rollback()
-        raise http_error(exc) from exc
+    doc: dict[str, Any] = service.export_participant(db, code, actor=actor)
+    db.commit()
     return JSONResponse(
         doc, headers={"Content-Disposition": f'attachment; filename="participant-{code}.json"'}
     )
@@ -61,10 +56,6 @@ def export_participant(db: DbDep, actor: ActorDep, code: str = Code) -> JSONResp
     "from them (relearn from the withdrawn model's remaining sessions)",
 )
 def delete_participant(db: DbDep, actor: ActorDep, code: str = Code) -> DeletionOut:
-    try:
-        report = service.delete_participant(db, code, actor=actor)
-        db.commit()
-    except Exception as exc:
-        db.rollback()
-        raise http_error(exc) from exc
+    report = service.delete_participant(db, code, actor=actor)
+    db.commit()
     return DeletionOut(**asdict(report))

@@ -13,7 +13,7 @@ from fastapi import APIRouter, Header, Request, Response, status
 from pydantic import BaseModel, Field
 
 from backend.api.deps import ActorDep, DbDep, SettingsDep
-from backend.api.errors import STATUS_OF_ERROR, http_error
+from backend.api.errors import STATUS_OF_ERROR
 from backend.api.schemas import ErrorOut, JobStarted
 from backend.services import repairs as service
 from backend.services.models import version_summary
@@ -65,10 +65,10 @@ def _revision(body: Revisioned | None, if_match: str | None) -> int:
         try:
             return int(if_match.strip().strip('"').removeprefix("W/").strip('"'))
         except ValueError:
-            raise http_error(
-                service.RepairInvalidError(f"If-Match must be a draft revision, not {if_match!r}")
+            raise service.RepairInvalidError(
+                f"If-Match must be a draft revision, not {if_match!r}"
             ) from None
-    raise http_error(_PreconditionRequired())
+    raise _PreconditionRequired()
 
 
 class _PreconditionRequired(Exception):
@@ -90,13 +90,9 @@ def _etag(response: Response, view: dict[str, Any]) -> dict[str, Any]:
     summary="Start a repair draft on this version, or resume the open one (201 when new)",
 )
 def start_draft(model_id: int, response: Response, db: DbDep, actor: ActorDep) -> dict[str, Any]:
-    try:
-        draft, created = service.start_draft(db, model_id, actor=actor)
-        view = service.draft_view(db, draft)
-        db.commit()
-    except Exception as exc:
-        db.rollback()
-        raise http_error(exc) from exc
+    draft, created = service.start_draft(db, model_id, actor=actor)
+    view = service.draft_view(db, draft)
+    db.commit()
     response.status_code = status.HTTP_201_CREATED if created else status.HTTP_200_OK
     return _etag(response, view)
 
@@ -107,10 +103,7 @@ def start_draft(model_id: int, response: Response, db: DbDep, actor: ActorDep) -
     summary="The open draft: the tree with the draft applied, revision, undo/redo, changes",
 )
 def get_draft(model_id: int, response: Response, db: DbDep) -> dict[str, Any]:
-    try:
-        return _etag(response, service.draft_view(db, service.require_draft(db, model_id)))
-    except Exception as exc:
-        raise http_error(exc) from exc
+    return _etag(response, service.draft_view(db, service.require_draft(db, model_id)))
 
 
 @router.post(
@@ -127,29 +120,21 @@ def apply_op(
     actor: ActorDep,
     if_match: str | None = Header(default=None),
 ) -> dict[str, Any]:
-    try:
-        view = service.apply_draft_op(
-            db, model_id, body.op, revision=_revision(body, if_match), actor=actor
-        )
-        db.commit()
-    except Exception as exc:
-        db.rollback()
-        raise http_error(exc) from exc
+    view = service.apply_draft_op(
+        db, model_id, body.op, revision=_revision(body, if_match), actor=actor
+    )
+    db.commit()
     return _etag(response, view)
 
 
 def _move(
     model_id: int, step: int, body: Revisioned | None, if_match: str | None, db: Any, actor: str
 ) -> dict[str, Any]:
-    try:
-        view = service.move_pointer(
-            db, model_id, step=step, revision=_revision(body, if_match), actor=actor
-        )  # type: ignore[arg-type]
-        db.commit()
-        return view
-    except Exception as exc:
-        db.rollback()
-        raise http_error(exc) from exc
+    view = service.move_pointer(
+        db, model_id, step=step, revision=_revision(body, if_match), actor=actor
+    )  # type: ignore[arg-type]
+    db.commit()
+    return view
 
 
 @router.post("/{model_id}/draft/undo", responses=ERRORS, summary="Undo the last operation")
@@ -190,20 +175,16 @@ def save(
     body: SaveRequest | None = None,
     if_match: str | None = Header(default=None),
 ) -> SaveResponse:
-    try:
-        draft = service.require_draft(db, model_id)
-        row = service.save_draft(
-            db,
-            model_id,
-            revision=_revision(body, if_match),
-            actor=actor,
-            name=body.name if body else None,
-        )
-        out = SaveResponse(version=version_summary(row), draft_id=draft.id)
-        db.commit()
-    except Exception as exc:
-        db.rollback()
-        raise http_error(exc) from exc
+    draft = service.require_draft(db, model_id)
+    row = service.save_draft(
+        db,
+        model_id,
+        revision=_revision(body, if_match),
+        actor=actor,
+        name=body.name if body else None,
+    )
+    out = SaveResponse(version=version_summary(row), draft_id=draft.id)
+    db.commit()
     return out
 
 
@@ -221,12 +202,8 @@ def rebase(
     body: Revisioned | None = None,
     if_match: str | None = Header(default=None),
 ) -> dict[str, Any]:
-    try:
-        view = service.rebase_draft(db, model_id, revision=_revision(body, if_match), actor=actor)
-        db.commit()
-    except Exception as exc:
-        db.rollback()
-        raise http_error(exc) from exc
+    view = service.rebase_draft(db, model_id, revision=_revision(body, if_match), actor=actor)
+    db.commit()
     return _etag(response, view)
 
 
@@ -239,13 +216,9 @@ def rebase(
 def discard(
     model_id: int, db: DbDep, actor: ActorDep, if_match: str | None = Header(default=None)
 ) -> None:
-    try:
-        revision = _revision(None, if_match) if if_match is not None else None
-        service.discard_draft(db, model_id, revision=revision, actor=actor)
-        db.commit()
-    except Exception as exc:
-        db.rollback()
-        raise http_error(exc) from exc
+    revision = _revision(None, if_match) if if_match is not None else None
+    service.discard_draft(db, model_id, revision=revision, actor=actor)
+    db.commit()
 
 
 @router.post(
@@ -259,17 +232,14 @@ def discard(
 def start_impact(
     model_id: int, request: Request, db: DbDep, settings: SettingsDep, actor: ActorDep
 ) -> JobStarted:
-    try:
-        draft = service.require_draft(db, model_id)
-        key = {"model_id": model_id, "draft_id": draft.id, "revision": draft.revision}
-        job_id = request.app.state.jobs.submit(
-            kind=service.IMPACT_JOB,
-            params=key,
-            actor=actor,
-            fn=lambda progress: service.measure_impact(settings, progress=progress, **key),
-        )
-    except Exception as exc:
-        raise http_error(exc) from exc
+    draft = service.require_draft(db, model_id)
+    key = {"model_id": model_id, "draft_id": draft.id, "revision": draft.revision}
+    job_id = request.app.state.jobs.submit(
+        kind=service.IMPACT_JOB,
+        params=key,
+        actor=actor,
+        fn=lambda progress: service.measure_impact(settings, progress=progress, **key),
+    )
     return JobStarted(job_id=job_id, status_url=f"/api/v1/jobs/{job_id}")
 
 
@@ -279,11 +249,8 @@ def start_impact(
     summary="The latest impact measured for the draft's current revision (status, result)",
 )
 def get_impact(model_id: int, db: DbDep) -> dict[str, Any]:
-    try:
-        draft = service.require_draft(db, model_id)
-        return service.latest_impact(db, draft)
-    except Exception as exc:
-        raise http_error(exc) from exc
+    draft = service.require_draft(db, model_id)
+    return service.latest_impact(db, draft)
 
 
 @router.get(
@@ -292,7 +259,4 @@ def get_impact(model_id: int, db: DbDep) -> dict[str, Any]:
     summary="The audit trail of this model's line: who did what, when (newest first)",
 )
 def audit(model_id: int, db: DbDep, limit: int = 500) -> list[dict[str, Any]]:
-    try:
-        return service.audit_trail(db, model_id, limit=max(1, min(limit, 5000)))
-    except Exception as exc:
-        raise http_error(exc) from exc
+    return service.audit_trail(db, model_id, limit=max(1, min(limit, 5000)))

@@ -9,7 +9,6 @@ from fastapi import APIRouter, Request, status
 from pydantic import BaseModel, Field, model_validator
 
 from backend.api.deps import DbDep
-from backend.api.errors import http_error
 from backend.api.schemas import ErrorOut
 from backend.services.models import model_action
 from backend.services.policy import action_to_perform
@@ -54,21 +53,18 @@ def robot_status(request: Request) -> dict[str, Any]:
     "/perform", responses=ERRORS, summary="Perform a stored action, or a behavior's typical action"
 )
 async def perform(body: PerformRequest, request: Request, db: DbDep) -> dict[str, Any]:
-    try:
-        if body.action_id is not None:
-            action = model_action(db, body.model_id, body.action_id)
-        else:
-            action = action_to_perform(
-                db, request.app.state.policies, body.model_id, body.behavior_id or 0
-            )
-        report = await request.app.state.robot.perform_action(
-            joints=action["joints"],
-            rate_hz=action["rate_hz"],
-            phrase=action["phrase"],
-            label=f"model{body.model_id}/action{action['id']}",
+    if body.action_id is not None:
+        action = model_action(db, body.model_id, body.action_id)
+    else:
+        action = action_to_perform(
+            db, request.app.state.policies, body.model_id, body.behavior_id or 0
         )
-    except Exception as exc:
-        raise http_error(exc) from exc
+    report = await request.app.state.robot.perform_action(
+        joints=action["joints"],
+        rate_hz=action["rate_hz"],
+        phrase=action["phrase"],
+        label=f"model{body.model_id}/action{action['id']}",
+    )
     return {"action": {k: v for k, v in action.items() if k != "joints"}, "report": report}
 
 
@@ -78,34 +74,31 @@ async def perform(body: PerformRequest, request: Request, db: DbDep) -> dict[str
     summary="Replay a whole stored trial (robot stream and phrases)",
 )
 async def replay_trial(body: ReplayTrialRequest, request: Request, db: DbDep) -> dict[str, Any]:
-    try:
-        demo = load_demonstration(db, body.session_id, include_annotations=False)
-        trials = demo.trials()
-        if body.trial_index >= len(trials):
-            from backend.services.sessions import SessionNotFoundError
+    demo = load_demonstration(db, body.session_id, include_annotations=False)
+    trials = demo.trials()
+    if body.trial_index >= len(trials):
+        from backend.services.sessions import SessionNotFoundError
 
-            raise SessionNotFoundError(f"{body.session_id} trial {body.trial_index}")
-        span = trials[body.trial_index]
-        stream = demo.robot_joints
-        frames = stream.window(span.start_s, span.end_s)
-        t_first = stream.t0 + stream.index_at(span.start_s) / stream.rate_hz
-        speech = [
-            (p.text, max(0.0, p.start - t_first))
-            for p in demo.robot_phrases
-            if span.start_s <= p.start < span.end_s
-        ]
-        joints = [
-            None if all(v != v for v in row) else [None if v != v else v for v in row]
-            for row in frames.tolist()
-        ]
-        report = await request.app.state.robot.perform_trial(
-            joints=joints,
-            rate_hz=stream.rate_hz,
-            speech=speech,
-            label=f"{body.session_id}/trial{body.trial_index}",
-        )
-    except Exception as exc:
-        raise http_error(exc) from exc
+        raise SessionNotFoundError(f"{body.session_id} trial {body.trial_index}")
+    span = trials[body.trial_index]
+    stream = demo.robot_joints
+    frames = stream.window(span.start_s, span.end_s)
+    t_first = stream.t0 + stream.index_at(span.start_s) / stream.rate_hz
+    speech = [
+        (p.text, max(0.0, p.start - t_first))
+        for p in demo.robot_phrases
+        if span.start_s <= p.start < span.end_s
+    ]
+    joints = [
+        None if all(v != v for v in row) else [None if v != v else v for v in row]
+        for row in frames.tolist()
+    ]
+    report = await request.app.state.robot.perform_trial(
+        joints=joints,
+        rate_hz=stream.rate_hz,
+        speech=speech,
+        label=f"{body.session_id}/trial{body.trial_index}",
+    )
     return {"frames": len(joints), "utterances": len(speech), "report": report}
 
 
@@ -116,10 +109,7 @@ async def replay_trial(body: ReplayTrialRequest, request: Request, db: DbDep) ->
     summary="Emergency stop: halt and go to rest",
 )
 async def stop(request: Request) -> None:
-    try:
-        await request.app.state.robot.stop()
-    except Exception as exc:
-        raise http_error(exc) from exc
+    await request.app.state.robot.stop()
 
 
 @router.post(
@@ -129,7 +119,4 @@ async def stop(request: Request) -> None:
     summary="Resume after a stop",
 )
 async def resume(request: Request) -> None:
-    try:
-        await request.app.state.robot.resume()
-    except Exception as exc:
-        raise http_error(exc) from exc
+    await request.app.state.robot.resume()

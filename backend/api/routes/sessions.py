@@ -8,7 +8,6 @@ from typing import Any
 from fastapi import APIRouter, HTTPException, Query, Request, Response, status
 
 from backend.api.deps import ActorDep, DbDep, SettingsDep
-from backend.api.errors import http_error
 from backend.api.schemas import ErrorOut, SessionDetailOut, SessionImported, SessionOut, TrialOut
 from backend.demonstrations import BundleTooLargeError, decode_bundle_bytes, encode_bundle
 from backend.services import sessions as service
@@ -59,18 +58,12 @@ async def import_session(
     actor: ActorDep,
     replace: bool = Query(False, description="Overwrite a stored session with the same id."),
 ) -> SessionImported:
-    try:
-        body = await _read_limited(request, settings.max_upload_bytes)
-        if not body:
-            raise HTTPException(
-                422, detail="empty request body: send a tlfd.demonstration/1 bundle"
-            )
-        demo = decode_bundle_bytes(body, max_bytes=settings.max_upload_bytes)
-        stored = service.import_demonstration(db, demo, replace=replace, actor=actor)
-        db.commit()
-    except Exception as exc:
-        db.rollback()
-        raise http_error(exc) from exc
+    body = await _read_limited(request, settings.max_upload_bytes)
+    if not body:
+        raise HTTPException(422, detail="empty request body: send a tlfd.demonstration/1 bundle")
+    demo = decode_bundle_bytes(body, max_bytes=settings.max_upload_bytes)
+    stored = service.import_demonstration(db, demo, replace=replace, actor=actor)
+    db.commit()
     return SessionImported(
         id=stored.id, n_trials=stored.n_trials, replaced=stored.replaced, sha256=stored.sha256
     )
@@ -90,11 +83,8 @@ def list_sessions(
     summary="One session",
 )
 def get_session(session_id: str, db: DbDep) -> SessionDetailOut:
-    try:
-        summary = service.get_session_summary(db, session_id)
-        trials = service.trials_of(db, session_id)
-    except Exception as exc:
-        raise http_error(exc) from exc
+    summary = service.get_session_summary(db, session_id)
+    trials = service.trials_of(db, session_id)
     return SessionDetailOut(
         **asdict(summary),
         trials=[TrialOut(index=t.index, start_s=t.start_s, end_s=t.end_s) for t in trials],
@@ -119,10 +109,7 @@ def export_session(
         True, description="Include the session's annotations, where it has them."
     ),
 ) -> Response:
-    try:
-        demo = service.load_demonstration(db, session_id, include_annotations=annotations)
-    except Exception as exc:
-        raise http_error(exc) from exc
+    demo = service.load_demonstration(db, session_id, include_annotations=annotations)
     if gzip:
         return Response(
             encode_bundle(demo, gzip_level=6),
@@ -139,10 +126,6 @@ def export_session(
     summary="Delete",
 )
 def delete_session(session_id: str, db: DbDep, actor: ActorDep) -> Response:
-    try:
-        service.delete_session(db, session_id, actor=actor)
-        db.commit()
-    except Exception as exc:
-        db.rollback()
-        raise http_error(exc) from exc
+    service.delete_session(db, session_id, actor=actor)
+    db.commit()
     return Response(status_code=status.HTTP_204_NO_CONTENT)

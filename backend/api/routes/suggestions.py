@@ -8,7 +8,6 @@ from fastapi import APIRouter, Request, status
 from pydantic import BaseModel, Field
 
 from backend.api.deps import ActorDep, DbDep
-from backend.api.errors import http_error
 from backend.api.schemas import ErrorOut
 from backend.services import policy as service
 
@@ -87,21 +86,17 @@ def _behavior_id(b: int | str | None) -> int | None:
 def suggest(
     model_id: int, body: SuggestRequest, request: Request, db: DbDep, actor: ActorDep
 ) -> dict[str, Any]:
-    try:
-        out = service.suggest(
-            db,
-            request.app.state.policies,
-            model_id,
-            skill=body.skill,
-            history=body.history,
-            child=body.child.payload(),
-            actor=actor,
-            live_session_id=body.live_session_id,
-        )
-        db.commit()
-    except Exception as exc:
-        db.rollback()
-        raise http_error(exc) from exc
+    out = service.suggest(
+        db,
+        request.app.state.policies,
+        model_id,
+        skill=body.skill,
+        history=body.history,
+        child=body.child.payload(),
+        actor=actor,
+        live_session_id=body.live_session_id,
+    )
+    db.commit()
     return out
 
 
@@ -114,21 +109,17 @@ def suggest(
 def decide(
     model_id: int, body: DecisionRequest, request: Request, db: DbDep, actor: ActorDep
 ) -> dict[str, Any]:
-    try:
-        out = service.decide(
-            db,
-            request.app.state.policies,
-            model_id,
-            suggestion_id=body.suggestion_id,
-            behavior=_behavior_id(body.behavior),
-            how=body.how,
-            actor=actor,
-            supersedes=body.supersedes,
-        )
-        db.commit()
-    except Exception as exc:
-        db.rollback()
-        raise http_error(exc) from exc
+    out = service.decide(
+        db,
+        request.app.state.policies,
+        model_id,
+        suggestion_id=body.suggestion_id,
+        behavior=_behavior_id(body.behavior),
+        how=body.how,
+        actor=actor,
+        supersedes=body.supersedes,
+    )
+    db.commit()
     return out
 
 
@@ -136,10 +127,7 @@ def decide(
 def list_decisions(
     model_id: int, db: DbDep, live_session_id: int | None = None
 ) -> list[dict[str, Any]]:
-    try:
-        return service.list_decisions(db, model_id, live_session_id=live_session_id)
-    except Exception as exc:
-        raise http_error(exc) from exc
+    return service.list_decisions(db, model_id, live_session_id=live_session_id)
 
 
 @router.get(
@@ -148,10 +136,7 @@ def list_decisions(
     summary="What was taught live (the online layer), with provenance",
 )
 def list_online_entries(model_id: int, db: DbDep) -> list[dict[str, Any]]:
-    try:
-        return service.list_online_entries(db, model_id)
-    except Exception as exc:
-        raise http_error(exc) from exc
+    return service.list_online_entries(db, model_id)
 
 
 @router.delete(
@@ -163,12 +148,8 @@ def list_online_entries(model_id: int, db: DbDep) -> list[dict[str, Any]]:
 def undo_online_entry(
     model_id: int, entry_id: str, request: Request, db: DbDep, actor: ActorDep
 ) -> None:
-    try:
-        service.undo_online_entry(db, request.app.state.policies, model_id, entry_id, actor=actor)
-        db.commit()
-    except Exception as exc:
-        db.rollback()
-        raise http_error(exc) from exc
+    service.undo_online_entry(db, request.app.state.policies, model_id, entry_id, actor=actor)
+    db.commit()
 
 
 @router.post(
@@ -178,12 +159,8 @@ def undo_online_entry(
     summary="Fold the online layer into a new model version",
 )
 def fold(model_id: int, request: Request, db: DbDep, actor: ActorDep) -> dict[str, int]:
-    try:
-        new_id = service.fold_online_entries(db, request.app.state.policies, model_id, actor=actor)
-        db.commit()
-    except Exception as exc:
-        db.rollback()
-        raise http_error(exc) from exc
+    new_id = service.fold_online_entries(db, request.app.state.policies, model_id, actor=actor)
+    db.commit()
     return {"model_id": new_id}
 
 
@@ -193,7 +170,4 @@ def fold(model_id: int, request: Request, db: DbDep, actor: ActorDep) -> dict[st
     summary="The action to perform for a behavior (typical, rotating)",
 )
 def next_action(model_id: int, behavior_id: int, request: Request, db: DbDep) -> dict[str, Any]:
-    try:
-        return service.action_to_perform(db, request.app.state.policies, model_id, behavior_id)
-    except Exception as exc:
-        raise http_error(exc) from exc
+    return service.action_to_perform(db, request.app.state.policies, model_id, behavior_id)
