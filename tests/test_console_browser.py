@@ -6,9 +6,6 @@ session and the decisions over the API. Saves the screenshot docs/console.png (1
 from __future__ import annotations
 
 import os
-import socket
-import subprocess
-import sys
 import tempfile
 import time
 from collections.abc import Iterator
@@ -22,19 +19,10 @@ from backend.config import Settings
 from backend.demonstrations import parse_bundle
 from backend.live.sandbox import store_sandbox
 from tests.conftest import make_user
+from tests.servers import CHROMIUM, CHROMIUM_ARGS, free_port, require_chromium, serve
 
 pytestmark = pytest.mark.browser
 
-CHROMIUM = "/usr/bin/chromium"
-ARGS = [
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-]
-ROOT = Path(__file__).resolve().parents[1]
 # The README's picture is refreshed with TLFD_CONSOLE_SCREENSHOT=docs/console.png; a plain run
 # leaves the tracked file alone.
 SCREENSHOT = Path(
@@ -42,59 +30,20 @@ SCREENSHOT = Path(
 )
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
     """The sandbox store (simulated sessions + their annotated model), a wizard, and uvicorn
     serving it on 127.0.0.1 (no robot bridge: the console must say so and still record)."""
-    if not Path(CHROMIUM).exists():
-        pytest.skip("no Chromium at /usr/bin/chromium")
-    pytest.importorskip("playwright.sync_api")
+    require_chromium()
     tmp = tmp_path_factory.mktemp("console-browser")
     settings = Settings(data_dir=tmp / "data", database_url=f"sqlite:///{tmp / 'store.db'}")
     model_id = store_sandbox(settings)
     token = make_user(settings, "wendy", "wizard")
-    port = _free_port()
-    env = {
-        **os.environ,
-        "TLFD_DATA_DIR": str(settings.data_dir),
-        "DATABASE_URL": settings.database_url or "",
-        "HF_HUB_OFFLINE": "1",
-        "TLFD_BRIDGE_PORT": str(_free_port()),  # nothing listens there: the bridge is "down"
-    }
-    proc = subprocess.Popen(
-        [
-            *(sys.executable, "-m", "uvicorn", "backend.api.main:create_app", "--factory"),
-            *("--host", "127.0.0.1", "--port", str(port), "--log-level", "warning"),
-        ],
-        cwd=ROOT,
-        env=env,
-    )
-    base = f"http://127.0.0.1:{port}"
-    try:
-        for _ in range(300):
-            try:
-                if httpx.get(f"{base}/api/v1/health", timeout=1).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            if proc.poll() is not None:
-                pytest.fail(f"the server exited with {proc.returncode}")
-            time.sleep(0.1)
+    # nothing listens on that bridge port: the robot is "down"
+    with serve(settings, env={"TLFD_BRIDGE_PORT": str(free_port())}) as base:
         api = httpx.Client(base_url=base, headers={"Authorization": f"Bearer {token}"}, timeout=30)
         yield {"base": base, "api": api, "model": model_id}
         api.close()
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
 
 
 def _state(page: Any) -> dict[str, Any]:
@@ -124,7 +73,7 @@ def test_console_session_keyboard_only(server: dict[str, Any]) -> None:
 
     base, api = server["base"], server["api"]
     with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
         page = browser.new_page(viewport={"width": 1280, "height": 800})
         errors: list[str] = []
         page.on("pageerror", lambda e: errors.append(str(e)))

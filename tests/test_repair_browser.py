@@ -6,9 +6,6 @@ from __future__ import annotations
 
 import json
 import os
-import socket
-import subprocess
-import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -22,36 +19,19 @@ from backend.db.migrate import upgrade_to_head
 from backend.simulation import simulate_dataset
 from backend.simulation.config import SimulationConfig
 from tests.conftest import make_user
+from tests.servers import CHROMIUM, CHROMIUM_ARGS, require_chromium, serve
 from tests.test_repairs import store_oracle, store_synthetic
 
 pytestmark = pytest.mark.browser
 
-CHROMIUM = "/usr/bin/chromium"
-ARGS = [
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-]
-ROOT = Path(__file__).resolve().parents[1]
 M = "/api/v1/models"
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
     """A store with an oracle model (2 simulated sessions) and a 4,000-action model, a
     therapist, and `uvicorn` serving it on 127.0.0.1 (stopped by its own PID)."""
-    if not Path(CHROMIUM).exists():
-        pytest.skip("no Chromium at /usr/bin/chromium")
-    pytest.importorskip("playwright.sync_api")
+    require_chromium()
     tmp = tmp_path_factory.mktemp("repair-browser")
     settings = Settings(data_dir=tmp / "data", database_url=f"sqlite:///{tmp / 'store.db'}")
     upgrade_to_head(settings)
@@ -63,41 +43,10 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]
     large = store_synthetic(settings, 4000)
     token = make_user(settings, "ana", "therapist")
     make_user(settings, "rita", "researcher")
-    port = _free_port()
-    env = {
-        **os.environ,
-        "TLFD_DATA_DIR": str(settings.data_dir),
-        "DATABASE_URL": settings.database_url or "",
-        "HF_HUB_OFFLINE": "1",
-    }
-    proc = subprocess.Popen(
-        [
-            *(sys.executable, "-m", "uvicorn", "backend.api.main:create_app", "--factory"),
-            *("--host", "127.0.0.1", "--port", str(port), "--log-level", "warning"),
-        ],
-        cwd=ROOT,
-        env=env,
-    )
-    base = f"http://127.0.0.1:{port}"
-    try:
-        for _ in range(200):
-            try:
-                if httpx.get(f"{base}/api/v1/health", timeout=1).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            if proc.poll() is not None:
-                pytest.fail(f"the server exited with {proc.returncode}")
-            time.sleep(0.1)
+    with serve(settings) as base:
         api = httpx.Client(base_url=base, headers={"Authorization": f"Bearer {token}"})
         yield {"base": base, "small": small, "large": large, "api": api}
         api.close()
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
 
 
 @pytest.fixture(scope="module")
@@ -105,7 +54,7 @@ def browser(server: dict[str, Any]) -> Iterator[Any]:
     from playwright.sync_api import sync_playwright
 
     with sync_playwright() as p:
-        b = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+        b = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
         yield b
         b.close()
 

@@ -10,6 +10,7 @@ from fastapi.testclient import TestClient
 
 from backend.config import Settings
 from robot_bridge.process import BridgeProcess, start_bridge_process
+from tests.servers import CHROMIUM, CHROMIUM_ARGS, free_port
 
 
 @pytest.fixture(scope="module")
@@ -61,18 +62,12 @@ def test_console_embeds_the_robot_view(tmp_path) -> None:  # type: ignore[no-unt
     """`tlfd demo` (service + simulated NAO): the Console page's robot panel shows viser's scene."""
     import os
     import signal
-    import socket
     import subprocess
     import sys
     import time
 
     import httpx
     from playwright.sync_api import sync_playwright
-
-    def free_port() -> int:
-        with socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
-            return s.getsockname()[1]
 
     port = free_port()
     env = {
@@ -97,11 +92,7 @@ def test_console_embeds_the_robot_view(tmp_path) -> None:  # type: ignore[no-unt
             except httpx.HTTPError:
                 time.sleep(0.3)
         with sync_playwright() as p:
-            browser = p.chromium.launch(
-                executable_path="/usr/bin/chromium",
-                args=["--no-sandbox", "--disable-gpu", "--disable-background-networking",
-                      "--disable-component-update", "--disable-sync", "--no-first-run"],
-            )  # fmt: skip
+            browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
             page = browser.new_page(viewport={"width": 1280, "height": 800})
             page.goto(f"{base}/login?next=/console")
             page.fill("#login-user", "admin")
