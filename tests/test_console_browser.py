@@ -5,6 +5,7 @@ session and the decisions over the API. Saves the screenshot docs/console.png (1
 
 from __future__ import annotations
 
+import contextlib
 import os
 import tempfile
 import time
@@ -69,6 +70,7 @@ def _decided(page: Any, n: int) -> None:
 
 
 def test_console_session_keyboard_only(server: dict[str, Any]) -> None:
+    from playwright.sync_api import TimeoutError as PlaywrightTimeout
     from playwright.sync_api import sync_playwright
 
     base, api = server["base"], server["api"]
@@ -127,8 +129,12 @@ def test_console_session_keyboard_only(server: dict[str, Any]) -> None:
 
         # the screenshot for the README: a pending suggestion with its evidence
         _wait_pending(page)
-        page.locator("#cs-evidence .neighbor").first.locator("button").first.click()
-        page.wait_for_timeout(600)
+        replay = page.locator("#cs-evidence .neighbor button").first
+        with contextlib.suppress(
+            PlaywrightTimeout
+        ):  # only dresses the picture: evidence re-renders
+            replay.click(timeout=5000)
+            page.wait_for_timeout(600)
         SCREENSHOT.parent.mkdir(exist_ok=True)
         page.screenshot(path=str(SCREENSHOT))
 

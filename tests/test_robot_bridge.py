@@ -150,9 +150,15 @@ def test_stop_goes_to_rest_smoothly_and_latches() -> None:
             time.sleep(0.01)
         assert robot.state().mode is RobotMode.STOPPED
         np.testing.assert_allclose(robot.state().positions_rad, kin.REST_POSITIONS_RAD, atol=0.02)
-        t = np.array([c[0] for c in commanded])
-        q = np.array([c[1] for c in commanded])
-        v = np.abs(np.diff(q, axis=0)) / np.maximum(np.diff(t), 1e-3)[:, None]
+        # Velocity over samples at least two control ticks apart: two state() reads inside one
+        # tick can show a new command under the old clock, which is no motion at all.
+        kept = [commanded[0]]
+        for c in commanded[1:]:
+            if c[0] - kept[-1][0] >= 0.02:
+                kept.append(c)
+        t = np.array([c[0] for c in kept])
+        q = np.array([c[1] for c in kept])
+        v = np.abs(np.diff(q, axis=0)) / np.diff(t)[:, None]
         assert v.max() <= MotionLimits().max_velocity_rad_s * 1.05
         with pytest.raises(RobotError) as exc:
             robot.follow(pose, t_s=10.0)
