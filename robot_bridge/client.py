@@ -11,6 +11,7 @@ with the protocol's error code.
     await client.wait_connected(timeout_s=5)
     report = await client.perform("sd/wave", frames=frames, rate_hz=20.0, speech=[("hello", 0.0)])
     await client.follow(frame)               # live teleoperation, no round trip
+    await client.say("how am i feeling")     # live speech beside the motion, no round trip
     await client.stop(); await client.resume()
     await client.close()
 """
@@ -290,6 +291,14 @@ class BridgeClient:
                 t_s=t_s if t_s is not None else time.monotonic(), frame=_frame_json(frame), who=who
             )
         )  # type: ignore[arg-type]
+
+    async def say(self, text: str, *, wait: bool = False, timeout_s: float | None = None) -> None:
+        """Say ``text`` now, the motion untouched (live speech). ``wait``: until the bridge has
+        taken it (refusals raise); otherwise fire-and-forget, like ``follow``."""
+        if wait:
+            await self._call(p.Say(text=text), timeout_s=timeout_s)
+        else:
+            await self._send(p.Say(text=text))
 
     async def stop(self, *, reason: str = "requested", timeout_s: float | None = None) -> None:
         await self._call(p.Stop(reason=reason), timeout_s=timeout_s)

@@ -11,6 +11,11 @@ Backend → bridge
     ``hello``      {client}                                  optional introduction
     ``perform``    {id, behavior, joints?, speech[], replace} run an action / a whole trial
     ``follow``     {t_s, frame, who}                          one live 12-channel frame
+    ``say``        {id?, text}                                say a phrase now, the motion
+                                                              untouched (the wizard's live
+                                                              speech); acked only with an id,
+                                                              else refusals come as ``event``
+                                                              {kind: error}
     ``stop``       {id, reason}                               smooth stop to rest (latched)
     ``resume``     {id}                                       un-latch a stop
     ``heartbeat``  {t_s}                                      watchdog keep-alive
@@ -22,6 +27,8 @@ Bridge → backend
     ``state``      {t_s, mode, positions_rad, ...}
     ``event``      {kind, behavior?, detail, data}   kinds: speech, clamped, done, stopped,
                                                      resumed, watchdog, error
+                                                     (speech detail: start, end, or dropped
+                                                     when live phrases pile up)
 
 Error codes in ``ack.error``: ``bad_request`` (invalid message), ``unknown_behavior``
 (``perform`` without ``joints``/``speech`` for a name the bridge has not seen), ``stopped``
@@ -116,6 +123,16 @@ class Follow(_Message):
         return _check_frame(frame, "frame")
 
 
+class Say(_Message):
+    """Say a phrase now, beside whatever moves (teleoperation: the wizard's speech, as it is
+    recognised). Motion and mode are untouched; a phrase arriving while another is said
+    follows it."""
+
+    type: Literal["say"] = "say"
+    id: str | None = Field(None, description="With an id the bridge acks; without, no answer.")
+    text: str = Field(min_length=1, max_length=500)
+
+
 class Stop(_Message):
     type: Literal["stop"] = "stop"
     id: str | None = None
@@ -138,7 +155,8 @@ class GetState(_Message):
 
 
 ClientMessage = Annotated[
-    Hello | Perform | Follow | Stop | Resume | Heartbeat | GetState, Field(discriminator="type")
+    Hello | Perform | Follow | Say | Stop | Resume | Heartbeat | GetState,
+    Field(discriminator="type"),
 ]
 CLIENT_MESSAGE = TypeAdapter(ClientMessage)
 

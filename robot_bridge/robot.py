@@ -17,6 +17,7 @@ import logging
 import threading
 import time
 from abc import ABC, abstractmethod
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import StrEnum
@@ -39,6 +40,9 @@ log = logging.getLogger(__name__)
 
 # A joint moved when it is this far from where it was when the command arrived.
 MOTION_THRESHOLD_RAD = 1e-3
+# Live phrases waiting for the one being said; beyond this the oldest is dropped (a backlog of
+# speech lags the session more than a missed phrase does).
+LIVE_SPEECH_QUEUE = 4
 
 
 class RobotMode(StrEnum):
@@ -156,6 +160,11 @@ class Robot(ABC):
         """Follow one live 12-channel frame (NaN = lost: that arm holds its pose)."""
 
     @abstractmethod
+    def say(self, text: str) -> None:
+        """Say ``text`` now, beside whatever moves: the motion (a behavior, a live follow) is
+        left as it is. A phrase arriving while another is said follows it."""
+
+    @abstractmethod
     def stop(self, *, reason: str = "requested") -> None:
         """Go smoothly to the rest pose and stay there until ``resume``."""
 
@@ -202,6 +211,7 @@ class ControlledRobot(Robot):
         self._preparing = False  # a perform is retargeting: not done yet
         self._speaking: str | None = None
         self._speaking_until_s = 0.0
+        self._live_speech: deque[str] = deque()
         self._stopped_reason: str | None = None
         self._stream = StreamRetargeter()
         self._last_follow_s = 0.0
@@ -421,6 +431,20 @@ class ControlledRobot(Robot):
                 )
             )
 
+    def say(self, text: str) -> None:
+        text = text.strip()
+        if not text:
+            raise RobotError("bad_request", "nothing to say")
+        dropped = None
+        with self._lock:
+            self._require_active()
+            if len(self._live_speech) >= LIVE_SPEECH_QUEUE:
+                dropped = self._live_speech.popleft()
+            # Only the speech queue changes: mode, target and the follow stream stay as they are.
+            self._live_speech.append(text)
+        if dropped is not None:
+            self._emit(RobotEvent("speech", None, "dropped", {"text": dropped, "state": "dropped"}))
+
     def stop(self, *, reason: str = "requested") -> None:
         with self._lock:
             if self._mode in (RobotMode.STOPPED, RobotMode.STOPPING):
@@ -432,6 +456,7 @@ class ControlledRobot(Robot):
             self._trajectory = None
             self._behavior = None
             self._pending_speech = []
+            self._live_speech.clear()
             self._target = kin.REST_POSITIONS_RAD.copy()
             self._target_velocity = np.zeros(kin.N_JOINTS)
             self._speaking = None
@@ -538,6 +563,8 @@ class ControlledRobot(Robot):
                     self._behavior = None
             elif self._mode is RobotMode.FOLLOWING and t - self._last_follow_s > self.follow_hold_s:
                 self._mode = RobotMode.IDLE  # the stream ended; keep holding the pose
+            if self._live_speech and self._speaking is None and not speak:
+                speak.append(self._live_speech.popleft())  # live phrases queue, never overlap
             cmd = self._limiter.step(target, dt_s=dt, target_velocity_rad_s=ff)
             velocities = self._limiter.velocities_rad_s.copy()
             if self._mode is RobotMode.STOPPING:

@@ -200,6 +200,15 @@ class BridgeServer:
                 # A stream gets no acks; report a refusal as an event, at most 1/s per code.
                 self._rate_limited_event("error", f"follow refused: {exc}", {"error": exc.code})
             return None
+        if isinstance(msg, p.Say):
+            try:
+                self.robot.say(msg.text)
+            except RobotError as exc:
+                if msg.id is None:  # fire-and-forget, like a follow frame
+                    self._rate_limited_event("error", f"say refused: {exc}", {"error": exc.code})
+                    return None
+                return p.Ack(id=msg.id, ok=False, error=exc.code, detail=str(exc))
+            return None if msg.id is None else p.Ack(id=msg.id, ok=True)
         if isinstance(msg, p.Heartbeat | p.Hello):
             return None
         if isinstance(msg, p.GetState):

@@ -42,6 +42,9 @@ class InProcessFakeRobot:
     async def follow_frame(self, *, frame, t_s):  # type: ignore[no-untyped-def]
         self.performed.append({"follow": frame, "t_s": t_s})
 
+    async def say_phrase(self, *, text):  # type: ignore[no-untyped-def]
+        self.performed.append({"say": text})
+
     async def stop(self) -> None:
         self.stops += 1
 
@@ -498,6 +501,44 @@ def test_streams_and_record_mode(app_client: TestClient) -> None:
     )
     assert demo2.child_joints.n_frames == demo.child_joints.n_frames
     assert [p.text for p in demo2.robot_phrases] == ["how am i feeling"]
+
+
+def test_record_mode_robot_says_the_wizards_phrases_while_following(
+    app_client: TestClient, store: Settings
+) -> None:
+    logic_only(store)
+    c = app_client
+    robot = InProcessFakeRobot()
+    state = c.app.state  # type: ignore[attr-defined]
+    real, state.robot = state.robot, robot
+    try:
+        lid = c.post("/api/v1/live", json={"mode": "record", "participant": "P07"}).json()["id"]
+        with c.websocket_connect(f"/api/v1/live/{lid}/stream/wizard") as wiz:
+            wiz.send_json({"type": "event", "t": 0.2, "event": "trial_start"})
+            for i in range(20):
+                wiz.send_json({"type": "frame", "t": 0.3 + i / 20, "frame": [0.1 + i / 500] * 12})
+                if i == 10:
+                    wiz.send_json(
+                        {"type": "phrase", "start": 0.4, "end": 0.8, "text": "touch your nose"}
+                    )
+            wiz.send_json({"type": "ping"})
+            assert wiz.receive_json()["type"] == "pong"
+        with c.websocket_connect(f"/api/v1/live/{lid}/stream/participant") as child:
+            child.send_json({"type": "phrase", "start": 1.0, "end": 1.3, "text": "nose"})
+            child.send_json({"type": "ping"})
+            assert child.receive_json()["type"] == "pong"
+        key = cmd(c, lid, {"kind": "end"}).json()["session_id"]
+    finally:
+        state.robot = real
+    told = [("say", x["say"]) if "say" in x else ("follow", x["t_s"]) for x in robot.performed]
+    # said once, in stream order, and the follow frames went on around it
+    assert [x for x in told if x[0] == "say"] == [("say", "touch your nose")]
+    at = told.index(("say", "touch your nose"))
+    assert [k for k, _ in told[:at]].count("follow") == 11
+    assert [k for k, _ in told[at + 1 :]].count("follow") == 9
+    demo = parse_bundle(c.get(f"/api/v1/sessions/{key}/bundle").json())
+    assert [(p.start, p.end, p.text) for p in demo.robot_phrases] == [(0.4, 0.8, "touch your nose")]
+    assert [p.text for p in demo.child_phrases] == ["nose"]  # the child's words are not said
 
 
 def test_restart_resumes_the_session(

@@ -304,6 +304,75 @@ def test_teleoperation_follows_within_latency_and_stop_resume(bridge: BridgeProc
     asyncio.run(run())
 
 
+def test_robot_says_live_phrases_in_turn_while_following() -> None:
+    robot = SimulatedNao(speak_aloud=False)
+    spoken: list[str] = []
+    robot.add_listener(
+        lambda e: (
+            spoken.append(e.data["text"]) if (e.kind, e.detail) == ("speech", "start") else None
+        )
+    )
+    robot.connect()
+    try:
+        stream = _smooth_wave()
+        robot.follow(stream[0], t_s=0.0)
+        robot.say("look at me")
+        robot.say("good")  # arrives while the first is said: waits for it, is not dropped
+        modes, speaking = set(), set()
+        for i, f in enumerate(np.tile(stream, (2, 1))[1:]):
+            robot.follow(f, t_s=(i + 1) / 20)
+            s = robot.state()
+            modes.add(s.mode)
+            speaking.add(s.speaking)
+            time.sleep(0.05)
+    finally:
+        robot.disconnect()
+    assert spoken == ["look at me", "good"]
+    assert {"look at me", "good"} <= speaking
+    assert modes == {RobotMode.FOLLOWING}  # speech never took the arms off the stream
+
+
+def test_bridge_says_a_phrase_while_the_joints_keep_following(bridge: BridgeProcess) -> None:
+    stream = np.tile(_smooth_wave(), (2, 1))  # 5.6 s of a swinging right arm at 20 Hz
+    phrase = "how am i feeling"
+
+    async def run() -> tuple[list[p.State], list[p.Event], float, float]:
+        states: list[p.State] = []
+        events: list[p.Event] = []
+        c = await _client(bridge, on_state=states.append, on_event=events.append)
+        try:
+            await c.resume()
+            t0 = time.monotonic()
+            said_at = ended_at = 0.0
+            for i, f in enumerate(stream):
+                await c.follow(f)
+                if i == 20:
+                    await c.say(phrase, wait=True)  # acked: the bridge took it
+                    said_at = states[-1].t_s
+                await asyncio.sleep(max(0.0, t0 + (i + 1) / 20 - time.monotonic()))
+            ended_at = states[-1].t_s
+            await c.stop()
+            with pytest.raises(BridgeCommandError) as exc:
+                await c.say("anyone there", wait=True)
+            assert exc.value.code == "stopped"  # a stopped robot stays silent too
+            await c.resume()
+            return states, events, said_at, ended_at
+        finally:
+            await c.close()
+
+    states, events, said_at, ended_at = asyncio.run(run())
+    starts = [e for e in events if e.kind == "speech" and e.detail == "start"]
+    assert [e.data["text"] for e in starts] == [phrase]
+    during = [s for s in states if s.speaking == phrase]
+    assert len(during) >= 10  # ~1.4 s of speech at 20 Hz of states
+    assert all(s.mode == "following" for s in states if said_at <= s.t_s <= ended_at)
+    # The arm kept swinging with the stream while the phrase was said, not frozen or reset.
+    arm = np.r_[7:11]
+    q = np.array([s.commanded_rad for s in during])[:, arm]
+    assert np.ptp(q, axis=0).max() > 0.3
+    assert not any(e.kind == "done" for e in events)  # nothing was interrupted
+
+
 def test_watchdog_stops_the_robot_when_the_backend_goes_silent(bridge: BridgeProcess) -> None:
     pose = [0.3, 0.25, -0.1, 0.25, 0.2, -0.05, -0.3, 0.25, -0.1, -0.25, 0.2, -0.05]
 

@@ -11,8 +11,10 @@ arrives (``live_stream_chunks``, flushed every half second), and an in-memory
     performs the chosen behavior -> ... until ``End`` -> next trial.
 
 In Record mode there is no policy: the wizard's stream is the robot's (the robot imitates
-it live) and the console logs the wizard's toggles. Ending a session writes everything as a
-new demonstration bundle in the store (``stored_session_key``), without annotations.
+it live and says each of the wizard's phrases as it arrives; the bundle's ``robot_phrases``
+are those phrases) and the console logs the wizard's toggles. Ending a session writes
+everything as a new demonstration bundle in the store (``stored_session_key``), without
+annotations.
 
 The loop's state is saved with every transition (``live_sessions.state``), so a reloaded
 page, a reconnected WebSocket or a restarted service picks the session up where it was.
@@ -472,6 +474,12 @@ class LiveRuntime:
                                 robot.follow_frame(frame=m.frame, t_s=t), ROBOT_TIMEOUT_S
                             )
             elif isinstance(m, wire.PhraseIn):
+                if source == "wizard" and self.mode == "record" and self.status == "active":
+                    # teleoperation: the robot says the wizard's phrase, its arms still following
+                    robot = self.hub.robot
+                    if robot is not None:
+                        with contextlib.suppress(Exception):
+                            await asyncio.wait_for(robot.say_phrase(text=m.text), ROBOT_TIMEOUT_S)
                 end = now if m.end is None else m.end
                 start = m.start if m.start is not None else max(0.0, end - 0.5)
                 phrase = {

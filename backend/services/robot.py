@@ -104,6 +104,13 @@ class RobotLink:
             with contextlib.suppress(BridgeError):
                 await self._client.follow(frame, t_s=t_s, who=who)
 
+    async def say_phrase(self, *, text: str) -> None:
+        """Teleoperation: say the wizard's phrase now, beside the live motion (fire-and-forget;
+        silently dropped while disconnected, like ``follow_frame``)."""
+        if self._client.connected:
+            with contextlib.suppress(BridgeError):
+                await self._client.say(text)
+
     async def stop(self) -> None:
         self._require()
         await self._guard(self._client.stop(reason="emergency stop from the console"))
