@@ -247,6 +247,81 @@ def test_online_entries_are_used_listed_undone_and_folded(
 # --------------------------------------------------------------------------- executed actions
 
 
+def _executed_accuracy(oracle, matcher, embedder, demos) -> float:
+    from backend.learning.evaluation import _trial_of
+    from backend.learning.metrics import true_actions
+    from backend.learning.recordings import trial_recordings
+
+    names = oracle.params["oracle"]
+    skill_id = {s: i for i, s in enumerate(names["skills"])}
+    right = total = 0
+    for demo in demos:
+        trials = trial_recordings(demo)
+        for ta in true_actions(demo):
+            if ta.skill not in skill_id:
+                continue
+            a = action_from_span(
+                _trial_of(trials, ta.start_s, ta.end_s), start_s=ta.start_s, end_s=ta.end_s
+            )
+            e = embedder.embed([a.phrase])[0] if a.phrase else None
+            right += names["behaviors"][matcher.behavior_of(skill_id[ta.skill], a, e)] == ta.label
+            total += 1
+    assert total > 50
+    return right / total
+
+
+def test_default_maps_executed_actions_by_phrase_first(
+    oracle: BehaviorModel, oracle_distance, embedder, test_demos
+) -> None:
+    # An S^D and its prompt often carry the same modelled gesture (imitation, a redisplayed
+    # emotion), so under eq. 4's attention the gesture decides and a prompt reads as an S^D:
+    # the history the policy looks up is then wrong. Words first fixes most of that.
+    by_d_a = ExecutedActionMatcher(oracle, distance=oracle_distance, embedder=embedder)
+    phrase_first = ExecutedActionMatcher(
+        oracle, distance=oracle_distance, embedder=embedder, gesture_weight=0.2
+    )
+    acc_d_a = _executed_accuracy(oracle, by_d_a, embedder, test_demos)
+    acc_phrase = _executed_accuracy(oracle, phrase_first, embedder, test_demos)
+    assert acc_phrase >= 0.92 and acc_phrase > acc_d_a + 0.03, (acc_phrase, acc_d_a)
+    assert PolicyParams().executed_gesture_weight == 0.2
+    assert PolicyParams(preset="paper").executed_gesture_weight is None  # the paper: D_a
+    assert PolicyParams(executed_gesture_weight=None).executed_gesture_weight is None
+
+
+def test_fitted_matcher_follows_the_preset(fitted_policy: KNNPolicy) -> None:
+    m = fitted_policy.executed_action_matcher()
+    assert m.gesture_weight == fitted_policy.params_.executed_gesture_weight
+
+
+def test_gesture_features_tell_the_modelled_gesture_from_rest() -> None:
+    from backend.learning.policy import _GestureBank, _subsequence_dtw
+
+    rate = 20.0
+    t = np.arange(0, 2.0, 1 / rate)
+    rest = np.tile(np.array([0.2, 0.0, -0.5, 0.2, 0.0, -0.25] * 2), (len(t), 1))
+    wave = rest.copy()  # the right hand goes up and sways side to side
+    lift = np.clip(t / 0.5, 0, 1)
+    wave[:, 8] += 0.6 * lift
+    wave[:, 6] += 0.15 * lift * np.sin(2 * np.pi * 2 * t)
+    from backend.learning.policy import _body_relative
+
+    template = _body_relative(wave, rate)
+    active = np.flatnonzero(np.abs(template).max(axis=1) > 0.5)
+    bank = _GestureBank({7: [np.ascontiguousarray(template[active[0] : active[-1] + 1])]})
+    # The same gesture, later in a longer window and made with the other hand (mirrored).
+    pad = np.tile(rest[0], (30, 1))
+    other_hand = np.concatenate([pad, wave, pad])
+    other_hand = np.concatenate([other_hand[:, 6:], other_hand[:, :6]], axis=1)
+    other_hand[:, 0::3] *= -1
+    still = np.tile(rest[0], (len(other_hand), 1))
+    f_wave = bank.features(ChildState(joints=other_hand, rate_hz=rate))
+    f_still = bank.features(ChildState(joints=still, rate_hz=rate))
+    assert f_wave[1] > 0.7 and f_still[1] < 0.05  # similarity to the modelled gesture
+    assert f_wave[0] > f_still[0]  # moved
+    seg = np.ascontiguousarray(template[active[0] : active[-1] + 1])
+    assert _subsequence_dtw(seg, np.ascontiguousarray(np.vstack([template * 0, template]))) < 1e-6
+
+
 def test_executed_actions_map_to_their_behavior(
     oracle: BehaviorModel, oracle_distance, embedder, test_demos, train_demos
 ) -> None:

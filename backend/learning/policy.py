@@ -34,10 +34,14 @@ Two presets:
     what the skill's prompt, praise and rewards say, with a weight that outweighs any history
     penalty: right answer, wrong answer and silence decide the wizard's next behavior), and
     the child's joints at 5 Hz (as
-    accurate as 10 or 20 Hz here, and 4-16x less DTW work). Forearm-unit joints
+    accurate as 10 or 20 Hz here, and 4-16x less DTW work), and executed actions mapped to
+    their behavior (the history) by the nearest learned action's phrase first, its gesture
+    second (``executed_gesture_weight``: an S^D and a prompt often carry the same modelled
+    gesture, and eq. 4's attention then lets the gesture decide). Forearm-unit joints
     (``scale_joints``: a window's forearm estimate is noisy), mirrored-arm matching
-    (``mirror_invariant``), K > 1 and local scaling (``local_scaling``) are options that did
-    not pay on the simulated data.
+    (``mirror_invariant``), K > 1, local scaling (``local_scaling``) and gesture response
+    features (``gesture_features``: the child's motion against the modelled gestures by
+    subsequence DTW) are options that did not pay on the simulated data.
 
 Accepted suggestions can be taught live: :meth:`KNNPolicy.add_online_entry` appends an entry
 with provenance to an online layer over the fitted tables (listed, undone, and folded into the
@@ -59,6 +63,7 @@ from typing import Any, Literal
 
 import numba
 import numpy as np
+from scipy.ndimage import median_filter
 
 from backend.learning.distance import ActionDistance, ActionSet
 from backend.learning.recordings import PRUNED, Action, BehaviorModel, TrialRecording
@@ -106,6 +111,8 @@ _PRESETS: dict[str, dict[str, Any]] = {
         "history_penalty": None,
         "term_scale": None,
         "response_features": False,
+        "gesture_features": False,
+        "executed_gesture_weight": None,
     },
     "default": {
         "k": 1,
@@ -126,9 +133,12 @@ _PRESETS: dict[str, dict[str, Any]] = {
         "history_penalty": "auto",
         "term_scale": "median",
         "response_features": True,
+        "gesture_features": False,
+        "executed_gesture_weight": 0.2,
     },
 }
 PRESETS = tuple(_PRESETS)
+_NONE_IS_A_VALUE = ("history_penalty", "term_scale", "executed_gesture_weight")
 _PENALTIES = (0.1, 0.3, 1.0, 3.0)  # history_penalty="auto" candidates, in D_a units
 _WEIGHT_RATIOS = (1 / 30, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0)  # d / c candidates of per-skill attention
 # Weight of the response features per kind of skill, in D_a units: for skills answered in words
@@ -136,7 +146,7 @@ _WEIGHT_RATIOS = (1 / 30, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0)  # d / c candidates of
 # against one that does not) costs as much as the largest history penalty, so the child's
 # response dominates the state distance. Skills answered by moving have no such feature yet
 # (hand travel alone did not separate right from wrong gestures on the simulated data).
-_RESPONSE_WEIGHT = {"verbal": 3.0, "motion": 0.0}
+_RESPONSE_WEIGHT = {"verbal": 3.0, "motion": 3.0}
 
 
 @dataclass
@@ -198,6 +208,11 @@ class PolicyParams:
         units), and how near the child's phrases come in meaning to each behavior's phrases
         (the prompt says the answer, the S^D asks for it, a reward names what was asked for).
         Their weight is chosen per skill by leave-one-participant-out accuracy.
+    gesture_features:
+        With ``response_features``, for skills answered by moving: how far the child's hands
+        went and how near the child's best-matching stretch of motion comes to each
+        behavior's modelled gesture (subsequence DTW, body-relative in forearm units, either
+        hand), so a right gesture, a wrong one and none are told apart.
     soften_when_far:
         When the nearest full-history entry is beyond the threshold, answer from the softened
         history (the paper) rather than from the full-history vote.
@@ -208,6 +223,11 @@ class PolicyParams:
         Calibration keeps at least this share of calibration decisions certain.
     n_neighbors_shown:
         Neighbors listed in a suggestion (at least ``k``).
+    executed_gesture_weight:
+        How an executed robot action is mapped to its behavior (the history): ``None`` (the
+        paper) by D_a to the nearest learned action; a number: by the phrase distance plus
+        this weight times the gesture distance (both in units of their median within the
+        skill), so the words decide and the gesture breaks near-ties.
     """
 
     preset: str = "default"
@@ -228,8 +248,10 @@ class PolicyParams:
     local_scaling: bool | None = None
     missing_phrase_distance: float | None = None
     response_features: bool | None = None
+    gesture_features: bool | None = None
     history_penalty: float | str | None = field(default="preset")
     term_scale: str | None = field(default="preset")
+    executed_gesture_weight: float | str | None = field(default="preset")
     response_window_s: float = 6.0
     min_certain_fraction: float = 1.0 / 3.0
     n_neighbors_shown: int = 3
@@ -237,11 +259,11 @@ class PolicyParams:
     def __post_init__(self) -> None:
         if self.preset not in _PRESETS:
             raise ValueError(f"unknown policy preset {self.preset!r}; known: {', '.join(PRESETS)}")
-        for name in ("history_penalty", "term_scale"):  # None is a value of these two
+        for name in _NONE_IS_A_VALUE:
             if getattr(self, name) == "preset":
                 setattr(self, name, _PRESETS[self.preset][name])
         for name, value in _PRESETS[self.preset].items():
-            if name not in ("history_penalty", "term_scale") and getattr(self, name) is None:
+            if name not in _NONE_IS_A_VALUE and getattr(self, name) is None:
                 setattr(self, name, value)
         if not isinstance(self.k, int) or self.k < 1:
             raise ValueError(f"k must be a positive integer, got {self.k!r}")
@@ -850,13 +872,22 @@ class ExecutedActionMatcher:
     are added with :meth:`add_sessions` (from the robot's joints of those sessions).
     """
 
-    def __init__(self, model: BehaviorModel, *, distance: ActionDistance, embedder: Any) -> None:
+    def __init__(
+        self,
+        model: BehaviorModel,
+        *,
+        distance: ActionDistance,
+        embedder: Any,
+        gesture_weight: float | None = None,
+    ) -> None:
         self.model = model
         self.distance = distance
         self.embedder = embedder
+        self.gesture_weight = gesture_weight
         self.frames: dict[str, BodyFrame] = model_body_frames(model)
         self._normalize = bool(self.frames)
         self._sets: dict[int, tuple[np.ndarray, ActionSet]] = {}
+        self._scales: dict[int, tuple[float, float]] = {}
 
     def add_sessions(self, trials: Sequence[TrialRecording]) -> None:
         """Learn the body frame of sessions the model was not learned from."""
@@ -886,6 +917,28 @@ class ExecutedActionMatcher:
             acts = [m.actions[i] for i in idx]
             self._sets[skill] = (idx, _pack_actions(acts, self))
         return self._sets[skill]
+
+    def _term_scales(self, skill: int, table: ActionSet) -> tuple[float, float]:
+        """Median gesture and phrase terms among the skill's own learned actions (the units in
+        which the phrase-first distance adds them)."""
+        if skill not in self._scales:
+            with _one_thread():
+                gest, verbal, _, _ = self.distance.terms(table)
+            off = ~np.eye(len(table), dtype=bool)
+            both_j = table.has_joints[:, None] & table.has_joints[None, :] & off
+            both_p = table.has_phrase[:, None] & table.has_phrase[None, :] & off
+            self._scales[skill] = (_pos_median(gest[both_j]), _pos_median(verbal[both_p]))
+        return self._scales[skill]
+
+    def _distances(self, skill: int, query: ActionSet, table: ActionSet) -> np.ndarray:
+        if self.gesture_weight is None:  # the paper: D_a, the metric the behaviors came from
+            return self.distance.pairwise(query, table)[0]
+        # Phrase first: the words tell an executed S^D from a prompt (both may carry the same
+        # modelled gesture, and eq. 4's attention then lets the gesture decide); the gesture,
+        # in units of its own median, still separates the same words with and without motion.
+        g_med, v_med = self._term_scales(skill, table)
+        gest, verbal, _, _ = self.distance.terms(query, table)
+        return verbal[0] / v_med + self.gesture_weight * gest[0] / g_med
 
     def nearest(
         self,
@@ -920,7 +973,7 @@ class ExecutedActionMatcher:
             dim = e.shape[0]
             table = _with_width(table, dim)
         with _one_thread():
-            d = self.distance.pairwise(_with_width(self.distance.prepare([j], [e]), dim), table)[0]
+            d = self._distances(skill, _with_width(self.distance.prepare([j], [e]), dim), table)
         k = int(np.argmin(d))
         return int(idx[k]), float(d[k])
 
@@ -1041,15 +1094,31 @@ class _ResponseFeatures:
     strings: a wizard who words the prompt differently still means the same answer.
     """
 
-    def __init__(self, banks: dict[int, tuple[np.ndarray, np.ndarray]]) -> None:
+    def __init__(
+        self,
+        banks: dict[int, tuple[np.ndarray, np.ndarray]],
+        gestures: dict[int, _GestureBank] | None = None,
+    ) -> None:
         self.banks = banks
+        self.gestures = gestures or {}
 
     def width(self, skill: int) -> int:
+        if skill in self.gestures:
+            return 2 + len(self.gestures[skill].behaviors)
         bank = self.banks.get(skill)
         return 2 + (len(np.unique(bank[1])) if bank is not None else 0)
 
     def __call__(self, skill: int, child: ChildState) -> np.ndarray:
         f = np.zeros(self.width(skill))
+        gestures = self.gestures.get(skill)
+        if gestures is not None:
+            # Skills answered by moving: did the child speak (a refusal in words), how far the
+            # hands went (nothing vs something), and how close the child's best-matching stretch
+            # of motion comes to each behavior's modelled gesture (the prompt shows the answer:
+            # a right gesture is near it, a wrong one is not).
+            f[0] = float(bool(child.phrases))
+            f[1:] = gestures.features(child)
+            return f
         if child.phrases:
             f[0] = 1.0
             bank = self.banks.get(skill)
@@ -1074,13 +1143,148 @@ class _ResponseFeatures:
         d = query[:, None, :] - table[None, :, :]
         return np.sqrt((d * d).sum(axis=2))
 
-    @staticmethod
-    def summary(f: np.ndarray) -> dict[str, float | int]:
+    def summary(self, skill: int, f: np.ndarray) -> dict[str, float | int]:
         """The features as the console shows them next to a neighbor."""
         out: dict[str, float | int] = {"spoke": int(f[0] > 0.5)}
-        if f[0] > 0.5:
+        gestures = self.gestures.get(skill)
+        if gestures is not None:
+            out["moved"] = round(float(f[1]), 3)
+            if len(f) > 2:
+                out["gesture_match"] = round(float(f[2:].max()), 3)
+            for b, v in zip(gestures.behaviors, f[2:], strict=True):
+                out[f"gesture_match_{b}"] = round(float(v), 3)
+        elif f[0] > 0.5:
             out["answer_match"] = round(float(f[1]), 3)
         return out
+
+
+_GESTURE_HZ = 5.0  # gesture comparisons at 5 Hz: the state metric's rate, cheap sDTW
+_ACTIVE_FOREARMS = 0.5  # a hand this far from its rest (in forearms) is gesturing
+_MAX_TEMPLATES = 12  # modelled gestures kept per behavior (bounds a suggestion's cost)
+
+
+def _body_relative(joints: np.ndarray, rate_hz: float) -> np.ndarray:
+    """Joints at 5 Hz relative to the posture the span starts in, in forearm units: a gesture
+    of an adult wizard and a child, each measured in its own body, become comparable."""
+    j = _fill_gaps(joints)
+    if len(j) == 0:
+        return np.zeros((0, N_CHANNELS))
+    # A running median over ~0.45 s removes the tracker's short glitches (arms swapped or a
+    # joint jumping for a few frames), which would otherwise read as a large, fast motion.
+    width = 2 * max(1, round(0.225 * rate_hz)) + 1
+    if len(j) >= width:
+        j = median_filter(j, size=(width, 1), mode="nearest")
+    rest = np.median(j[: max(1, round(0.5 * rate_hz))], axis=0)
+    j = (j - rest) / _forearm_m(j)
+    return np.ascontiguousarray(_resample(j, rate_hz, _GESTURE_HZ))
+
+
+def _hand_travel(rel: np.ndarray) -> np.ndarray:
+    """Per frame, the farther hand's distance from its rest (forearm units)."""
+    if len(rel) == 0:
+        return np.zeros(0)
+    return np.maximum(np.linalg.norm(rel[:, 0:3], axis=1), np.linalg.norm(rel[:, 6:9], axis=1))
+
+
+@numba.njit(cache=True)
+def _subsequence_dtw(template: np.ndarray, series: np.ndarray) -> float:
+    """Cost per template frame of the best alignment of the whole ``template`` to any stretch
+    of ``series`` (free start and end in the series): where in the window the child made the
+    gesture does not matter, nor what else the child did before or after."""
+    m, n = template.shape[0], series.shape[0]
+    prev = np.zeros(n + 1)
+    cur = np.empty(n + 1)
+    for i in range(m):
+        cur[0] = np.inf
+        for j in range(n):
+            c = 0.0
+            for k in range(template.shape[1]):
+                d = template[i, k] - series[j, k]
+                c += d * d
+            c = math.sqrt(c)
+            best = prev[j + 1]
+            if prev[j] < best:
+                best = prev[j]
+            if cur[j] < best:
+                best = cur[j]
+            cur[j + 1] = c + best  # row 0 adds to prev = 0: the template may start anywhere
+        prev, cur = cur, prev
+    best = np.inf
+    for j in range(1, n + 1):
+        if prev[j] < best:
+            best = prev[j]
+    return best / m
+
+
+class _GestureBank:
+    """A skill's modelled gestures: per behavior other than the trial opener, the active part
+    of its robot actions' motion (body-relative, forearm units). Mirrored child motion is
+    compared too: a child facing the robot may answer with the other hand."""
+
+    def __init__(self, templates: dict[int, list[np.ndarray]]) -> None:
+        self.behaviors = sorted(templates)
+        self.templates = [templates[b] for b in self.behaviors]
+        # A template's cost against a child who stays at rest: the mean reach of its frames.
+        self.rest_cost = [
+            np.array([float(np.linalg.norm(t, axis=1).mean()) for t in ts]) for ts in self.templates
+        ]
+
+    def features(self, child: ChildState) -> np.ndarray:
+        """``[moved, similarity per behavior]``: how far the hands went (in two forearms, capped
+        at 1) and, per behavior, the share of its modelled gesture the child reproduced (1 -
+        subsequence-DTW cost / the cost of staying at rest: 1 the same motion, 0 none)."""
+        rel = _body_relative(child.joints, child.rate_hz)
+        travel = _hand_travel(rel)
+        moved = min(float(travel.max()) / 2.0, 1.0) if len(travel) else 0.0
+        sims = np.zeros(len(self.behaviors))
+        if len(rel) >= 2:
+            views = (rel, np.ascontiguousarray(_mirror(rel)))
+            for k, (temps, rest) in enumerate(zip(self.templates, self.rest_cost, strict=True)):
+                best = max(
+                    1.0 - min(_subsequence_dtw(t, v) for v in views) / max(r, _EPS)
+                    for t, r in zip(temps, rest, strict=True)
+                )
+                sims[k] = max(best, 0.0)
+        return np.concatenate([[moved], sims])
+
+
+def _behavior_gesture_banks(
+    model: BehaviorModel, skills: Sequence[int], motion_skills: set[int]
+) -> dict[int, _GestureBank]:
+    """Per skill answered by moving, the modelled gestures of its non-opener behaviors."""
+    out: dict[int, _GestureBank] = {}
+    for s in skills:
+        if s not in motion_skills:
+            continue
+        opener = _opener(model, s)
+        templates: dict[int, list[tuple[float, np.ndarray]]] = {}
+        for i in np.flatnonzero(model.skill_of_action == s):
+            b = int(model.behavior_of_action[i])
+            if b in (PRUNED, opener):
+                continue
+            a = model.actions[i]
+            rel = _body_relative(a.joints, a.rate_hz)
+            active = np.flatnonzero(_hand_travel(rel) > _ACTIVE_FOREARMS)
+            if len(active) < 2:
+                continue  # said without a gesture: nothing to imitate
+            part = np.ascontiguousarray(rel[active[0] : active[-1] + 1])
+            templates.setdefault(b, []).append((float(len(active)), part))
+        kept = {
+            b: [t for _, t in sorted(ts, key=lambda x: -x[0])[:_MAX_TEMPLATES]]
+            for b, ts in templates.items()
+        }
+        out[s] = _GestureBank(kept)
+    return out
+
+
+def _opener(model: BehaviorModel, skill: int) -> int | None:
+    """The behavior most of the skill's trials start with (the S^D)."""
+    firsts = [
+        int(model.behavior_of_action[ix[0]])
+        for key, sk in model.trial_skill.items()
+        if sk == skill and (ix := model.actions_of_trial(key))
+    ]
+    return max(set(firsts), key=firsts.count) if firsts else None
 
 
 def _behavior_phrase_banks(
@@ -1242,10 +1446,21 @@ class KNNPolicy:
         skills = model.skills()
         self.skills_ = skills
         self.behaviors_of_skill_ = {s: [*model.behaviors_of_skill(s), END] for s in skills}
+        # Answered in words or by moving: whether children spoke in at least 30% of the
+        # skill's states (the annotations' response kind is never read).
+        self.response_kind_ = {
+            s: "verbal"
+            if np.mean([bool(e.child.phrases) for e in entries if e.skill == s] or [0.0]) >= 0.3
+            else "motion"
+            for s in skills
+        }
+        motion = {s for s, k in self.response_kind_.items() if k == "motion"}
+        use_gestures = self.params_.response_features and self.params_.gesture_features
         self._response = _ResponseFeatures(
             _behavior_phrase_banks(model, skills, embedder)
             if self.params_.response_features
-            else {}
+            else {},
+            _behavior_gesture_banks(model, skills, motion) if use_gestures else {},
         )
         self._tables: dict[int, _SkillTable] = {}
         for s in skills:
@@ -1360,7 +1575,6 @@ class KNNPolicy:
         self.modality_weights_: dict[int, tuple[float, float]] = {}
         self.history_penalty_: dict[int, float | None] = {}
         self.response_weight_: dict[int, float] = {}
-        self.response_kind_: dict[int, str] = {}
         base = (float(self.params_.gesture_weight), float(self.params_.verbal_weight))
         for s, table in self._tables.items():
             if not table.entries:
@@ -1372,10 +1586,10 @@ class KNNPolicy:
             rpart = _ResponseFeatures.distance(table.response, table.response)
             how, groups = self._calibration_groups(table.entries)
             self._parts[s] = (gpart, vpart, groups, how, rpart)
-            spoke = table.response[:, 0] if table.response.shape[1] else np.zeros(0)
-            kind = "verbal" if len(spoke) and float(spoke.mean()) >= 0.3 else "motion"
-            self.response_kind_[s] = kind
+            kind = self.response_kind_[s]
             rw = _RESPONSE_WEIGHT[kind] if self.params_.response_features else 0.0
+            if kind == "motion" and not self.params_.gesture_features:
+                rw = 0.0
             self.response_weight_[s] = rw
             best, best_w, best_p = -1.0, base, self._fixed_penalty()
             ratios = sorted(_WEIGHT_RATIOS, key=lambda r: abs(math.log(r)))
@@ -1575,7 +1789,7 @@ class KNNPolicy:
     def _neighbor(self, entry: TableEntry, dist: float, match: HistoryMatch) -> Neighbor:
         summary = entry.child.joint_summary()
         if self.params_.response_features:
-            summary |= self._response.summary(self._response(entry.skill, entry.child))
+            summary |= self._response.summary(entry.skill, self._response(entry.skill, entry.child))
         return Neighbor(
             entry_id=entry.entry_id,
             session_id=entry.session_id,
@@ -1777,7 +1991,10 @@ class KNNPolicy:
         self._check_fitted()
         if self._matcher is None:
             self._matcher = ExecutedActionMatcher(
-                self._model, distance=self._distance, embedder=self._embedder
+                self._model,
+                distance=self._distance,
+                embedder=self._embedder,
+                gesture_weight=self.params_.executed_gesture_weight,
             )
         return self._matcher
 
@@ -1818,6 +2035,11 @@ def _history_level(query: tuple[int, ...], entry: tuple[int, ...]) -> int:
     if entry[-1] != last:
         return 3
     return 1 if entry.count(last) == query.count(last) else 2
+
+
+def _pos_median(values: np.ndarray) -> float:
+    v = values[np.isfinite(values) & (values > 0)]
+    return float(np.median(v)) if len(v) else 1.0
 
 
 def _with_width(s: ActionSet, dim: int) -> ActionSet:
