@@ -210,3 +210,61 @@ def test_robot_calls_without_a_bridge_say_so(client: TestClient, model_id: int) 
     assert r.status_code == 503 and "bridge" in r.json()["detail"]
     assert client.get("/api/v1/robot/status").json()["connected"] is False
     assert client.post("/api/v1/robot/perform", json={"model_id": model_id}).status_code == 422
+
+
+def test_concurrent_first_suggestions_fit_the_policy_once(
+    client: TestClient, model_id: int, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # Consoles that ask at the same moment, before the policy is fitted, wait for one fit
+    # (seconds of CPU each) instead of each fitting its own.
+    import threading
+    import time
+    from concurrent.futures import ThreadPoolExecutor
+
+    from backend.services.policy import PolicyRegistry
+
+    fits: list[int] = []
+    real_fit = PolicyRegistry._fit
+
+    def slow_fit(self, db, row):  # type: ignore[no-untyped-def]
+        fits.append(threading.get_ident())
+        time.sleep(0.3)  # long enough for every request to arrive while it runs
+        return real_fit(self, db, row)
+
+    monkeypatch.setattr(PolicyRegistry, "_fit", slow_fit)
+    body = _first_trial_state(client, model_id)
+    with ThreadPoolExecutor(4) as pool:
+        answers = list(
+            pool.map(
+                lambda _: client.post(f"/api/v1/models/{model_id}/suggest", json=body), range(4)
+            )
+        )
+    assert [a.status_code for a in answers] == [200] * 4
+    assert len({a.json()["suggestion_id"] for a in answers}) == 4
+    assert len(fits) == 1
+    assert answers[0].json()["behavior_name"]  # names come from the fitted version
+
+
+def test_health_says_ready_once_the_warm_up_is_done(
+    client: TestClient, model_id: int, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import threading
+
+    from backend.services.policy import PolicyRegistry
+
+    release = threading.Event()
+    real_get = PolicyRegistry.get
+
+    def held_get(self, db, version_id):  # type: ignore[no-untyped-def]
+        release.wait(10)
+        return real_get(self, db, version_id)
+
+    assert client.get("/api/v1/health").json()["ready"] is True  # warm-up off in tests
+    monkeypatch.setattr(PolicyRegistry, "get", held_get)
+    thread = client.app.state.policies.warm_active()  # type: ignore[attr-defined]
+    try:
+        assert client.get("/api/v1/health").json()["ready"] is False
+    finally:
+        release.set()
+        thread.join(30)
+    assert client.get("/api/v1/health").json()["ready"] is True

@@ -17,6 +17,10 @@ class Health(BaseModel):
     version: str
     database: str
     sessions: int
+    ready: bool = Field(
+        description="False while the service still warms up at start-up (the phrase embedder "
+        "and the active model's policy): suggestions asked now wait for it."
+    )
 
 
 class TrialOut(BaseModel):

@@ -37,7 +37,7 @@ from backend.learning.policy import (
 from backend.learning.recordings import trial_recordings
 from backend.services.audit import record_audit
 from backend.services.embedding import shared_embedder
-from backend.services.models import behavior_model_of, get_version
+from backend.services.models import ModelNotFoundError, behavior_model_of, get_version
 from backend.services.sessions import load_demonstrations
 
 log = logging.getLogger(__name__)
@@ -76,31 +76,53 @@ class FittedPolicy:
     behaviors_of_skill: dict[int, list[int]]
     rotation: ActionRotation
     lock: threading.Lock
+    # A version's names never change (a repair saves a new version), so a suggestion names its
+    # behaviors from here instead of loading the whole version row every time.
+    skill_names: dict[str, str]
+    behavior_names: dict[str, str]
 
 
 class PolicyRegistry:
-    """Fitted policies by model version, fitted on first use (a few seconds) and then cached."""
+    """Fitted policies by model version, fitted on first use (a few seconds) and then cached.
+
+    A version is fitted once even when many requests ask for it at the same moment: the first
+    fits, the others wait for it (a fit is seconds of CPU; two at once would only halve each).
+    """
 
     def __init__(self, settings: Settings) -> None:
         self._settings = settings
         self._fitted: dict[int, FittedPolicy] = {}
         self._lock = threading.Lock()
+        self._fitting: dict[int, threading.Lock] = {}
+        self._warming: threading.Thread | None = None
 
     @property
     def embedder(self):  # type: ignore[no-untyped-def]
         return shared_embedder(self._settings.embedding_model)
 
+    @property
+    def warming(self) -> bool:
+        """True while the start-up warm-up (:meth:`warm_active`) is still running."""
+        return self._warming is not None and self._warming.is_alive()
+
     def get(self, db: Session, version_id: int) -> FittedPolicy:
         with self._lock:
             hit = self._fitted.get(version_id)
-        if hit is not None:
-            return hit
-        row = get_version(db, version_id, with_actions=True)
-        if row.status != "ready":
-            raise ModelWithdrawnError(version_id)
-        fitted = self._fit(db, row)
-        with self._lock:
-            return self._fitted.setdefault(version_id, fitted)
+            if hit is not None:
+                return hit
+            fitting = self._fitting.setdefault(version_id, threading.Lock())
+        with fitting:
+            with self._lock:
+                hit = self._fitted.get(version_id)
+            if hit is not None:  # fitted by the request we waited for
+                return hit
+            row = get_version(db, version_id, with_actions=True)
+            if row.status != "ready":
+                raise ModelWithdrawnError(version_id)
+            fitted = self._fit(db, row)
+            with self._lock:
+                self._fitting.pop(version_id, None)
+                return self._fitted.setdefault(version_id, fitted)
 
     def _fit(self, db: Session, row: ModelVersion) -> FittedPolicy:
         model, _deleted = behavior_model_of(row)
@@ -133,24 +155,36 @@ class PolicyRegistry:
             policy._insert(TableEntry.from_dict(entry.entry))  # replay the stored online layer
         rotation = ActionRotation(model, distance=distance, embedder=self.embedder, n=3)
         return FittedPolicy(
-            row.id, policy, dict(policy.behaviors_of_skill_), rotation, threading.Lock()
+            row.id,
+            policy,
+            dict(policy.behaviors_of_skill_),
+            rotation,
+            threading.Lock(),
+            skill_names=dict(row.skill_names),
+            behavior_names=dict(row.behavior_names),
         )
 
     def warm_active(self) -> threading.Thread:
-        """Fit the active model's policy in the background, so the first suggestion is fast."""
+        """In the background: load the phrase embedder and fit the active model's policy, so
+        the first suggestion is as fast as the others (``/api/v1/health`` says ``ready``
+        when this is done)."""
         from backend.db.session import session_scope
         from backend.services.models import active_version_id
 
         def run() -> None:
             try:
+                self.embedder.embed(["warm-up"])  # loads the sentence model (torch) once
                 with session_scope(self._settings) as db:
                     version = active_version_id(db)
                     if version is not None:
                         self.get(db, version)
-            except Exception as exc:  # a broken model must not stop the service; its requests say why
+            except (
+                Exception
+            ) as exc:  # a broken model must not stop the service; its requests say why
                 log.warning("could not prepare the active model's policy: %s", exc)
 
         thread = threading.Thread(target=run, name="tlfd-policy-warmup", daemon=True)
+        self._warming = thread
         thread.start()
         return thread
 
@@ -186,17 +220,17 @@ def child_state_from_payload(payload: dict[str, Any], *, embedder: Any) -> Child
     )
 
 
-def _behavior_label(row: ModelVersion, behavior: int) -> str:
+def _behavior_label(behavior_names: dict[str, str], behavior: int) -> str:
     if behavior == END:
         return "End"
-    return row.behavior_names.get(str(behavior), f"behavior {behavior}")
+    return behavior_names.get(str(behavior), f"behavior {behavior}")
 
 
-def _named(row: ModelVersion, suggestion: dict[str, Any]) -> dict[str, Any]:
+def _named(fitted: FittedPolicy, suggestion: dict[str, Any]) -> dict[str, Any]:
     """Add readable names beside behavior ids, as a wizard reads them."""
 
     def name(b: Any) -> str:
-        return "End" if b == "End" else _behavior_label(row, int(b))
+        return "End" if b == "End" else _behavior_label(fitted.behavior_names, int(b))
 
     out = dict(suggestion)
     out["behavior_name"] = name(out["behavior"])
@@ -212,7 +246,7 @@ def _named(row: ModelVersion, suggestion: dict[str, Any]) -> dict[str, Any]:
         }
         for a in out["alternatives"]
     ]
-    out["skill_name"] = row.skill_names.get(str(out["skill"]), f"skill {out['skill']}")
+    out["skill_name"] = fitted.skill_names.get(str(out["skill"]), f"skill {out['skill']}")
     return out
 
 
@@ -228,8 +262,11 @@ def suggest(
     live_session_id: int | None = None,
 ) -> dict[str, Any]:
     """Ask the policy for the next behavior and store the suggestion with its evidence."""
-    row = get_version(db, version_id)
-    if row.status != "ready":  # withdrawn while its policy sat in the cache
+    # Only the status column: the whole row (tens of kB of JSON) is read once, at fit time.
+    status = db.scalar(select(ModelVersion.status).where(ModelVersion.id == version_id))
+    if status is None:
+        raise ModelNotFoundError(version_id)
+    if status != "ready":  # withdrawn while its policy sat in the cache
         registry.forget(version_id)
         raise ModelWithdrawnError(version_id)
     fitted = registry.get(db, version_id)
@@ -240,7 +277,7 @@ def suggest(
     )
     with fitted.lock:
         s = fitted.policy.suggest(state)
-    out = _named(row, s.to_dict())
+    out = _named(fitted, s.to_dict())
     db.add(
         SuggestionRecord(
             id=s.suggestion_id,
