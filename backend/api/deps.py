@@ -13,8 +13,12 @@ from backend.config import Settings
 from backend.db.session import open_session
 from backend.services.users import Principal
 
+# The dependencies that only read what is already in memory are ``async``: FastAPI runs a plain
+# ``def`` dependency on a worker thread, and a hop there and back per dependency per request
+# is most of a cheap request's time on a busy machine.
 
-def get_app_settings(request: Request) -> Settings:
+
+async def get_app_settings(request: Request) -> Settings:
     return request.app.state.settings
 
 
@@ -36,7 +40,7 @@ def get_db(settings: SettingsDep) -> Iterator[Session]:
 DbDep = Annotated[Session, Depends(get_db)]
 
 
-def get_current_user(request: HTTPConnection) -> Principal:
+async def get_current_user(request: HTTPConnection) -> Principal:
     """The caller that ``backend.api.access.authorize`` authenticated for this request."""
     user = getattr(request.state, "user", None)
     if user is None:  # only a route listed as public in the access table gets here
@@ -47,7 +51,7 @@ def get_current_user(request: HTTPConnection) -> Principal:
 CurrentUserDep = Annotated[Principal, Depends(get_current_user)]
 
 
-def get_actor(user: CurrentUserDep) -> str:
+async def get_actor(user: CurrentUserDep) -> str:
     """Who the audit trail names for this request: the authenticated user."""
     return user.username
 

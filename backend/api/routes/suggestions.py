@@ -4,11 +4,13 @@ from __future__ import annotations
 
 from typing import Any, Literal
 
+import anyio
 from fastapi import APIRouter, Request, status
 from pydantic import BaseModel, Field
 
 from backend.api.deps import ActorDep, DbDep
 from backend.api.schemas import ErrorOut
+from backend.db.session import session_scope
 from backend.services import policy as service
 
 router = APIRouter(prefix="/api/v1/models/{model_id}", tags=["suggestions"])
@@ -78,26 +80,46 @@ def _behavior_id(b: int | str | None) -> int | None:
     return END if b == "End" else b  # type: ignore[return-value]
 
 
+# Suggestions computed at once. The work is CPU (the policy, then storing the suggestion) under
+# one GIL: more threads at it only trade the GIL and SQLite's write lock back and forth and
+# stretch every request; a short queue in front of a couple of threads keeps the tail short.
+SUGGEST_SLOTS = 2
+
+
 @router.post(
     "/suggest",
     responses=ERRORS,
     summary="Suggest the next behavior, with its neighbors and alternatives",
 )
-def suggest(
-    model_id: int, body: SuggestRequest, request: Request, db: DbDep, actor: ActorDep
+async def suggest(
+    model_id: int, body: SuggestRequest, request: Request, actor: ActorDep
 ) -> dict[str, Any]:
-    out = service.suggest(
-        db,
-        request.app.state.policies,
-        model_id,
-        skill=body.skill,
-        history=body.history,
-        child=body.child.payload(),
-        actor=actor,
-        live_session_id=body.live_session_id,
-    )
-    db.commit()
-    return out
+    settings = request.app.state.settings
+    registry = request.app.state.policies
+    child = body.child.payload()
+
+    def run() -> dict[str, Any]:
+        with session_scope(settings) as db:  # commits the stored suggestion, or rolls back
+            return service.suggest(
+                db,
+                registry,
+                model_id,
+                skill=body.skill,
+                history=body.history,
+                child=child,
+                actor=actor,
+                live_session_id=body.live_session_id,
+            )
+
+    # One worker-thread hop for the whole request (the event loop never runs the policy).
+    return await anyio.to_thread.run_sync(run, limiter=_slots(request.app.state))
+
+
+def _slots(state: Any) -> anyio.CapacityLimiter:
+    limiter = getattr(state, "suggest_slots", None)
+    if limiter is None:  # made on first use, inside the app's event loop
+        limiter = state.suggest_slots = anyio.CapacityLimiter(SUGGEST_SLOTS)
+    return limiter
 
 
 @router.post(
