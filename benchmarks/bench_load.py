@@ -3,17 +3,26 @@
 The service (``python -m backend.cli serve``, its own process, 127.0.0.1) runs on a store with
 the bundled simulated dataset (16 sessions) and a model of it; each client (its own
 ``httpx.AsyncClient`` and connection, a bearer token) POSTs ``/api/v1/models/{id}/suggest``
-once a second with a realistic child state (the participant's joints and phrases over the
-state window, the trial's behavior history), taken from the stored sessions. Prints errors,
-p50/p99/max latency and throughput; exits 1 if any request failed.
+``--rate`` times a second with a realistic child state (the participant's joints and phrases
+over the state window, the trial's behavior history), taken from the stored sessions. The
+state's phrases are already embedded: the service embedded every phrase of the stored
+sessions when it fitted the policy, at start-up. Prints errors, p50/p99/max latency and
+throughput; exits 1 if any request failed.
 
-    python benchmarks/bench_load.py                              # 50 clients x 60 s
-    python benchmarks/bench_load.py --seconds 10 --clients 50    # the CI run (scripts/test.sh)
+    python benchmarks/bench_load.py                              # issue #4: 20 consoles x 2/s, 30 s
+    python benchmarks/bench_load.py --seconds 10                 # the CI run (scripts/test.sh)
+    python benchmarks/bench_load.py --clients 50 --rate 1        # 50 clients once a second
     python benchmarks/bench_load.py --store DIR                  # keep / reuse the store in DIR
 
-The model is learned by the pipeline (``--model learned``, a few minutes on 2 cores the first
-time; cached in ``--store``) or is the annotated oracle (``--model oracle``, seconds): the
-suggestion path is the same for both.
+Measuring starts once the service says it is warm (``/api/v1/health`` ``ready``: the embedder
+loaded, the active model's policy fitted) and every client has its connection open (as a
+console has), so the figures are the service's steady state; the first suggestion's time is
+printed on its own. The machine's load average is printed beside the figures: on a shared
+machine, other processes' CPU shows up in the tail.
+
+The model is learned by the pipeline (``--model learned``, under a minute on 2 cores the first
+time; cached in ``--store``) or is the annotated oracle (``--model oracle``): the suggestion
+path is the same for both.
 """
 
 from __future__ import annotations
@@ -203,17 +212,28 @@ class Server:
             stdout=self._log,
             stderr=subprocess.STDOUT,
         )
-        deadline = time.monotonic() + 120
+        # Up, then warm: the service fits the active model's policy in the background at
+        # start-up and says so in /health; a request sent before would wait for that fit.
+        t0 = time.monotonic()
+        deadline = t0 + 300
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
                 raise SystemExit(f"the server exited: {log_path.read_text()[-2000:]}")
             try:
-                if httpx.get(f"{self.url}/api/v1/health", timeout=2).status_code == 200:
+                res = httpx.get(f"{self.url}/api/v1/health", timeout=2)
+                if res.status_code == 200 and res.json().get("ready"):
+                    self.warm_s = time.monotonic() - t0
                     return
             except httpx.HTTPError:
-                time.sleep(0.2)
+                pass
+            time.sleep(0.2)
         self.stop()
-        raise SystemExit("the server did not come up in 120 s")
+        raise SystemExit("the server was not ready in 300 s")
+
+    def cpu_s(self) -> float:
+        """The server process's CPU time so far (user + system), from /proc."""
+        fields = Path(f"/proc/{self.proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
     def stop(self) -> None:
         if self.proc.poll() is None:
@@ -233,6 +253,7 @@ async def client(
     http: httpx.AsyncClient,
     n: int,
     clients: int,
+    rate: float,
     url: str,
     bodies: list[bytes],
     seconds: float,
@@ -240,11 +261,13 @@ async def client(
     latencies: list[float],
     errors: list[str],
 ) -> None:
-    """Ask once a second (phases spread over the second), each time another state."""
-    phase = n / clients
+    """Ask ``rate`` times a second (the clients' phases spread over one period), each time
+    another state; a late answer delays only this client's next question."""
+    period = 1.0 / rate
+    phase = period * n / clients
     k = 0
-    while phase + k < seconds:
-        await asyncio.sleep(max(0.0, t_start + phase + k - time.perf_counter()))
+    while phase + k * period < seconds:
+        await asyncio.sleep(max(0.0, t_start + phase + k * period - time.perf_counter()))
         body = bodies[(n * 7919 + k) % len(bodies)]
         t0 = time.perf_counter()
         try:
@@ -258,22 +281,27 @@ async def client(
 
 
 async def run_load(
-    url: str, token: str, bodies: list[bytes], clients: int, seconds: float
+    url: str, token: str, bodies: list[bytes], clients: int, rate: float, seconds: float
 ) -> tuple[list[float], list[str], float]:
     latencies: list[float] = []
     errors: list[str] = []
     headers = {"Authorization": f"Bearer {token}", "Content-Type": "application/json"}
     async with contextlib.AsyncExitStack() as stack:
-        # Every client is made before the clock starts: making one takes milliseconds of
-        # this event loop (an SSL context), and 50 of them would bunch the first second up.
+        # Every client is made and connected before the clock starts, as a console is before
+        # it asks: making one takes milliseconds of this event loop (an SSL context), and 50
+        # of them would bunch the first second up. Their first answers are not counted.
         https = [
             await stack.enter_async_context(httpx.AsyncClient(headers=headers, timeout=30))
             for _ in range(clients)
         ]
+        for i, http in enumerate(https):
+            res = await http.post(url, content=bodies[i % len(bodies)])
+            if res.status_code != 200:
+                errors.append(f"connecting: {res.status_code} {res.text[:200]}")
         t_start = time.perf_counter()
         await asyncio.gather(
             *(
-                client(http, n, clients, url, bodies, seconds, t_start, latencies, errors)
+                client(http, n, clients, rate, url, bodies, seconds, t_start, latencies, errors)
                 for n, http in enumerate(https)
             )
         )
@@ -285,8 +313,11 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    p.add_argument("--clients", type=int, default=50)
-    p.add_argument("--seconds", type=float, default=60.0)
+    p.add_argument("--clients", type=int, default=20, help="concurrent consoles (default 20)")
+    p.add_argument(
+        "--rate", type=float, default=2.0, help="suggestions a second per client (default 2)"
+    )
+    p.add_argument("--seconds", type=float, default=30.0)
     p.add_argument("--store", help="directory of the store to use/keep (default: a temporary one)")
     p.add_argument("--model", choices=["learned", "oracle"], default="learned")
     p.add_argument("--json", action="store_true", help="also print the figures as JSON")
@@ -298,6 +329,7 @@ def main(argv: list[str] | None = None) -> int:
         data_dir=root / "data", database_url=f"sqlite:///{root / 'data' / 'tlfd.db'}"
     )
     model_id = prepare_store(settings, args.model)
+    _make_active(settings, model_id)  # the model the service warms at start-up
     requests = suggestion_requests(settings, model_id)
     bodies = [json.dumps(r).encode() for r in requests]
     token = admin_token(settings)
@@ -308,6 +340,7 @@ def main(argv: list[str] | None = None) -> int:
 
     server = Server(settings, root / "server.log")
     try:
+        log(f"service ready (embedder loaded, policy fitted) {server.warm_s:.1f} s after start")
         url = f"{server.url}/api/v1/models/{model_id}/suggest"
         t0 = time.perf_counter()
         first = httpx.post(
@@ -316,15 +349,21 @@ def main(argv: list[str] | None = None) -> int:
             timeout=300,
             headers={"Authorization": f"Bearer {token}", "Content-Type": "application/json"},
         )
-        warm = time.perf_counter() - t0
+        first_ms = (time.perf_counter() - t0) * 1000
         if first.status_code != 200:
             log(f"the first suggestion failed: {first.status_code} {first.text[:300]}")
             return 1
-        log(f"first suggestion (fits the policy for the model): {warm:.1f} s")
-        log(f"{args.clients} clients x {args.seconds:.0f} s, one suggestion a second each ...")
-        latencies, errors, wall = asyncio.run(
-            run_load(url, token, bodies, args.clients, args.seconds)
+        log(f"first suggestion: {first_ms:.0f} ms")
+        log(
+            f"{args.clients} clients x {args.seconds:.0f} s, {args.rate:g} suggestions a second "
+            "each ..."
         )
+        load_before = os.getloadavg()[0]
+        cpu_before = server.cpu_s()
+        latencies, errors, wall = asyncio.run(
+            run_load(url, token, bodies, args.clients, args.rate, args.seconds)
+        )
+        cpu = server.cpu_s() - cpu_before
     finally:
         server.stop()
         if tmp is not None:
@@ -333,6 +372,7 @@ def main(argv: list[str] | None = None) -> int:
     ms = np.array(latencies) * 1000
     figures = {
         "clients": args.clients,
+        "rate_per_client": args.rate,
         "seconds": args.seconds,
         "model": args.model,
         "requests": len(latencies),
@@ -341,19 +381,33 @@ def main(argv: list[str] | None = None) -> int:
         "p99_ms": round(float(np.percentile(ms, 99)), 1) if len(ms) else None,
         "max_ms": round(float(ms.max()), 1) if len(ms) else None,
         "throughput_rps": round(len(latencies) / wall, 1),
-        "first_suggestion_s": round(warm, 2),
+        "server_cpu_ms_per_request": round(cpu / max(1, len(latencies)) * 1000, 1),
+        "first_suggestion_ms": round(first_ms, 1),
+        "ready_after_s": round(server.warm_s, 1),
+        "load_average_1min": round(load_before, 2),
+        "cores": os.cpu_count(),
     }
     print(
-        f"load: {figures['clients']} clients x {figures['seconds']:.0f} s ({args.model} model): "
-        f"{figures['requests']} suggestions, {figures['errors']} errors, "
+        f"load: {figures['clients']} clients x {args.rate:g}/s x {figures['seconds']:.0f} s "
+        f"({args.model} model): {figures['requests']} suggestions, {figures['errors']} errors, "
         f"p50 {figures['p50_ms']} ms, p99 {figures['p99_ms']} ms, max {figures['max_ms']} ms, "
-        f"{figures['throughput_rps']} req/s"
+        f"{figures['throughput_rps']} req/s (server CPU {figures['server_cpu_ms_per_request']} ms "
+        f"a request; load average {figures['load_average_1min']} on {figures['cores']} cores)"
     )
     if args.json:
         print(json.dumps(figures))
     for e in errors[:5]:
         print(f"error: {e}")
     return 1 if errors else 0
+
+
+def _make_active(settings: Settings, model_id: int) -> None:
+    from backend.db.session import session_scope
+    from backend.services.models import activate_version, active_version_id
+
+    with session_scope(settings) as db:
+        if active_version_id(db) != model_id:
+            activate_version(db, model_id, actor="bench")
 
 
 if __name__ == "__main__":

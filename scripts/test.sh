@@ -52,9 +52,10 @@ fi
 ruff check .
 python -m pytest "$@"
 
-# The full run (no pytest arguments, as CI runs it) ends with a short load run: 50 suggestion
-# clients, one request a second each for 10 s, against the real service; any failed request
-# fails the run. Its figures are printed, not asserted (benchmarks/bench_load.py).
+# The full run (no pytest arguments, as CI runs it) ends with a short load run: 20 suggestion
+# clients (consoles), two requests a second each for 10 s, against the real service once it
+# is warm; any failed request fails the run. Its figures are printed, not asserted
+# (benchmarks/bench_load.py).
 if [ $# -eq 0 ]; then
-  python benchmarks/bench_load.py --seconds 10 --clients 50
+  python benchmarks/bench_load.py --seconds 10 --clients 20 --rate 2
 fi
