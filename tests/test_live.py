@@ -583,3 +583,33 @@ def test_bad_input(app_client: TestClient, tokens: dict[str, str], store: Settin
     ):
         pass
     assert refused.value.code == 1008
+
+
+def test_the_loop_wakes_when_the_response_window_closes_not_a_tick_later() -> None:
+    # The suggestion is asked the moment the participant has been quiet for QUIET_S (or the
+    # deadline passes), not at the next 50 ms tick after it.
+    from types import SimpleNamespace
+
+    from backend.services.live import QUIET_S, TICK_S, LiveRuntime
+
+    now = 10.0
+    waiting = {
+        "phase": "waiting",
+        "last_action": {"t_start": 7.0, "t_end": 8.0},
+        "deadline_t": 20.0,
+        "response": {"first_t": 8.5, "last_t": now - QUIET_S + 0.02},
+    }
+
+    def until_due(state: dict[str, Any], status: str = "active") -> float:
+        rt = SimpleNamespace(state=state, status=status, mode="assist", clock=lambda: now)
+        return LiveRuntime._until_due(rt)  # type: ignore[arg-type]
+
+    assert until_due(waiting) == pytest.approx(0.021, abs=1e-6)
+    assert until_due({**waiting, "response": None, "deadline_t": now + 0.01}) == pytest.approx(
+        0.011, abs=1e-6
+    )
+    assert until_due({**waiting, "response": None}) == TICK_S  # the deadline is far
+    # already due (the tick that just ran decided not to suggest) or not waiting: plain ticks
+    assert until_due({**waiting, "response": {"first_t": 8.5, "last_t": 8.6}}) == TICK_S
+    assert until_due({**waiting, "phase": "deciding"}) == TICK_S
+    assert until_due(waiting, status="stopped") == TICK_S

@@ -585,7 +585,25 @@ class LiveRuntime:
                 raise
             except Exception:  # one bad tick must not end a therapy session
                 log.exception("live session %s: tick failed", self.id)
-            await asyncio.sleep(TICK_S)
+            await asyncio.sleep(self._until_due())
+
+    def _until_due(self) -> float:
+        """Seconds to the next tick: TICK_S, or less when the response window closes sooner
+        (the participant quiet for QUIET_S, or the deadline), so the suggestion is asked at
+        that moment rather than up to a tick later."""
+        st = self.state
+        last = st.get("last_action")
+        if self.status != "active" or self.mode != "assist":
+            return TICK_S
+        if st.get("phase") != "waiting" or last is None:
+            return TICK_S
+        due = [st["deadline_t"]] if st.get("deadline_t") is not None else []
+        resp = st.get("response")
+        if resp is not None:
+            due.append(max(resp["last_t"] + QUIET_S, last["t_end"]))
+        remaining = min(due, default=0.0) - self.clock()
+        # Already due and the tick that just ran did not suggest: back to the plain tick.
+        return TICK_S if remaining <= 0 else min(TICK_S, remaining + 0.001)
 
     async def _tick(self) -> None:
         now_m = time.monotonic()

@@ -1,0 +1,189 @@
+"""Streaming: a participant's phrase arriving -> the suggestion that uses it, in a live session.
+
+    python benchmarks/bench_streaming.py [--n 20] [--json]
+
+An assisted live session on the sandbox store (simulated sessions + their annotated model,
+``backend.live.sandbox``), driven as the console and a speech recogniser drive it: the
+console WebSocket (``/api/v1/live/{id}/console``) starts each trial; once the robot's S^D has
+ended, one participant phrase is sent on the participant stream WebSocket
+(``/api/v1/live/{id}/stream/participant``, protocol ``tlfd.live/1``, unstamped so the server
+stamps its arrival); the console then waits for the pushed state whose pending suggestion was
+computed with that phrase (its stored state, ``suggestions.state``, names the phrase: checked
+for every trial). Half the phrases are ones the model was fitted on (already embedded), half
+new wordings (embedded when they arrive). Per trial:
+
+* ``embedded``: phrase sent -> the console's echo of it, which the server pushes after the
+  phrase is embedded and in the state window (embedding happens on arrival, not at suggestion);
+* ``to_suggestion``: phrase sent -> the suggestion pushed to the console;
+* ``held``: how long of that the loop waited on purpose: the response is over, and the policy
+  asked, once the participant has been quiet for ``QUIET_S`` (``backend.services.live``), so a
+  second phrase or a gesture still counts; computed from the server's own stamps;
+* ``after_hold``: ``to_suggestion - held``: asking the policy, storing the suggestion and
+  pushing it, once the loop may suggest.
+
+The service runs in this process (Starlette's TestClient, as ``bench_console.py``): no robot
+bridge, so the robot's actions end on their own clock.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+import uuid
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from fastapi.testclient import TestClient
+
+from backend.api.main import create_app
+from backend.config import Settings
+from backend.db.models import SuggestionRecord
+from backend.db.session import session_scope
+from backend.live.sandbox import store_sandbox
+from backend.services.live import QUIET_S
+from backend.services.users import create_token, create_user
+
+# New wordings (never in the fitted sessions): embedded when they arrive.
+NEW_WORDS = ("a cow says moo", "i want the ball please", "bye bye", "it is a cow", "more please")
+
+
+def _pct(xs: list[float]) -> dict[str, Any]:
+    if not xs:
+        return {"n": 0, "p50_ms": None, "p95_ms": None, "max_ms": None}
+    a = np.asarray(xs)
+    return {
+        "n": len(xs),
+        "p50_ms": round(float(np.percentile(a, 50)), 2),
+        "p95_ms": round(float(np.percentile(a, 95)), 2),
+        "max_ms": round(float(a.max()), 2),
+    }
+
+
+def _cmd(ws: Any, kind: str, **kw: Any) -> None:
+    ws.send_json(
+        {"type": "command", "command_id": uuid.uuid4().hex, "command": {"kind": kind, **kw}}
+    )
+
+
+def _known_phrases(settings: Settings) -> list[str]:
+    """The children's phrases of the stored sessions (the fitted policy embedded them)."""
+    from sqlalchemy import select
+
+    from backend.db.models import PhraseRow
+
+    with session_scope(settings) as db:
+        texts = db.scalars(select(PhraseRow.text).where(PhraseRow.speaker == "child")).all()
+    return sorted(set(texts))[:20] or ["cow"]
+
+
+def run(n: int) -> dict[str, Any]:
+    tmp = Path(tempfile.mkdtemp(prefix="bench-streaming-"))
+    settings = Settings(data_dir=tmp, database_url=f"sqlite:///{tmp / 'store.db'}")
+    store_sandbox(settings)
+    known = _known_phrases(settings)
+    with session_scope(settings) as db:
+        user = create_user(
+            db, f"bench-{uuid.uuid4().hex[:6]}", "bench-password", "wizard", actor="bench"
+        )
+        _, token = create_token(db, user, "bench", actor="bench")
+    samples: dict[str, list[float]] = {
+        "embedded": [],
+        "to_suggestion": [],
+        "held": [],
+        "after_hold": [],
+    }
+    used = 0
+    app = create_app(settings)
+    with TestClient(app, headers={"Authorization": f"Bearer {token}"}) as c:
+        # A long response window: the suggestion comes when the response is over, not at a deadline.
+        live = c.post(
+            "/api/v1/live", json={"participant": "BENCH", "response_window_s": 20.0}
+        ).json()
+        lid = live["id"]
+        with (
+            c.websocket_connect(f"/api/v1/live/{lid}/console") as ws,
+            c.websocket_connect(f"/api/v1/live/{lid}/stream/participant") as stream,
+        ):
+            ws.receive_json()
+            for i in range(n):
+                _cmd(ws, "new_trial")
+                while True:  # the robot performs the S^D; the response window opens
+                    msg = ws.receive_json()
+                    if msg["type"] == "state" and msg["state"]["phase"] == "waiting":
+                        state = msg["state"]
+                        break
+                clock = c.get(f"/api/v1/live/{lid}").json()["clock_s"]
+                time.sleep(max(0.0, state["last_action"]["t_end"] - clock) + 0.1)
+                text = known[i % len(known)] if i % 2 == 0 else f"{NEW_WORDS[i % 5]} {i}"
+                t0 = time.perf_counter()
+                stream.send_json({"type": "phrase", "text": text})
+                echoed = None
+                while True:
+                    msg = ws.receive_json()
+                    now = time.perf_counter()
+                    if msg["type"] == "phrase" and msg["phrase"]["text"] == text:
+                        echoed = now
+                    if msg["type"] == "state" and msg["state"]["pending"] is not None:
+                        pushed, st = now, msg["state"]
+                        break
+                sid = st["pending"]["suggestion_id"]
+                with session_scope(settings) as db:
+                    rec = db.get(SuggestionRecord, sid)
+                    phrases = rec.state["phrases"] if rec is not None else []
+                if text not in phrases:
+                    raise SystemExit(f"trial {i}: suggestion {sid} was made without {text!r}")
+                used += 1
+                # Server stamps (session seconds): the phrase's end is its arrival; the loop
+                # may suggest QUIET_S after the response's last moment.
+                held = (st["response"]["last_t"] + QUIET_S) - st["response"]["first_t"]
+                total = (pushed - t0) * 1000
+                samples["embedded"].append((echoed - t0) * 1000 if echoed else float("nan"))
+                samples["to_suggestion"].append(total)
+                samples["held"].append(held * 1000)
+                samples["after_hold"].append(total - held * 1000)
+                print(
+                    f"  {i + 1}/{n} {text!r}: embedded {samples['embedded'][-1]:.1f} ms, "
+                    f"suggestion {total:.1f} ms (held {held * 1000:.0f} ms, "
+                    f"after {total - held * 1000:.1f} ms)",
+                    file=sys.stderr,
+                )
+            _cmd(ws, "end")
+    return {
+        "trials": n,
+        "suggestions_using_the_phrase": used,
+        "quiet_s": QUIET_S,
+        **{k: _pct(v) for k, v in samples.items()},
+    }
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=int, default=20, help="trials (one phrase each)")
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args()
+    out = run(args.n)
+    if args.json:
+        print(json.dumps(out, indent=2))
+        return 0
+    print(
+        f"streaming: {out['suggestions_using_the_phrase']}/{out['trials']} suggestions used the "
+        f"phrase just sent (quiet rule {out['quiet_s']:g} s)"
+    )
+    print(f"{'latency':<15}{'n':>4}{'p50 ms':>10}{'p95 ms':>10}{'max ms':>10}")
+    for k in ("embedded", "to_suggestion", "held", "after_hold"):
+        r = out[k]
+        print(f"{k:<15}{r['n']:>4}{r['p50_ms']:>10.2f}{r['p95_ms']:>10.2f}{r['max_ms']:>10.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
