@@ -147,6 +147,16 @@ def _rot_z(a: np.ndarray) -> np.ndarray:
     return np.stack([c, -s, z, s, c, z, z, z, o], axis=-1).reshape(*a.shape, 3, 3)
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``np.cross`` of ``(..., 3)`` arrays, the same products in the same order: np.cross's
+    axis handling costs several times the arithmetic on the IK's small arrays."""
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[..., 0] = a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]
+    out[..., 1] = a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]
+    out[..., 2] = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+    return out
+
+
 def arm_forward_kinematics(
     arm: ArmGeometry, q_rad: np.ndarray, *, wrist_yaw_rad: float = 0.0
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -192,9 +202,9 @@ def arm_jacobians(
         r_yaw[:, :, 2],
     )
     origins = (shoulder, shoulder, elbow, elbow)
-    jac_h = np.stack([np.cross(a, hand - o) for a, o in zip(axes, origins, strict=True)], axis=2)
+    jac_h = np.stack([_cross(a, hand - o) for a, o in zip(axes, origins, strict=True)], axis=2)
     jac_e = np.stack(
-        [np.cross(axes[0], elbow - shoulder), np.cross(axes[1], elbow - shoulder)]
+        [_cross(axes[0], elbow - shoulder), _cross(axes[1], elbow - shoulder)]
         + [np.zeros_like(elbow)] * 2,
         axis=2,
     )
