@@ -192,3 +192,10 @@ def test_retargeting_error_on_msr_gestures_is_bounded() -> None:
     # shoulder limits). Bounds leave a margin, not a free pass.
     assert np.median(err) < 0.01
     assert np.percentile(err, 95) < 0.08
+
+
+def test_jacobian_cross_products_equal_numpys() -> None:
+    rng = np.random.default_rng(7)
+    for sa, sb in [((50, 3), (50, 3)), ((50, 3), (3,)), ((3,), (50, 3))]:
+        a, b = rng.normal(size=sa), rng.normal(size=sb)
+        np.testing.assert_array_equal(kin._cross(a, b), np.cross(a, b))
