@@ -67,6 +67,24 @@ def _frame_json(frame: Sequence[float] | np.ndarray | None) -> p.Frame:
     return [None if not math.isfinite(v) else v for v in vals]
 
 
+def _joint_frames(
+    frames: np.ndarray | Sequence[Sequence[float | None] | None] | None,
+    *,
+    rate_hz: float,
+    t0: float,
+) -> p.JointFrames | None:
+    if frames is None:
+        return None
+    return p.JointFrames(t0=t0, rate_hz=rate_hz, frames=[_frame_json(f) for f in frames])
+
+
+def _utterances(speech: Sequence[tuple[str, float]] | Sequence[str]) -> list[p.Speech]:
+    return [
+        p.Speech(text=s, start_s=0.0) if isinstance(s, str) else p.Speech(text=s[0], start_s=s[1])
+        for s in speech
+    ]
+
+
 class BridgeClient:
     """Reconnecting client. ``status`` is ``connecting`` / ``connected`` / ``disconnected``."""
 
@@ -227,7 +245,9 @@ class BridgeClient:
         if ws is None or not self._connected.is_set():
             raise BridgeUnavailable(f"bridge not connected ({self.status}: {self.status_detail})")
         try:
-            await asyncio.wait_for(ws.send(msg.model_dump_json()), self.timeout_s)
+            # A timeout scope, not wait_for: no extra task, the message leaves in this step.
+            async with asyncio.timeout(self.timeout_s):
+                await ws.send(msg.model_dump_json())
         except ConnectionClosed as exc:
             raise BridgeUnavailable("bridge connection lost") from exc
         except TimeoutError as exc:
@@ -263,20 +283,39 @@ class BridgeClient:
         """Perform a behavior: ``frames`` ``(n, 12)`` (NaN/None = lost) and/or ``speech``
         (texts, or ``(text, start_s)`` pairs). With neither, replays a behavior the bridge has
         already been sent under this name. Returns once the robot has started it."""
-        joints = None
-        if frames is not None:
-            joints = p.JointFrames(t0=t0, rate_hz=rate_hz, frames=[_frame_json(f) for f in frames])
-        utterances = [
-            p.Speech(text=s, start_s=0.0)
-            if isinstance(s, str)
-            else p.Speech(text=s[0], start_s=s[1])
-            for s in speech
-        ]
-        msg = p.Perform(id="", behavior=behavior, joints=joints, speech=utterances)
+        msg = p.Perform(
+            id="",
+            behavior=behavior,
+            joints=_joint_frames(frames, rate_hz=rate_hz, t0=t0),
+            speech=_utterances(speech),
+        )
         # Retargeting a whole trial takes longer than a plain command.
         ack = await self._call(msg, timeout_s=timeout_s or max(self.timeout_s, 10.0))
         assert ack.report is not None
         return ack.report
+
+    async def prepare(
+        self,
+        behavior: str,
+        *,
+        frames: np.ndarray | Sequence[Sequence[float | None] | None] | None = None,
+        rate_hz: float = 20.0,
+        speech: Sequence[tuple[str, float]] | Sequence[str] = (),
+        wait: bool = False,
+        timeout_s: float | None = None,
+    ) -> None:
+        """Have the bridge retarget a behavior ahead of its ``perform`` with the same name and
+        data, which then starts at once. ``wait``: until it is ready (refusals raise);
+        otherwise fire-and-forget."""
+        msg = p.Prepare(
+            behavior=behavior,
+            joints=_joint_frames(frames, rate_hz=rate_hz, t0=0.0),
+            speech=_utterances(speech),
+        )
+        if wait:
+            await self._call(msg, timeout_s=timeout_s or max(self.timeout_s, 10.0))
+        else:
+            await self._send(msg)
 
     async def follow(
         self,

@@ -5,11 +5,18 @@ Every message is one JSON object with a ``type``. The bridge greets each connect
 (``ok`` false plus an ``error`` code on refusal); ``follow`` frames are fire-and-forget
 (a live stream must not wait for round trips) and ``heartbeat`` is answered by nothing but
 keeps the watchdog fed. The bridge pushes ``state`` at a fixed rate (default 20 Hz) and
-``event`` messages as things happen.
+``event`` messages as things happen. When a ``perform`` has put out its first joint setpoint
+(the very next control tick) the bridge pushes ``event`` {kind: started} and a ``state`` at
+once, without waiting for the next state period.
 
 Backend → bridge
     ``hello``      {client}                                  optional introduction
     ``perform``    {id, behavior, joints?, speech[], replace} run an action / a whole trial
+    ``prepare``    {id?, behavior, joints?, speech[]}         retarget a behavior ahead of its
+                                                              ``perform`` (moves nothing); a
+                                                              perform of the same name and
+                                                              frames then starts at once;
+                                                              acked only with an id
     ``follow``     {t_s, frame, who}                          one live 12-channel frame
     ``say``        {id?, text}                                say a phrase now, the motion
                                                               untouched (the wizard's live
@@ -25,10 +32,15 @@ Bridge → backend
     ``welcome``    {protocol, robot, joint_names, viser_url, watchdog_s}
     ``ack``        {id, ok, error?, detail, report?}
     ``state``      {t_s, mode, positions_rad, ...}
-    ``event``      {kind, behavior?, detail, data}   kinds: speech, clamped, done, stopped,
-                                                     resumed, watchdog, error
+    ``event``      {kind, behavior?, detail, data}   kinds: started, speech, clamped, done,
+                                                     stopped, resumed, watchdog, error
                                                      (speech detail: start, end, or dropped
                                                      when live phrases pile up)
+
+``say``, ``prepare`` and the ``started`` event are later additions to ``tlfd.bridge/1``, all
+optional: an older bridge refuses the two messages as ``bad_request`` (the backend sends them
+without an id, so nothing waits on it and performs work as before), and clients ignore event
+kinds they do not know.
 
 Error codes in ``ack.error``: ``bad_request`` (invalid message), ``unknown_behavior``
 (``perform`` without ``joints``/``speech`` for a name the bridge has not seen), ``stopped``
@@ -109,6 +121,18 @@ class Perform(_Message):
     speech: list[Speech] = Field(default_factory=list)
 
 
+class Prepare(_Message):
+    """Retarget a behavior ahead of its ``perform`` and keep it under its name (moves
+    nothing): the console prepares what it suggests, so an accept starts without retargeting.
+    A later ``perform`` of that name with the same frames (or with none) uses it."""
+
+    type: Literal["prepare"] = "prepare"
+    id: str | None = Field(None, description="With an id the bridge acks; without, no answer.")
+    behavior: str
+    joints: JointFrames | None = None
+    speech: list[Speech] = Field(default_factory=list)
+
+
 class Follow(_Message):
     """One live frame of the wizard (drives the robot) or the participant (shown in the view)."""
 
@@ -155,7 +179,7 @@ class GetState(_Message):
 
 
 ClientMessage = Annotated[
-    Hello | Perform | Follow | Say | Stop | Resume | Heartbeat | GetState,
+    Hello | Perform | Prepare | Follow | Say | Stop | Resume | Heartbeat | GetState,
     Field(discriminator="type"),
 ]
 CLIENT_MESSAGE = TypeAdapter(ClientMessage)

@@ -340,6 +340,33 @@ def _smooth_zero_phase(x: np.ndarray, rate_hz: float, cutoff_hz: float) -> np.nd
     return filtfilt(b, a, x, axis=0, padlen=min(len(x) - 1, 9))
 
 
+def lead_in_pose_rad(
+    frames: np.ndarray,
+    *,
+    scale: BodyScale,
+    iterations: int = 4,
+    rest_positions_rad: np.ndarray = kin.REST_POSITIONS_RAD,
+) -> np.ndarray | None:
+    """Where an action's motion starts, in a few ms: each arm's first tracked frame, a few IK
+    steps from the analytic seed, no smoothing. The robot heads there while the whole action
+    is retargeted (whose first pose it approximates). ``None`` if no arm is ever tracked."""
+    frames = np.asarray(frames, dtype=np.float64).reshape(-1, N_CHANNELS)
+    q = rest_positions_rad.copy()
+    tracked = False
+    for side, arm in ((1, kin.LEFT), (-1, kin.RIGHT)):
+        h, e = _CHANNELS[side]
+        cols = np.r_[h : h + 3, e : e + 3]
+        ok = np.flatnonzero(np.isfinite(frames[:, cols]).all(axis=1))
+        if not ok.size:
+            continue
+        targets = arm_targets(frames[ok[0] : ok[0] + 1], scale, side)
+        q[arm.joint_slice.start : arm.joint_slice.start + 4] = solve_arm_ik(
+            arm, targets, iterations=iterations
+        )[0]
+        tracked = True
+    return q if tracked else None
+
+
 def retarget_trajectory(
     frames: np.ndarray,
     *,

@@ -17,7 +17,7 @@ import logging
 import threading
 import time
 from abc import ABC, abstractmethod
-from collections import deque
+from collections import OrderedDict, deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import StrEnum
@@ -33,6 +33,7 @@ from robot_bridge.retarget import (
     RetargetReport,
     StreamRetargeter,
     estimate_body_scale,
+    lead_in_pose_rad,
     retarget_trajectory,
 )
 
@@ -43,6 +44,8 @@ MOTION_THRESHOLD_RAD = 1e-3
 # Live phrases waiting for the one being said; beyond this the oldest is dropped (a backlog of
 # speech lags the session more than a missed phrase does).
 LIVE_SPEECH_QUEUE = 4
+# Behaviors kept retargeted ahead of their perform (the console prepares its suggestions).
+PREPARED_KEEP = 32
 
 
 class RobotMode(StrEnum):
@@ -122,6 +125,24 @@ EventListener = Callable[[RobotEvent], None]
 
 
 @dataclass(frozen=True)
+class _Prepared:
+    """A behavior retargeted ahead of its perform; used only for exactly these frames."""
+
+    frames: np.ndarray
+    rate_hz: float
+    scale: BodyScale
+    positions_rad: np.ndarray
+    report: RetargetReport
+
+    def matches(self, frames: np.ndarray, rate_hz: float) -> bool:
+        return (
+            self.rate_hz == rate_hz
+            and self.frames.shape == frames.shape
+            and np.array_equal(self.frames, frames, equal_nan=True)
+        )
+
+
+@dataclass(frozen=True)
 class _Starting:
     """A perform between its two phases."""
 
@@ -131,6 +152,7 @@ class _Starting:
     token: int
     origin_s: float
     lead_in_s: float
+    prepared: _Prepared | None = None  # retargeted already: phase 2 has nothing to compute
 
 
 class Robot(ABC):
@@ -226,6 +248,13 @@ class ControlledRobot(Robot):
         self._probe: tuple[float, np.ndarray, bool] | None = None
         self._cmd_to_motion_ms: float | None = None
         self._cmd_to_setpoint_ms: float | None = None
+        # A perform cuts the control loop's wait short: its first setpoint goes out at once,
+        # on the loop's schedule (that tick is early, the next one on time: no clock drift).
+        self._wake = threading.Event()
+        # (behavior, received wall time) of a perform whose first setpoint is still to go out:
+        # that tick emits ``started`` so the bridge can push a state without waiting its period.
+        self._announce: tuple[str, float] | None = None
+        self._prepared: OrderedDict[str, _Prepared] = OrderedDict()
 
     # --- hooks -------------------------------------------------------------------------------
     @abstractmethod
@@ -312,22 +341,49 @@ class ControlledRobot(Robot):
     def perform(self, behavior: Behavior, *, received_s: float | None = None) -> PerformReport:
         return self.finish_perform(self.begin_perform(behavior, received_s=received_s))
 
-    def begin_perform(self, behavior: Behavior, *, received_s: float | None = None) -> _Starting:
-        """Phase 1 of ``perform`` (a few ms): start moving towards the first pose. The server
-        calls it on its event loop, then ``finish_perform`` in a worker thread."""
-        received = time.perf_counter() if received_s is None else received_s
+    def prepare(self, behavior: Behavior) -> RetargetReport:
+        """Retarget ``behavior`` ahead of its perform (moves nothing; tens of ms, call it off
+        the control path). A later perform with the same name and frames starts from it."""
         frames = np.asarray(behavior.frames, dtype=np.float64).reshape(-1, N_CHANNELS)
         if behavior.rate_hz <= 0:
             raise RobotError("bad_request", "rate_hz must be positive")
         scale = estimate_body_scale(frames)
-        # Start moving towards the first pose at once; the whole trajectory (tens to hundreds
-        # of ms for a long trial) is retargeted while the robot is already on its way.
-        first_pose = None
-        tracked = np.flatnonzero(np.isfinite(frames).any(axis=1))
-        if tracked.size:
-            first_pose, _ = retarget_trajectory(
-                frames[tracked[0] : tracked[0] + 1], rate_hz=behavior.rate_hz, scale=scale
+        positions, report = retarget_trajectory(frames, rate_hz=behavior.rate_hz, scale=scale)
+        with self._lock:
+            self._prepared[behavior.name] = _Prepared(
+                frames.copy(), behavior.rate_hz, scale, positions, report
             )
+            self._prepared.move_to_end(behavior.name)
+            while len(self._prepared) > PREPARED_KEEP:
+                self._prepared.popitem(last=False)
+        return report
+
+    def _prepared_for(self, behavior: Behavior, frames: np.ndarray) -> _Prepared | None:
+        with self._lock:
+            prepared = self._prepared.get(behavior.name)
+        if prepared is not None and prepared.matches(frames, behavior.rate_hz):
+            return prepared
+        return None  # never prepared, or the same name with other data: retarget afresh
+
+    def begin_perform(self, behavior: Behavior, *, received_s: float | None = None) -> _Starting:
+        """Phase 1 of ``perform`` (a few ms; well under one with a prepared behavior): start
+        moving towards the first pose. The server calls it on its event loop, then
+        ``finish_perform`` (in a worker thread unless the behavior was prepared)."""
+        received = time.perf_counter() if received_s is None else received_s
+        frames = np.asarray(behavior.frames, dtype=np.float64).reshape(-1, N_CHANNELS)
+        if behavior.rate_hz <= 0:
+            raise RobotError("bad_request", "rate_hz must be positive")
+        prepared = self._prepared_for(behavior, frames)
+        first_pose = None
+        if prepared is not None:
+            scale = prepared.scale
+            if np.isfinite(frames).any():
+                first_pose = prepared.positions_rad[0]  # where its trajectory starts
+        else:
+            scale = estimate_body_scale(frames)
+            # Start moving towards (about) the first pose at once; the whole trajectory (tens
+            # to hundreds of ms for a long trial) is retargeted while the robot is on its way.
+            first_pose = lead_in_pose_rad(frames, scale=scale)
         with self._lock:
             self._require_active()
             if self._mode is RobotMode.PERFORMING and self._behavior is not None:
@@ -341,15 +397,18 @@ class ControlledRobot(Robot):
             self._mode = RobotMode.PERFORMING
             lead = 0.0
             if first_pose is not None:
-                self._target = first_pose[0]
+                self._target = first_pose
                 self._target_velocity = np.zeros(kin.N_JOINTS)
-                lead = lead_in_s(self._limiter.positions_rad, first_pose[0], limits=self.limits)
+                lead = lead_in_s(self._limiter.positions_rad, first_pose, limits=self.limits)
             origin = self._clock_s + lead
             self._start_probe(received)
-        return _Starting(behavior, frames, scale, token, origin, lead)
+            self._announce = (behavior.name, received)
+        self._wake.set()
+        return _Starting(behavior, frames, scale, token, origin, lead, prepared)
 
     def finish_perform(self, starting: _Starting) -> PerformReport:
-        """Phase 2 of ``perform``: retarget the whole trajectory and hand it to the control loop."""
+        """Phase 2 of ``perform``: retarget the whole trajectory (unless it was prepared) and
+        hand it to the control loop."""
         behavior, frames, scale, token = (
             starting.behavior,
             starting.frames,
@@ -357,11 +416,24 @@ class ControlledRobot(Robot):
             starting.token,
         )
         origin, lead = starting.origin_s, starting.lead_in_s
-        positions, report = retarget_trajectory(frames, rate_hz=behavior.rate_hz, scale=scale)
+        # Prepared at the start, or since (a preparation under way when the perform came).
+        prepared = starting.prepared or self._prepared_for(behavior, frames)
+        if prepared is not None:
+            positions, report = prepared.positions_rad, prepared.report
+        else:
+            positions, report = retarget_trajectory(frames, rate_hz=behavior.rate_hz, scale=scale)
         with self._lock:
             if token != self._perform_token or self._mode is not RobotMode.PERFORMING:
                 raise RobotError("interrupted", "behavior was replaced or stopped while starting")
             origin = max(origin, self._clock_s)
+            if starting.prepared is None and len(positions):
+                # The lead-in aimed at an approximation: give the arm time to reach the exact
+                # first pose before the trajectory's clock starts.
+                origin = max(
+                    origin,
+                    self._clock_s
+                    + lead_in_s(self._limiter.positions_rad, positions[0], limits=self.limits),
+                )
             traj = (
                 JointTrajectory(positions, behavior.rate_hz, start_s=origin)
                 if len(positions)
@@ -520,8 +592,8 @@ class ControlledRobot(Robot):
             if behind > self.catch_up_s:
                 self._overruns += 1
                 next_t = time.perf_counter()  # too far behind: resynchronise, lose that time
-            elif behind < 0:
-                time.sleep(-behind)
+            elif behind < 0 and self._wake.wait(-behind):
+                self._wake.clear()  # a perform arrived: tick now, the schedule stays
             # else: behind by less than catch_up_s: tick again at once to catch up (a starved
             # simulation keeps its clock on the wall clock)
 
@@ -566,6 +638,9 @@ class ControlledRobot(Robot):
             if self._live_speech and self._speaking is None and not speak:
                 speak.append(self._live_speech.popleft())  # live phrases queue, never overlap
             cmd = self._limiter.step(target, dt_s=dt, target_velocity_rad_s=ff)
+            announce, self._announce = self._announce, None
+            if announce is not None and self._mode is not RobotMode.PERFORMING:
+                announce = None  # stopped or replaced by a follow before it started
             velocities = self._limiter.velocities_rad_s.copy()
             if self._mode is RobotMode.STOPPING:
                 settled = (
@@ -614,6 +689,17 @@ class ControlledRobot(Robot):
             self._rt_window.append((wall, self._clock_s))
             while len(self._rt_window) > 2 and wall - self._rt_window[0][0] > 2.0:
                 self._rt_window.pop(0)
+        if announce is not None:
+            # After the clock and measurements moved on: a state read now shows this setpoint.
+            events.insert(
+                0,
+                RobotEvent(
+                    "started",
+                    announce[0],
+                    "first setpoint out",
+                    {"command_to_setpoint_ms": round((wall - announce[1]) * 1e3, 2)},
+                ),
+            )
         for event in events:
             self._emit(event)
 

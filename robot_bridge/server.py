@@ -20,7 +20,7 @@ import logging
 import signal
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Coroutine
 from dataclasses import dataclass
 from typing import Any
 
@@ -45,6 +45,8 @@ from robot_bridge.robot import (
 log = logging.getLogger(__name__)
 
 MAX_MESSAGE_BYTES = 32 * 1024 * 1024  # a long trial at 20 Hz is a few MB of JSON
+STARTED_WAIT_S = 0.05  # longest a perform's retargeting waits for its first setpoint
+PREPARE_WAIT_S = 2.0  # longest a perform waits for its preparation under way
 
 
 def make_robot(kind: str = "sim", *, nao_url: str | None = None, speak_aloud: bool = True) -> Robot:
@@ -137,6 +139,10 @@ class BridgeServer:
         self._last_message_s: float | None = None  # None until a backend has talked to us
         self._loop: asyncio.AbstractEventLoop | None = None
         self._last_rate_limited: dict[str, float] = {}
+        self._started_waiters: list[asyncio.Future[None]] = []
+        # Preparations under way, by behavior name: a perform of one starts moving, then uses
+        # the preparation once it is done instead of retargeting a second time.
+        self._preparing: dict[str, tuple[Behavior, asyncio.Future[None]]] = {}
         robot.add_listener(self._on_robot_event)
 
     # --- outgoing ----------------------------------------------------------------------------
@@ -153,7 +159,21 @@ class BridgeServer:
         )
         if self._loop is not None and not self._loop.is_closed():
             with contextlib.suppress(RuntimeError):
-                self._loop.call_soon_threadsafe(self._broadcast, msg.model_dump_json())
+                if event.kind == "started":
+                    self._loop.call_soon_threadsafe(self._on_started, msg.model_dump_json())
+                else:
+                    self._loop.call_soon_threadsafe(self._broadcast, msg.model_dump_json())
+
+    def _on_started(self, event_json: str) -> None:
+        """A behavior's first setpoint went out: say so with a state now, not up to a state
+        period later (accept -> first motion is what the wizard waits for)."""
+        self._broadcast(event_json)
+        if self._clients:
+            self._broadcast(state_message(self.robot.state()).model_dump_json())
+        waiters, self._started_waiters = self._started_waiters, []
+        for fut in waiters:
+            if not fut.done():
+                fut.set_result(None)
 
     async def _sender(self, client: _Client) -> None:
         while True:
@@ -232,6 +252,59 @@ class BridgeServer:
             self._last_rate_limited[key] = now
             self._broadcast(p.Event(kind=kind, detail=detail, data=data).model_dump_json())
 
+    def _keep_behavior(self, msg: p.Perform | p.Prepare) -> Behavior:
+        joints = msg.joints
+        behavior = Behavior(
+            name=msg.behavior,
+            frames=frames_array(joints.frames)
+            if joints is not None
+            else np.zeros((0, p.N_CHANNELS)),
+            rate_hz=joints.rate_hz if joints is not None else 20.0,
+            speech=tuple(Utterance(text=s.text, start_s=s.start_s) for s in msg.speech),
+        )
+        self._behaviors[msg.behavior] = behavior
+        return behavior
+
+    def _register_preparation(self, msg: p.Prepare) -> tuple[Behavior, asyncio.Future[None]]:
+        """Known at once (a perform right behind the prepare finds it), retargeted later."""
+        behavior = self._keep_behavior(msg)
+        done: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+        self._preparing[msg.behavior] = (behavior, done)
+        return behavior, done
+
+    async def _prepare(
+        self, msg: p.Prepare, behavior: Behavior, done: asyncio.Future[None]
+    ) -> p.Ack | None:
+        try:
+            if not isinstance(self.robot, ControlledRobot):
+                return None if msg.id is None else p.Ack(id=msg.id, ok=True)
+            # Off the loop: the retargeting takes tens of ms, streams keep flowing.
+            await asyncio.to_thread(self.robot.prepare, behavior)
+        except RobotError as exc:
+            if msg.id is None:
+                self._rate_limited_event("error", f"prepare refused: {exc}", {"error": exc.code})
+                return None
+            return p.Ack(id=msg.id, ok=False, error=exc.code, detail=str(exc))
+        finally:
+            self._end_preparation(msg.behavior, done)
+        return None if msg.id is None else p.Ack(id=msg.id, ok=True)
+
+    def _end_preparation(self, name: str, done: asyncio.Future[None]) -> None:
+        if self._preparing.get(name, (None, None))[1] is done:
+            del self._preparing[name]
+        if not done.done():
+            done.set_result(None)
+
+    def _preparation_under_way(self, behavior: Behavior) -> asyncio.Future[None] | None:
+        inflight = self._preparing.get(behavior.name)
+        if inflight is None:
+            return None
+        prepared, done = inflight
+        same = prepared.rate_hz == behavior.rate_hz and np.array_equal(
+            prepared.frames, behavior.frames, equal_nan=True
+        )
+        return done if same else None
+
     async def _perform(self, msg: p.Perform, received_s: float) -> p.Ack:
         if msg.joints is None and not msg.speech:
             behavior = self._behaviors.get(msg.behavior)
@@ -241,23 +314,34 @@ class BridgeServer:
                     detail=f"behavior {msg.behavior!r} unknown: send its joints and/or speech",
                 )  # fmt: skip
         else:
-            joints = msg.joints
-            behavior = Behavior(
-                name=msg.behavior,
-                frames=frames_array(joints.frames)
-                if joints is not None
-                else np.zeros((0, p.N_CHANNELS)),
-                rate_hz=joints.rate_hz if joints is not None else 20.0,
-                speech=tuple(Utterance(text=s.text, start_s=s.start_s) for s in msg.speech),
-            )
-            self._behaviors[msg.behavior] = behavior
+            behavior = self._keep_behavior(msg)
         try:
             # Retargeting a long trial takes a while: keep the loop serving streams meanwhile.
             if isinstance(self.robot, ControlledRobot):
                 # Start moving now, on the loop; retarget the whole (possibly long) trial in a
                 # worker thread so the loop keeps serving streams and heartbeats meanwhile.
-                starting = self.robot.begin_perform(behavior, received_s=received_s)
-                report = await asyncio.to_thread(self.robot.finish_perform, starting)
+                inflight = self._preparation_under_way(behavior)
+                started = asyncio.get_running_loop().create_future()
+                self._started_waiters.append(started)
+                try:
+                    starting = self.robot.begin_perform(behavior, received_s=received_s)
+                    if starting.prepared is None:
+                        # Retarget once the first setpoint is out: the worker would hold the
+                        # GIL the control thread needs for that tick.
+                        with contextlib.suppress(TimeoutError):
+                            await asyncio.wait_for(asyncio.shield(started), STARTED_WAIT_S)
+                finally:
+                    with contextlib.suppress(ValueError):
+                        self._started_waiters.remove(started)
+                if inflight is not None and starting.prepared is None:
+                    # Its preparation (an accept right after the suggestion) finishes sooner
+                    # than a second retargeting; the robot is on its way to the first pose.
+                    with contextlib.suppress(TimeoutError):
+                        await asyncio.wait_for(asyncio.shield(inflight), PREPARE_WAIT_S)
+                if starting.prepared is not None:  # retargeted already: nothing slow left
+                    report = self.robot.finish_perform(starting)
+                else:
+                    report = await asyncio.to_thread(self.robot.finish_perform, starting)
             else:
                 report = await asyncio.to_thread(
                     self.robot.perform, behavior, received_s=received_s
@@ -268,6 +352,7 @@ class BridgeServer:
 
     async def handler(self, ws: ServerConnection) -> None:
         client = _Client(ws=ws, queue=asyncio.Queue())
+        background: set[asyncio.Task[None]] = set()
         self._clients.add(client)
         sender = asyncio.create_task(self._sender(client))
         welcome = p.Welcome(
@@ -295,22 +380,45 @@ class BridgeServer:
                         ).model_dump_json()
                     )
                     continue
-                try:
-                    ack = await self._handle(msg, received_s)
-                except Exception as exc:  # never let one bad command kill the connection
-                    log.exception("command failed")
-                    ack = p.Ack(
-                        id=getattr(msg, "id", None), ok=False, error="internal", detail=str(exc)
+                if isinstance(msg, p.Prepare):
+                    # Beside the connection's other messages: a perform arriving meanwhile (an
+                    # accept right after the suggestion) must not queue behind the retargeting.
+                    behavior, done = self._register_preparation(msg)
+                    task = asyncio.create_task(
+                        self._answer(client, msg, received_s, self._prepare(msg, behavior, done))
                     )
-                if ack is not None:
-                    client.queue.put_nowait(ack.model_dump_json())
-                    if isinstance(msg, p.GetState):
-                        client.queue.put_nowait(state_message(self.robot.state()).model_dump_json())
+                    background.add(task)
+                    task.add_done_callback(background.discard)
+                    # Even if cancelled before it ran, nothing may wait on it any longer.
+                    task.add_done_callback(
+                        lambda _, name=msg.behavior, done=done: self._end_preparation(name, done)
+                    )
+                    continue
+                await self._answer(client, msg, received_s)
         except ConnectionClosed:
             pass
         finally:
             self._clients.discard(client)
             sender.cancel()
+            for task in background:
+                task.cancel()
+
+    async def _answer(
+        self,
+        client: _Client,
+        msg: Any,
+        received_s: float,
+        handling: Coroutine[Any, Any, p.Ack | None] | None = None,
+    ) -> None:
+        try:
+            ack = await (handling if handling is not None else self._handle(msg, received_s))
+        except Exception as exc:  # never let one bad command kill the connection
+            log.exception("command failed")
+            ack = p.Ack(id=getattr(msg, "id", None), ok=False, error="internal", detail=str(exc))
+        if ack is not None:
+            client.queue.put_nowait(ack.model_dump_json())
+            if isinstance(msg, p.GetState):
+                client.queue.put_nowait(state_message(self.robot.state()).model_dump_json())
 
     async def run(
         self, *, host: str, port: int, ready: Callable[[int], None] | None = None

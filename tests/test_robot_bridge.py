@@ -373,6 +373,86 @@ def test_bridge_says_a_phrase_while_the_joints_keep_following(bridge: BridgeProc
     assert not any(e.kind == "done" for e in events)  # nothing was interrupted
 
 
+def test_a_prepared_behavior_starts_from_its_preparation_and_only_for_the_same_frames() -> None:
+    frames = _smooth_wave()
+    robot = SimulatedNao(speak_aloud=False)
+    robot.connect()
+    try:
+        robot.prepare(Behavior("sd/wave", frames, 20.0))
+        starting = robot.begin_perform(Behavior("sd/wave", frames.copy(), 20.0))
+        assert starting.prepared is not None
+        report = robot.finish_perform(starting)
+        expected, _ = retarget_trajectory(frames, rate_hz=20.0)
+        np.testing.assert_array_equal(report.positions_rad, expected)
+        # Same name, other data: retargeted afresh, never the stale preparation.
+        other = frames.copy()
+        other[:, 8] += 0.05
+        starting = robot.begin_perform(Behavior("sd/wave", other, 20.0))
+        assert starting.prepared is None
+        report = robot.finish_perform(starting)
+        np.testing.assert_array_equal(
+            report.positions_rad, retarget_trajectory(other, rate_hz=20.0)[0]
+        )
+        assert not np.array_equal(report.positions_rad, expected)
+    finally:
+        robot.disconnect()
+
+
+def test_a_perform_is_broadcast_when_it_starts_not_at_the_next_state_period() -> None:
+    # 2 Hz of periodic states: only the bridge's push at the start can explain a moved state
+    # within 150 ms of the command.
+    bp = start_bridge_process(
+        port=0, viser_port=None, audio=False, extra_args=("--state-hz", "2"), cwd=str(REPO)
+    )
+    frames = _smooth_wave()
+
+    async def run() -> tuple[list[float], list[float], list[p.Event]]:
+        moved: list[float] = []
+        seen: list[tuple[float, p.State]] = []
+        events: list[p.Event] = []
+        c = await _client(
+            bp,
+            on_state=lambda s: seen.append((time.perf_counter(), s)),
+            on_event=events.append,
+        )
+        prepared: list[float] = []
+        try:
+            for k in range(4):
+                await asyncio.sleep(0.6)
+                before = (await c.state()).commanded_rad
+                f = frames[::-1] if k % 2 else frames
+                if k >= 2:  # the console prepares what it suggests
+                    await c.prepare(f"b{k}", frames=f, rate_hz=20.0, wait=True)
+                n0 = len(seen)
+                t0 = time.perf_counter()
+                await c.perform(f"b{k}", frames=f, rate_hz=20.0)
+                for _ in range(200):
+                    hit = [
+                        t
+                        for t, s in seen[n0:]
+                        if np.abs(np.subtract(s.commanded_rad, before)).max() > 1e-4
+                    ]
+                    if hit:
+                        break
+                    await asyncio.sleep(0.002)
+                (prepared if k >= 2 else moved).append(hit[0] - t0)
+            # A perform by name right behind its prepare (no ack awaited) finds it.
+            await c.prepare("by-name", frames=frames, rate_hz=20.0)
+            assert (await c.perform("by-name")).retarget.n_frames == len(frames)
+            return moved, prepared, events
+        finally:
+            await c.close()
+
+    try:
+        moved, prepared, events = asyncio.run(run())
+    finally:
+        bp.stop()
+    assert all(dt < 0.15 for dt in moved + prepared), (moved, prepared)
+    started = [e for e in events if e.kind == "started"]
+    assert [e.behavior for e in started] == ["b0", "b1", "b2", "b3", "by-name"]
+    assert all(e.data["command_to_setpoint_ms"] < 100 for e in started)
+
+
 def test_watchdog_stops_the_robot_when_the_backend_goes_silent(bridge: BridgeProcess) -> None:
     pose = [0.3, 0.25, -0.1, 0.25, 0.2, -0.05, -0.3, 0.25, -0.1, -0.25, 0.2, -0.05]
 
