@@ -12,7 +12,9 @@ For every accepted suggestion whose behavior is not ``End`` (End moves nothing):
 * ``to_ack``: ... to the bridge's acknowledgement, which it sends once the robot has started
   the behavior (``--bridge`` only; without a bridge it is the time to the "not connected" error);
 * ``first_motion``: the client-side time from sending the accept to the first bridge state
-  (20 Hz) whose commanded joints differ from before (``--bridge``; includes the state period);
+  whose commanded joints differ from before, as the service's bridge link receives it
+  (``--bridge``; the bridge pushes a state as soon as a behavior's first setpoint is out,
+  besides its 20 Hz ones);
 * ``ack_rtt``: the console's round trip, accept sent -> acknowledgement received (includes the
   decision's database write).
 

@@ -30,14 +30,21 @@ class InProcessFakeRobot:
 
     def __init__(self) -> None:
         self.performed: list[dict[str, Any]] = []
+        self.prepared: list[dict[str, Any]] = []
         self.stops = 0
         self.resumes = 0
 
     async def perform_action(self, *, joints, rate_hz, phrase, label):  # type: ignore[no-untyped-def]
         self.performed.append(
-            {"t": time.perf_counter(), "n": len(joints), "phrase": phrase, "label": label}
-        )
+            {"t": time.perf_counter(), "n": len(joints), "phrase": phrase, "label": label,
+             "joints": joints, "rate_hz": rate_hz}
+        )  # fmt: skip
         return {"accepted": True}
+
+    async def prepare_action(self, *, joints, rate_hz, phrase, label):  # type: ignore[no-untyped-def]
+        self.prepared.append(
+            {"joints": joints, "rate_hz": rate_hz, "phrase": phrase, "label": label}
+        )
 
     async def follow_frame(self, *, frame, t_s):  # type: ignore[no-untyped-def]
         self.performed.append({"follow": frame, "t_s": t_s})
@@ -376,6 +383,9 @@ def test_accept_reaches_the_robot_fast(app_client: TestClient, store: Settings) 
             robot.performed and robot.performed[0]["n"] > 0 and "/" in robot.performed[0]["label"]
         )
         view = wait_live(c, lid, pending)
+        suggested = view["state"]["pending"]["behavior"]
+        # The suggested action went to the robot to prepare before the console showed it.
+        assert len(robot.prepared) == (0 if suggested == "End" else 1)
         r = cmd(
             c, lid, {"kind": "accept", "suggestion_id": view["state"]["pending"]["suggestion_id"]}
         )
@@ -385,6 +395,11 @@ def test_accept_reaches_the_robot_fast(app_client: TestClient, store: Settings) 
             lat = view["state"]["last_action"]["latency_ms"]
             assert lat["to_command"] is not None and lat["to_command"] < 100
             assert len(robot.performed) == 2
+            done = robot.performed[1]
+            # ... exactly what is then performed, so the bridge can use its preparation
+            assert robot.prepared[0] == {
+                k: done[k] for k in ("joints", "rate_hz", "phrase", "label")
+            }
         assert cmd(c, lid, {"kind": "stop"}).json()["robot_error"] is None and robot.stops == 1
         assert cmd(c, lid, {"kind": "resume"}).status_code == 200 and robot.resumes == 1
         cmd(c, lid, {"kind": "end"})

@@ -699,6 +699,9 @@ class LiveRuntime:
             st["pending"] = None
             st["deadline_t"] = None
             await self.save()
+        # The bridge gets the suggested action before the console shows it: the head start
+        # lets its retargeting finish before an accept can arrive.
+        await self._prepare_robot()
         self.push_state()
 
     def _lose_model(self, why: str) -> None:
@@ -719,7 +722,10 @@ class LiveRuntime:
         if robot is None:
             return None, "robot not connected: this service has no robot link (start the bridge)"
         try:
-            out = await asyncio.wait_for(getattr(robot, name)(**kwargs), ROBOT_TIMEOUT_S)
+            # A timeout scope, not wait_for: no extra task, so the command is sent within the
+            # caller's own step (an accept's perform goes out before the decision is written).
+            async with asyncio.timeout(ROBOT_TIMEOUT_S):
+                out = await getattr(robot, name)(**kwargs)
         except TimeoutError:
             return None, f"the robot did not answer {name} within {ROBOT_TIMEOUT_S:g} s"
         except Exception as exc:  # RobotUnavailableError, RobotCommandError: shown, not raised
@@ -734,13 +740,34 @@ class LiveRuntime:
             behavior,  # type: ignore[arg-type]
         )
 
+    def _label(self, behavior: int) -> str:
+        trial = self.state["trial"]
+        skill = trial["skill_name"] if trial else "skill"
+        return f"{skill}/{self.facts.behavior_name(behavior) if self.facts else behavior}"
+
+    async def _prepare_robot(self) -> None:
+        """The suggested action goes to the bridge now, so an accept starts it without the
+        bridge retargeting it first (fire-and-forget; a robot link without it is fine)."""
+        prepare = getattr(self.hub.robot, "prepare_action", None)
+        if prepare is None:
+            return
+        for behavior, action in list(self._prefetched.items()):
+            with contextlib.suppress(Exception):
+                async with asyncio.timeout(ROBOT_TIMEOUT_S):
+                    await prepare(
+                        joints=action["joints"],
+                        rate_hz=action["rate_hz"],
+                        phrase=action.get("phrase"),
+                        label=self._label(behavior),
+                    )
+
     async def _perform(
         self, action: dict[str, Any], behavior: int, *, t_received: float | None = None
     ) -> None:
         """Send the action to the robot, then log it (the robot stream of the bundle)."""
         st = self.state
         trial = st["trial"]
-        label = f"{trial['skill_name'] if trial else 'skill'}/{self.facts.behavior_name(behavior) if self.facts else behavior}"
+        label = self._label(behavior)
         t_start = self.clock()
         sent = time.perf_counter()
         report, err = await self._robot(
@@ -1040,6 +1067,9 @@ class LiveRuntime:
             if action is not None
             else None
         )
+        # One loop step for the perform to put its command on the wire before the write's
+        # thread starts competing with the loop for the GIL.
+        await asyncio.sleep(0)
         try:
             result = await asyncio.to_thread(record)
         except (ModelNotFoundError, policy_service.ModelWithdrawnError) as exc:

@@ -81,6 +81,23 @@ class RobotLink:
         )
         return report.model_dump()
 
+    async def prepare_action(
+        self,
+        *,
+        joints: list[list[float | None] | None] | None,
+        rate_hz: float,
+        phrase: str | None,
+        label: str,
+    ) -> None:
+        """Have the bridge retarget an action ahead of its ``perform_action`` with the same
+        arguments (a suggestion before its accept), which then starts without retargeting.
+        Fire-and-forget: silently dropped while disconnected (the perform still works)."""
+        if self._client.connected:
+            with contextlib.suppress(BridgeError):
+                await self._client.prepare(
+                    label, frames=joints, rate_hz=rate_hz, speech=[phrase] if phrase else []
+                )
+
     async def perform_trial(
         self,
         *,
