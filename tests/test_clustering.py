@@ -9,11 +9,15 @@ import pytest
 from sklearn.metrics import adjusted_rand_score
 
 from backend.learning.clustering import (
+    GESTURE_WEIGHTS,
     TwoStageClustering,
+    action_neighbor_trial_distances,
     behavior_set_distance,
     chamfer_set_distance,
     choose_cut,
+    labels_at,
     linkage_tree,
+    reweigh_by_opening,
     shared_neighbor_distances,
     skill_graph_distances,
     split_by_opening,
@@ -224,3 +228,57 @@ def test_bad_input_completes_with_warnings_and_no_nan(embedder) -> None:
         assert "NaN" not in json.dumps(m.params)
     empty = learn_behavior_model([quiet], embedder=embedder)
     assert empty.model.actions == [] and empty.model.trial_skill == {("S-test", 4): PRUNED}
+
+
+def test_action_neighbors_keep_a_skill_done_in_two_styles_together() -> None:
+    # Two skills, each gesture done in three styles that lie farther apart (0.9) than the two
+    # skills' gestures do (0.6): mean distances pair trials by style, not skill. Each trial
+    # holds an S^D and a prompt of its skill in independently drawn styles, and every action's
+    # nearest neighbours are of its own style, so the neighbour graph links a skill's styles.
+    rng = np.random.default_rng(4)
+    style_of, trial_of = [], []
+    for k in range(24):
+        skill = k % 2
+        for _ in range(2):
+            style_of.append((skill, int(rng.integers(3))))
+            trial_of.append(k)
+    st = np.array(style_of)
+    same_skill = st[:, 0][:, None] == st[:, 0][None, :]
+    same_style = same_skill & (st[:, 1][:, None] == st[:, 1][None, :])
+    d = np.where(same_style, 0.1, np.where(same_skill, 0.9, 0.6))
+    d = d + rng.uniform(0, 0.05, size=d.shape)
+    d = 0.5 * (d + d.T)
+    np.fill_diagonal(d, 0.0)
+    trial_of_arr = np.array(trial_of)
+    truth = np.arange(24) % 2
+    knn = action_neighbor_trial_distances(d, trial_of_arr)
+    assert knn.shape == (24, 24) and np.allclose(knn, knn.T) and np.all(np.diag(knn) == 0)
+    by_neighbors = labels_at(linkage_tree(knn), 24, n_clusters=2)
+    assert adjusted_rand_score(truth, by_neighbors) == 1.0
+    # The mean action distance between trials (D_b of one-behavior trials) gets it wrong.
+    members = [np.flatnonzero(trial_of_arr == k) for k in range(24)]
+    mean_d = np.array([[d[np.ix_(a, b)].mean() for b in members] for a in members])
+    by_mean = labels_at(linkage_tree(mean_d), 24, n_clusters=2)
+    assert adjusted_rand_score(truth, by_mean) < 0.5
+
+
+def test_reweigh_by_opening_lets_the_words_separate_an_imitation_sd_from_its_prompt() -> None:
+    # An imitation skill: S^D ("do this") and prompt ("like this") carry the same gesture in
+    # two styles (gesture part: style noise, 0 or 0.8); the words tell them apart (0.3).
+    rng = np.random.default_rng(5)
+    opens = np.repeat([True, False], 10)
+    style = rng.integers(2, size=20)
+    gesture = np.where(style[:, None] == style[None, :], 0.0, 0.8)
+    verbal = np.where(opens[:, None] == opens[None, :], 0.0, 0.3)
+    for m in (gesture, verbal):
+        np.fill_diagonal(m, 0.0)
+    mixed, w = reweigh_by_opening(gesture, verbal, opens)
+    assert w == min(GESTURE_WEIGHTS)
+    lab = labels_at(linkage_tree(mixed), 20, n_clusters=2)
+    assert adjusted_rand_score(opens, lab) == 1.0
+    assert (
+        adjusted_rand_score(opens, labels_at(linkage_tree(gesture + verbal), 20, n_clusters=2)) < 1
+    )
+    # Without two opening and two other actions there is nothing to judge by: D_a as is.
+    same, w1 = reweigh_by_opening(gesture[:3, :3], verbal[:3, :3], np.array([True, False, False]))
+    assert w1 == 1.0 and np.allclose(same, gesture[:3, :3] + verbal[:3, :3])

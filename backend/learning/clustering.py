@@ -37,8 +37,15 @@ Refinements the default preset switches on (see :class:`TwoStageClustering`):
   shatters clusters much larger than the neighbourhoods, ARI 0.06-0.2 on two or four blobs
   of 36-72 points) or ``"both"`` (the mean of the two silhouettes: a cut must hold in both
   geometries; the default).
+* ``skill_graph="action_knn"``: the skill tree is built on trial distances from where each
+  action's nearest actions in other trials lie (:func:`action_neighbor_trial_distances`): a
+  skill's gesture done in several styles, or its S^D worded by two wizards, keeps its trials
+  apart on average, but each action's nearest neighbours still come from its skill.
 * ``shared_behaviors``: actions whose ``sqrt(n)`` nearest actions lie mostly in other skills,
-  spread over at least half of them, are one behavior per skill (praise in many wordings).
+  spread over at least half of them, are one behavior per skill (praise in many wordings);
+  a trial's opening action (its S^D) never is, even when sibling skills share its words.
+* ``behavior_modality="opening"``: per skill, D_a's gesture part is reweighed against its
+  verbal part so the trial-opening actions stand apart best (:func:`reweigh_by_opening`).
 * ``opening_split``: a stage-3 behavior holding S^D and prompt is split along its own
   dendrogram where one subtree is significantly richer in trial-opening actions
   (:func:`split_by_opening`).
@@ -213,6 +220,54 @@ def skill_graph_distances(
     return shared_neighbor_distances(distances, n_neighbors=n_neighbors)
 
 
+def action_neighbor_trial_distances(
+    distances: np.ndarray,
+    trial_of_action: np.ndarray,
+    *,
+    weights: np.ndarray | None = None,
+    n_neighbors: Sequence[int] | None = None,
+) -> np.ndarray:
+    """Trial distances from where each action's nearest actions in other trials lie.
+
+    A skill's gesture or wording comes in several styles, so two trials of one skill can be
+    far apart on average (D_B) while every action still has same-skill actions among its
+    nearest neighbours (1-NN of actions is far more reliable than mean distances). Here trial
+    ``t``'s affinity to trial ``u`` is the weighted share of ``t``'s actions' ``k`` nearest
+    actions (outside ``t``) that lie in ``u`` (weights: e.g. the S^D counts more), averaged
+    over ``k`` in ``n_neighbors`` (default 3 .. max(3, round(sqrt(K) / 1.5)) for K trials, so
+    no single neighbourhood size is assumed), symmetrised; distance = 1 - affinity / max.
+    Returns ``(K, K)``.
+    """
+    d = np.asarray(distances, dtype=np.float64).copy()
+    owner = np.asarray(trial_of_action, dtype=np.int64)
+    n = len(d)
+    k_trials = int(owner.max(initial=-1)) + 1
+    if n < 2 or k_trials < 2:
+        return np.zeros((k_trials, k_trials))
+    w = np.ones(n) if weights is None else np.asarray(weights, dtype=np.float64)
+    d[owner[:, None] == owner[None, :]] = np.inf  # neighbours come from other trials
+    foreign = n - np.bincount(owner, minlength=k_trials)[owner]  # actions outside own trial
+    ks = list(n_neighbors or range(3, max(3, round(np.sqrt(k_trials) / 1.5)) + 1))
+    order = np.argsort(d, axis=1, kind="stable")[:, : max(ks)]
+    affinity = np.zeros((k_trials, k_trials))
+    for k in ks:
+        kk = np.minimum(k, foreign)  # an action has at most that many foreign neighbours
+        for j in range(k):
+            take = j < kk
+            np.add.at(
+                affinity,
+                (owner[take], owner[order[take, j]]),
+                w[take] / np.maximum(kk[take], 1),
+            )
+    total = np.bincount(owner, weights=w, minlength=k_trials)
+    affinity /= np.maximum(total, 1e-12)[:, None] * len(ks)
+    affinity = 0.5 * (affinity + affinity.T)
+    top = affinity.max()
+    out = 1.0 - affinity / top if top > 0 else np.ones_like(affinity)
+    np.fill_diagonal(out, 0.0)
+    return out
+
+
 def behavior_distance(distances: np.ndarray, members_a: np.ndarray, members_b: np.ndarray) -> float:
     """D_b: the mean D_a over all pairs of actions of two behaviors."""
     return float(distances[np.ix_(members_a, members_b)].mean())
@@ -361,7 +416,17 @@ class TwoStageClustering:
         behavior_cap: str = "fixed",
         behavior_cap_slack: int = 0,
         opening_alpha: float = 0.01,
+        behavior_modality: str = "fixed",
     ) -> None:
+        if skill_graph not in ("none", "snn", "action_knn"):
+            raise ValueError(
+                f"skill_graph must be 'none', 'snn' or 'action_knn', got {skill_graph!r}"
+            )
+        if behavior_modality not in ("fixed", "opening"):
+            raise ValueError(
+                f"behavior_modality must be 'fixed' or 'opening', got {behavior_modality!r}"
+            )
+        self.behavior_modality = behavior_modality
         self.opening_split = opening_split
         self.behavior_cap = behavior_cap
         self.behavior_cap_slack = behavior_cap_slack
@@ -443,8 +508,18 @@ class TwoStageClustering:
 
     # ------------------------------------------------------------------ fit
 
-    def fit(self, distances: np.ndarray, trial_of_action: Sequence[int]) -> TwoStageClustering:
-        """Cluster actions given their ``(n, n)`` D_a matrix and the trial index (0..K-1) of each."""
+    def fit(
+        self,
+        distances: np.ndarray,
+        trial_of_action: Sequence[int],
+        *,
+        modality_terms: tuple[np.ndarray, np.ndarray] | None = None,
+    ) -> TwoStageClustering:
+        """Cluster actions given their ``(n, n)`` D_a matrix and the trial index (0..K-1) of each.
+
+        ``modality_terms``: D_a's gesture and verbal parts (``alpha * gesture`` and
+        ``beta * verbal``, summing to ``distances``), for ``behavior_modality="opening"``.
+        """
         d = np.asarray(distances, dtype=np.float64)
         trial_of_action = np.asarray(trial_of_action, dtype=np.int64)
         n = len(d)
@@ -532,11 +607,20 @@ class TwoStageClustering:
             skill[live] = 0
         elif len(live) > 1:
             orig = dB[np.ix_(live, live)]
-            sub = (
-                skill_graph_distances(orig, n_neighbors=self.skill_neighbors)
-                if self.skill_graph == "snn"
-                else orig
-            )
+            if self.skill_graph == "snn":
+                sub = skill_graph_distances(orig, n_neighbors=self.skill_neighbors)
+            elif self.skill_graph == "action_knn":
+                first_actions = np.zeros(n, dtype=bool)
+                for idx in trials:
+                    if len(idx):
+                        first_actions[int(idx.min())] = True
+                sub = action_neighbor_trial_distances(
+                    d,
+                    trial_of_action,
+                    weights=np.where(first_actions, self.opening_weight or 1.0, 1.0),
+                )[np.ix_(live, live)]
+            else:
+                sub = orig
             tree = linkage_tree(sub, method=self.linkage)
             lab = choose_cut(
                 sub,
@@ -571,7 +655,11 @@ class TwoStageClustering:
         for idx in trials:
             if len(idx):
                 opens[int(idx.min())] = True
+        # A trial opens with its S^D, never with a consequence: an opening action is not
+        # shared praise even when its words are shared by sibling skills ("do this").
+        shared &= ~opens
         behavior_of_action = np.full(n, -1, dtype=np.int64)
+        self.behavior_gesture_weight_: dict[int, float] = {}
         next_id = 0
         for s in range(int(skill.max(initial=-1)) + 1):
             members = np.flatnonzero(skill_of_action == s)
@@ -592,11 +680,17 @@ class TwoStageClustering:
                             self._trial_behavior_count(idx, trial_of_action)
                             + self.behavior_cap_slack,
                         )
-                    lab = self._cluster_behaviors(d[np.ix_(idx, idx)], tau, cap)
-                    if self.opening_split:
-                        lab = split_by_opening(
-                            d[np.ix_(idx, idx)], lab, opens[idx], linkage_method=self.linkage
+                    sub = d[np.ix_(idx, idx)]
+                    if self.behavior_modality == "opening" and modality_terms is not None:
+                        sub, w = reweigh_by_opening(
+                            modality_terms[0][np.ix_(idx, idx)],
+                            modality_terms[1][np.ix_(idx, idx)],
+                            opens[idx],
                         )
+                        self.behavior_gesture_weight_[s] = w
+                    lab = self._cluster_behaviors(sub, tau, cap)
+                    if self.opening_split:
+                        lab = split_by_opening(sub, lab, opens[idx], linkage_method=self.linkage)
                 behavior_of_action[idx] = lab + next_id
                 next_id += int(lab.max(initial=-1)) + 1
         self.skill_of_action_ = skill_of_action
@@ -686,6 +780,40 @@ def split_by_opening(
             break
     _, out = np.unique(labels, return_inverse=True)
     return out.astype(np.int64)
+
+
+GESTURE_WEIGHTS = (0.25, 0.5, 1.0, 2.0, 4.0)
+"""Relative weights of D_a's gesture part tried per skill by :func:`reweigh_by_opening`."""
+
+
+def reweigh_by_opening(
+    gesture_part: np.ndarray, verbal_part: np.ndarray, opens: np.ndarray
+) -> tuple[np.ndarray, float]:
+    """A skill's action distances with its modalities reweighed so the S^D stands apart.
+
+    Which modality tells a skill's behaviors apart differs by skill: an imitation skill's S^D
+    and prompts share the gesture (done in several styles) and differ in words; an emotion's
+    differ in words too, a wh-question's only in words, an instruction's also in the prompt's
+    demonstration. D_a weighs the modalities the same for every skill. DTT fixes one fact that
+    tells which modality matters here: the S^D opens each trial and a prompt or consequence
+    never does. The gesture part is weighed by the factor in :data:`GESTURE_WEIGHTS` under
+    which the trial-opening actions are best separated from the others (silhouette of that
+    two-group labelling), relative to the verbal part; the mixture keeps D_a's scale
+    (weights normalised to sum to 2). Without both groups (two each), D_a is returned as is.
+    Returns the matrix and the chosen factor.
+    """
+    base = gesture_part + verbal_part
+    if opens.sum() < 2 or (~opens).sum() < 2:
+        return base, 1.0
+    best_w, best_s, best = 1.0, -np.inf, base
+    for w in GESTURE_WEIGHTS:
+        m = (w * gesture_part + verbal_part) * (2.0 / (1.0 + w))
+        m = 0.5 * (m + m.T)
+        np.fill_diagonal(m, 0.0)
+        s = float(silhouette_score(m, opens.astype(np.int64), metric="precomputed"))
+        if s > best_s + 1e-9:
+            best_w, best_s, best = w, s, m
+    return best, best_w
 
 
 def _prune_and_relabel(labels: np.ndarray, min_size: int) -> np.ndarray:

@@ -469,13 +469,16 @@ class ActionDistance:
     ) -> np.ndarray:
         """D_a for all pairs: ``(len(a), len(b))``, or the symmetric ``(len(a), len(a))`` matrix."""
         gest, verbal, alpha, beta = self.terms(a, b)
-        if self.combine == "max":
-            out = np.maximum(alpha * gest, beta * verbal)
-        else:
-            out = alpha * gest + beta * verbal
+        out = self.combine_parts(alpha * gest, beta * verbal)
         if b is None:
             np.fill_diagonal(out, 0.0)
         return out
+
+    def combine_parts(self, gesture_part: np.ndarray, verbal_part: np.ndarray) -> np.ndarray:
+        """D_a from its weighted parts (``alpha * gesture``, ``beta * verbal``) by ``combine``."""
+        if self.combine == "max":
+            return np.maximum(gesture_part, verbal_part)
+        return gesture_part + verbal_part
 
     def one_to_many(
         self, query: Segment | ActionSet, table: ActionSet | Sequence[Segment]

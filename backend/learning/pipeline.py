@@ -30,13 +30,18 @@ Two presets (:data:`PRESETS`); any field of :class:`LearningParams` overrides it
       it) weighs ``opening_weight`` times the others, and every behavior of both trials is
       matched to its best counterpart (``set_distance="chamfer"``) so a trial with one
       generic behavior is not near every other (a hub);
-    * cuts: skills on the shared-nearest-neighbour graph of D_B (averaged over neighbourhood
-      sizes 4..sqrt(n)), the cut's silhouette the mean of its silhouettes on D_B and on that
-      graph (on D_B alone it under-split, 8-10 of 12 skills; on the graph alone it shatters
-      skills much larger than sqrt(n) trials); behaviors on D_a; each at
+    * cuts: the skill tree is built on where each action's nearest actions in other trials
+      lie (``skill_graph="action_knn"``: a skill's gesture or wording comes in several
+      styles, so its trials can be far apart on average while each action's nearest
+      neighbours are still of its skill; on seven simulated datasets skill accuracy 0.874 ->
+      0.914 over the shared-neighbour graph of D_B) and cut at the highest silhouette on
+      D_B; behaviors on D_a; each at
       the highest mean silhouette (none below 0.25); actions whose nearest neighbours lie
       mostly in other skills, spread over at least half of them (praise), form one behavior
-      per skill instead of being split by wording; a behavior cluster is split along its own
+      per skill instead of being split by wording (never a trial's opening action); per
+      skill, D_a's gesture part is reweighed (x0.25..x4) against its verbal part so the
+      trial-opening actions stand apart best (``behavior_modality="opening"``: an imitation
+      S^D and its prompt share the gesture and differ in words); a behavior cluster is split along its own
       dendrogram where the split separates trial-opening from never-opening actions
       (Fisher's exact test, p < 0.01): the S^D opens a DTT trial, a prompt never does; a
       skill's silhouette search stops at one more behavior than its richest trial shows in
@@ -102,16 +107,17 @@ PRESETS: dict[str, dict[str, Any]] = {
         "discriminative": False,
         "min_skill_trials": 2,
         "max_behaviors_per_skill": 12,
-        "skill_graph": "snn",
+        "skill_graph": "action_knn",
         "behavior_graph": "none",
         "opening_weight": 3.0,
         "shared_behaviors": True,
         "set_distance": "chamfer",
-        "skill_score": "both",
+        "skill_score": "distances",
         "skill_neighbors": "multiscale",
         "opening_split": True,
         "behavior_cap": "trial",
         "behavior_cap_slack": 1,
+        "behavior_modality": "opening",
     },
 }
 PRESETS["paper"] = {
@@ -138,6 +144,7 @@ PRESETS["paper"] = {
     "opening_split": False,
     "behavior_cap": "fixed",
     "behavior_cap_slack": 0,
+    "behavior_modality": "fixed",
 }
 
 
@@ -194,6 +201,7 @@ class LearningParams:
     opening_split: bool | None = None
     behavior_cap: str | None = None
     behavior_cap_slack: int | None = None
+    behavior_modality: str | None = None
     random_state: int = 0
     extra: dict[str, Any] = field(default_factory=dict)
 
@@ -255,6 +263,7 @@ class LearningParams:
             opening_split=self.opening_split,
             behavior_cap=self.behavior_cap,
             behavior_cap_slack=self.behavior_cap_slack,
+            behavior_modality=self.behavior_modality,
         )
 
 
@@ -371,10 +380,16 @@ def learn_behavior_model(
             joints, embeddings, gesture_share=shares if params.weighting == "unit_free" else None
         )
         metric.fit(packed)
-        distances = metric.pairwise(packed)
+        # D_a's two parts (eq. 3), kept apart for stage 3's per-skill modality weighting.
+        gest, verbal, alpha, beta = metric.terms(packed)
+        parts = (alpha * gest, beta * verbal)
+        for part in parts:
+            np.fill_diagonal(part, 0.0)
+        distances = metric.combine_parts(*parts)
     else:
         metric.fit(metric.prepare([], []))
         distances = np.zeros((0, 0))
+        parts = (distances, distances)
     report("distances", 1.0)
     timing["distances"] = time.perf_counter() - t0
 
@@ -382,7 +397,9 @@ def learn_behavior_model(
     t0 = time.perf_counter()
     clus = params.clustering()
     clus.fit(
-        distances, np.asarray(trial_of_action, dtype=np.int64) if actions else np.zeros(0, np.int64)
+        distances,
+        np.asarray(trial_of_action, dtype=np.int64) if actions else np.zeros(0, np.int64),
+        modality_terms=parts if params.combine == "sum" else None,
     )
     report("clustering", 1.0)
     timing["clustering"] = time.perf_counter() - t0
