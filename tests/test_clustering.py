@@ -192,6 +192,18 @@ def test_params_round_trip_and_override() -> None:
         LearningParams(preset="nope")
     with pytest.raises(ValueError):
         LearningParams.from_dict({"preset": "default", "cut": 3})
+    # A known number of target skills is the skill cut, unless a cut rule is named.
+    assert LearningParams(n_skills=5).skill_cut == "n_clusters"
+    assert LearningParams(n_skills=5, skill_cut="otsu").skill_cut == "otsu"
+    assert LearningParams().skill_cut == PRESETS["default"]["skill_cut"]
+    with pytest.raises(ValueError, match="n_skills"):
+        LearningParams(n_skills=0)
+
+
+def test_a_known_number_of_skills_is_the_cut(small_dataset, embedder) -> None:
+    trials = [t for d in small_dataset for t in trial_recordings(d)]
+    res = learn_behavior_model(trials, params=LearningParams(n_skills=4), embedder=embedder)
+    assert len(res.model.skills()) == 4
 
 
 def test_bad_input_completes_with_warnings_and_no_nan(embedder) -> None:

@@ -208,6 +208,12 @@ class LearningParams:
     def __post_init__(self) -> None:
         if self.preset not in PRESETS:
             raise ValueError(f"unknown preset {self.preset!r}; known: {', '.join(PRESETS)}")
+        if self.n_skills is not None and self.skill_cut is None:
+            # A therapist who knows how many target skills were taught says so: that count
+            # is the skill cut (the data-driven cut is the fallback, not an override of it).
+            if self.n_skills < 1:
+                raise ValueError(f"n_skills must be at least 1, got {self.n_skills}")
+            self.skill_cut = "n_clusters"
         for key, value in PRESETS[self.preset].items():
             if getattr(self, key) is None:
                 setattr(self, key, value)
