@@ -221,3 +221,62 @@ def test_the_demo_admin_gets_a_random_password_once(data_dir: Path) -> None:
     with session_scope(settings) as db:
         assert authenticate_password(db, "admin", "chosen-password") is not None
         assert authenticate_password(db, "admin", password) is None
+
+
+def test_a_token_is_looked_up_once_then_answered_from_memory(
+    client_as, settings, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import backend.api.access as access
+    from backend.services import users
+
+    lookups: list[str] = []
+    real = access.user_for_token
+
+    def counted(db: Any, secret: str) -> Any:
+        lookups.append(secret)
+        return real(db, secret)
+
+    monkeypatch.setattr(access, "user_for_token", counted)
+    researcher = client_as("researcher")
+    for _ in range(3):
+        assert researcher.get("/api/v1/auth/me").status_code == 200
+    assert len(lookups) == 1
+    # What the service does not change itself (here: the table edited directly) is seen once
+    # the cached answer is older than the cache's TTL.
+    with session_scope(settings) as db:
+        db.execute(update(ApiToken).values(revoked=True))
+    later = users.TOKENS.clock() + users.TOKENS.ttl_s + 1
+    monkeypatch.setattr(users.TOKENS, "clock", lambda: later)
+    assert researcher.get("/api/v1/auth/me").status_code == 401
+    assert len(lookups) == 2
+
+
+def test_a_cached_token_is_refused_at_once_when_revoked_or_its_user_changes(
+    client: TestClient, client_as
+) -> None:
+    researcher = client_as("researcher")
+    created = researcher.post("/api/v1/auth/tokens", json={"name": "script"}).json()
+    script = TestClient(researcher.app, headers={"Authorization": f"Bearer {created['token']}"})
+    assert script.get("/api/v1/auth/me").status_code == 200  # now cached
+    assert researcher.delete(f"/api/v1/auth/tokens/{created['id']}").status_code == 204
+    assert script.get("/api/v1/auth/me").status_code == 401
+
+    assert researcher.get("/api/v1/auth/me").json()["role"] == "researcher"  # cached
+    client.patch("/api/v1/users/test-researcher", json={"role": "therapist"})
+    assert researcher.get("/api/v1/auth/me").json()["role"] == "therapist"
+    client.patch("/api/v1/users/test-researcher", json={"disabled": True})
+    assert researcher.get("/api/v1/auth/me").status_code == 401
+
+
+def test_a_lookup_that_read_the_table_before_a_revocation_committed_is_not_kept() -> None:
+    from backend.services.users import Principal, TokenCache
+
+    cache = TokenCache(ttl_s=60)
+    who = Principal(id=1, username="ria", role="researcher", via="token")
+    started = cache.generation  # a request starts looking the token up ...
+    cache.clear()  # ... a revocation commits meanwhile ...
+    cache.remember("store", "secret", who, started)  # ... and the stale answer comes back
+    assert cache.lookup("store", "secret") is None
+    cache.remember("store", "secret", who, cache.generation)
+    assert cache.lookup("store", "secret") == who
+    assert cache.lookup("another store", "secret") is None

@@ -13,14 +13,16 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import anyio
 from fastapi import HTTPException, WebSocketException, status
 from fastapi.routing import iter_route_contexts
 from starlette.requests import HTTPConnection
 from starlette.routing import Match
 
+from backend.config import Settings
 from backend.db.auth_models import ROLES
 from backend.db.session import open_session
-from backend.services.users import Principal, user_for_session, user_for_token
+from backend.services.users import TOKENS, Principal, user_for_session, user_for_token
 
 SESSION_COOKIE = "tlfd_session"
 ADMIN, THERAPIST, WIZARD, RESEARCHER = "admin", "therapist", "wizard", "researcher"
@@ -183,13 +185,32 @@ def _credentials(conn: HTTPConnection) -> tuple[str, str] | None:
     return ("session", cookie) if cookie else None
 
 
-def authenticate(conn: HTTPConnection) -> Principal | None:
-    """The caller named by a bearer token or a session cookie, or None."""
+async def authenticate(conn: HTTPConnection) -> Principal | None:
+    """The caller named by a bearer token or a session cookie, or None.
+
+    A bearer token verified in the last few seconds is answered from memory
+    (:data:`~backend.services.users.TOKENS`), without a database query or a thread hop;
+    session cookies are checked in the database every time.
+    """
     creds = _credentials(conn)
     if creds is None or not creds[1]:
         return None
     kind, secret = creds
-    with open_session(conn.app.state.settings) as db:
+    settings: Settings = conn.app.state.settings
+    store = settings.resolved_database_url
+    if kind == "token":
+        hit = TOKENS.lookup(store, secret)
+        if hit is not None:
+            return hit
+    generation = TOKENS.generation  # before the lookup reads the database
+    who = await anyio.to_thread.run_sync(_authenticate_in_db, settings, kind, secret)
+    if kind == "token" and who is not None:
+        TOKENS.remember(store, secret, who, generation)
+    return who
+
+
+def _authenticate_in_db(settings: Settings, kind: str, secret: str) -> Principal | None:
+    with open_session(settings) as db:
         who = user_for_token(db, secret) if kind == "token" else user_for_session(db, secret)
         db.commit()  # a token's last_used_at
     return who
@@ -202,14 +223,27 @@ def route_template(conn: HTTPConnection) -> str:
     FastAPI's public ``iter_route_contexts`` knows the full path of each inclusion.
     """
     route = conn.scope.get("route")
+    # Walking the route table costs ~0.05 ms a request: a route included once keeps its answer
+    # (per app, by identity: routes compare equal by path and are not hashable).
+    known: dict[int, str] | None = getattr(conn.app.state, "route_templates", None)
+    if known is None:
+        known = conn.app.state.route_templates = {}
+    path = known.get(id(route))
+    if path is not None:
+        return path
     found = [c for c in iter_route_contexts(conn.app.routes) if c.original_route is route]
-    if len(found) > 1:  # the same route included twice: the inclusion this request matched
+    if len(found) == 1:
+        known[id(route)] = found[0].path
+    elif len(found) > 1:  # the same route included twice: the inclusion this request matched
         found = [c for c in found if c.matches(conn.scope)[0] == Match.FULL]
     return found[0].path if found else getattr(route, "path", conn.url.path)
 
 
-def authorize(conn: HTTPConnection) -> None:
-    """App-wide dependency: look the matched route up in ACCESS, authenticate, check the role."""
+async def authorize(conn: HTTPConnection) -> None:
+    """App-wide dependency: look the matched route up in ACCESS, authenticate, check the role.
+
+    ``async``: FastAPI would run a plain function on a worker thread, a hop there and back on
+    every request; only a database lookup (:func:`authenticate`) leaves the event loop."""
     path = route_template(conn)
     method = "WS" if conn.scope["type"] == "websocket" else conn.scope["method"].upper()
     rule = ACCESS.get(("GET" if method == "HEAD" else method, path))
@@ -219,7 +253,7 @@ def authorize(conn: HTTPConnection) -> None:
         )
     if rule.public:
         return
-    who = authenticate(conn)
+    who = await authenticate(conn)
     if who is None:
         raise _refuse(
             conn, status.HTTP_401_UNAUTHORIZED, "log in or send Authorization: Bearer <token>"

@@ -10,12 +10,15 @@ from __future__ import annotations
 import hashlib
 import hmac
 import secrets
+import threading
+import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
 
 from argon2 import PasswordHasher
 from argon2.exceptions import InvalidHashError, VerificationError
-from sqlalchemy import delete, select
+from sqlalchemy import delete, event, select
 from sqlalchemy.orm import Session
 
 from backend.db.auth_models import ROLES, ApiToken, BrowserSession, User
@@ -64,6 +67,70 @@ def _sha256(secret: str) -> str:
 def _aware(t: datetime) -> datetime:
     # SQLite hands back naive datetimes for timezone-aware columns; they were stored as UTC.
     return t if t.tzinfo is not None else t.replace(tzinfo=UTC)
+
+
+class TokenCache:
+    """Bearer tokens verified in the last ``ttl_s`` seconds, by (store, sha256 of the token).
+
+    A script or console sends its token on every request, twice a second; looking it up costs
+    a worker-thread hop and two queries each time. Only successful lookups are kept. Anything
+    this service changes that can refuse a token (revoking it, disabling or re-roling its user)
+    empties the cache at the change and again when that change commits; a lookup that read
+    the database before the commit is not kept (``generation``). A change made behind the
+    service's back (another process writing the table) is seen within ``ttl_s``.
+    """
+
+    def __init__(
+        self,
+        ttl_s: float,
+        max_entries: int = 4096,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.ttl_s = ttl_s
+        self.clock = clock
+        self.max_entries = max_entries
+        self._entries: dict[tuple[str, str], tuple[Principal, float]] = {}
+        self._lock = threading.Lock()
+        self._generation = 0
+
+    @property
+    def generation(self) -> int:
+        """Read before a database lookup, passed to :meth:`remember` after it."""
+        return self._generation
+
+    def lookup(self, store: str, secret: str) -> Principal | None:
+        key = (store, _sha256(secret))
+        hit = self._entries.get(key)
+        if hit is None:
+            return None
+        if hit[1] <= self.clock():
+            with self._lock:
+                self._entries.pop(key, None)
+            return None
+        return hit[0]
+
+    def remember(self, store: str, secret: str, who: Principal, generation: int) -> None:
+        with self._lock:
+            if generation != self._generation:  # something changed while it was looked up
+                return
+            if len(self._entries) >= self.max_entries:
+                self._entries.clear()
+            self._entries[(store, _sha256(secret))] = (who, self.clock() + self.ttl_s)
+
+    def clear(self) -> None:
+        with self._lock:
+            self._generation += 1
+            self._entries.clear()
+
+
+TOKENS = TokenCache(ttl_s=5.0)
+
+
+def _tokens_changed(db: Session) -> None:
+    """Who some token names, or whether it works, changes in ``db``'s transaction: forget
+    every cached token now and once more when the change is committed."""
+    TOKENS.clear()
+    event.listen(db, "after_commit", lambda _session: TOKENS.clear(), once=True)
 
 
 def hash_password(password: str) -> str:
@@ -161,6 +228,7 @@ def update_user(
     if password is not None:
         set_password(db, username, password, actor=actor)
     if changed:
+        _tokens_changed(db)
         record_audit(
             db,
             actor=actor,
@@ -234,6 +302,7 @@ def revoke_token(db: Session, token_id: int, *, owner: Principal) -> None:
     if row is None or (row.user_id != owner.id and owner.role != "admin"):
         raise TokenNotFoundError(token_id)  # someone else's token is not even shown to exist
     row.revoked = True
+    _tokens_changed(db)
     record_audit(
         db,
         actor=owner.username,
@@ -245,6 +314,7 @@ def revoke_token(db: Session, token_id: int, *, owner: Principal) -> None:
 
 
 def user_for_token(db: Session, secret: str) -> Principal | None:
+    """The token's user, from the database (:data:`TOKENS` keeps what this found)."""
     digest = _sha256(secret)
     row = db.scalar(select(ApiToken).where(ApiToken.token_hash == digest))
     if row is None or row.revoked or row.user.disabled:
