@@ -12,10 +12,10 @@ from typing import Any
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
-from sqlalchemy import update
+from sqlalchemy import text, update
 
 from backend.config import Settings
-from backend.db.models import ModelVersion
+from backend.db.models import ModelVersion, SuggestionRecord
 from backend.db.session import session_scope
 from backend.learning.evaluation import annotated_model, fit_distance
 from backend.services.embedding import shared_embedder
@@ -129,6 +129,43 @@ def test_suggest_returns_evidence_and_is_stored(client: TestClient, model_id: in
     )
     listed = client.get(f"/api/v1/models/{model_id}/decisions").json()
     assert [x["id"] for x in listed] == [d.json()["id"], fix.json()["id"]]
+
+
+def test_the_stored_suggestion_is_the_served_one_and_its_state_replays(
+    client: TestClient, model_id: int, settings: Settings
+) -> None:
+    from backend.learning.policy import ChildState
+
+    body = _first_trial_state(client, model_id)
+    body["child"]["frames"][5] = None  # tracking lost for a frame,
+    body["child"]["frames"][6][3] = None  # and for one channel of the next
+    r = client.post(f"/api/v1/models/{model_id}/suggest", json=body)
+    assert r.status_code == 200, r.text
+    served = r.json()
+    with session_scope(settings) as db:
+        rec = db.get(SuggestionRecord, served["suggestion_id"])
+        assert rec is not None and rec.payload == served
+        if settings.resolved_database_url.startswith("sqlite"):  # the text, as stored
+            raw = db.scalar(text("SELECT payload FROM suggestions WHERE id = :i"), {"i": rec.id})
+            assert raw == r.content.decode()  # encoded once, for the store and the reply
+        state = ChildState.from_dict(rec.state)
+    sent = [[np.nan if v is None else v for v in f or [None] * 12] for f in body["child"]["frames"]]
+    np.testing.assert_array_equal(state.joints, np.array(sent))
+    assert state.texts == ("i don't know",) and state.rate_hz == 20
+    expected = shared_embedder(settings.embedding_model).embed(["i don't know"])[0]
+    np.testing.assert_array_equal(state.phrases[0][1], expected)
+
+
+def test_json_columns_encode_as_before_except_the_pre_encoded_ones() -> None:
+    import json
+
+    from backend.db.session import _json_serializer, encode_json
+
+    value = {"a": [1.5, None, "é"], "n": float("nan")}
+    assert _json_serializer(value) == json.dumps(value)  # every other column: unchanged
+    assert json.loads(encode_json(value)) == {"a": [1.5, None, "é"], "n": None}
+    assert _json_serializer(encode_json(value)) == encode_json(value)  # stored as it is
+    assert json.loads(encode_json({1: "int keys"})) == {"1": "int keys"}  # json.dumps' way
 
 
 def test_online_layer_learns_lists_undoes_and_folds(client: TestClient, model_id: int) -> None:

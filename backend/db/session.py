@@ -2,15 +2,37 @@
 
 from __future__ import annotations
 
+import json
 from collections.abc import Iterator
 from contextlib import contextmanager
 from functools import lru_cache
 from pathlib import Path
+from typing import Any
 
+import orjson
 from sqlalchemy import Engine, create_engine, event
 from sqlalchemy.orm import Session, sessionmaker
 
 from backend.config import Settings, get_settings
+
+
+class JSONText(str):
+    """A JSON column's value already encoded (:func:`encode_json`): stored as it is."""
+
+
+def encode_json(value: Any) -> JSONText:
+    """``value`` as JSON text for a JSON column, encoded by orjson: ~10x faster than json.dumps
+    on a suggestion's numbers (the live path stores one per request). NaN becomes null (valid
+    JSON on both engines); what orjson cannot encode goes through json.dumps as usual."""
+    try:
+        return JSONText(orjson.dumps(value).decode())
+    except TypeError:
+        return JSONText(json.dumps(value))
+
+
+def _json_serializer(value: Any) -> str:
+    # Every other JSON value is encoded exactly as SQLAlchemy's default (json.dumps) does.
+    return value if isinstance(value, JSONText) else json.dumps(value)
 
 
 @lru_cache(maxsize=8)
@@ -19,7 +41,11 @@ def engine_for(url: str) -> Engine:
         path = url.split("///", 1)[-1]
         if path and path != ":memory:":
             Path(path).parent.mkdir(parents=True, exist_ok=True)
-        engine = create_engine(url, connect_args={"check_same_thread": False, "timeout": 30})
+        engine = create_engine(
+            url,
+            connect_args={"check_same_thread": False, "timeout": 30},
+            json_serializer=_json_serializer,
+        )
 
         @event.listens_for(engine, "connect")
         def _sqlite_pragmas(dbapi_conn, _record) -> None:  # type: ignore[no-untyped-def]
@@ -31,7 +57,13 @@ def engine_for(url: str) -> Engine:
             cur.close()
 
         return engine
-    return create_engine(url, pool_pre_ping=True, pool_size=10, max_overflow=20)
+    return create_engine(
+        url,
+        pool_pre_ping=True,
+        pool_size=10,
+        max_overflow=20,
+        json_serializer=_json_serializer,  # psycopg calls it for every JSON parameter
+    )
 
 
 @lru_cache(maxsize=8)

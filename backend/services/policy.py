@@ -17,11 +17,12 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from sqlalchemy import select
+from sqlalchemy import insert, select
 from sqlalchemy.orm import Session
 
 from backend.config import Settings
 from backend.db.models import Decision, ModelVersion, OnlineEntry, SuggestionRecord, utcnow
+from backend.db.session import encode_json
 from backend.learning.distance import ActionDistance
 from backend.learning.policy import (
     END,
@@ -262,6 +263,31 @@ def suggest(
     live_session_id: int | None = None,
 ) -> dict[str, Any]:
     """Ask the policy for the next behavior and store the suggestion with its evidence."""
+    return suggest_encoded(
+        db,
+        registry,
+        version_id,
+        skill=skill,
+        history=history,
+        child=child,
+        actor=actor,
+        live_session_id=live_session_id,
+    )[0]
+
+
+def suggest_encoded(
+    db: Session,
+    registry: PolicyRegistry,
+    version_id: int,
+    *,
+    skill: int,
+    history: list[int],
+    child: dict[str, Any],
+    actor: str,
+    live_session_id: int | None = None,
+) -> tuple[dict[str, Any], bytes]:
+    """:func:`suggest`, also giving the suggestion as JSON: the stored payload's exact text,
+    which the HTTP route sends as its body (encoded once, not again by the web framework)."""
     # Only the status column: the whole row (tens of kB of JSON) is read once, at fit time.
     status = db.scalar(select(ModelVersion.status).where(ModelVersion.id == version_id))
     if status is None:
@@ -278,25 +304,29 @@ def suggest(
     with fitted.lock:
         s = fitted.policy.suggest(state)
     out = _named(fitted, s.to_dict())
-    db.add(
-        SuggestionRecord(
-            id=s.suggestion_id,
-            version_id=version_id,
-            live_session_id=live_session_id,
-            skill=s.skill,
-            history=list(s.history),
-            behavior=s.behavior,
-            certain=s.certain,
-            distance=float(s.distance),
-            threshold=float(s.threshold),
-            history_match=s.history_match,
-            payload=out,
-            state=state.child.to_dict(include_data=True),
-            created_by=actor,
-        )
+    payload = encode_json(out)
+    # A Core INSERT with the JSON already encoded by orjson: the ORM's unit of work and
+    # json.dumps of ~15 kB of numbers (the state) were most of a suggestion's database time.
+    db.execute(
+        insert(SuggestionRecord.__table__),
+        {
+            "id": s.suggestion_id,
+            "version_id": version_id,
+            "live_session_id": live_session_id,
+            "skill": s.skill,
+            "history": list(s.history),
+            "behavior": s.behavior,
+            "certain": s.certain,
+            "distance": float(s.distance),
+            "threshold": float(s.threshold),
+            "history_match": s.history_match,
+            "payload": payload,
+            "state": encode_json(state.child.to_dict(include_data=True)),
+            "created_by": actor,
+            "created_at": utcnow(),
+        },
     )
-    db.flush()
-    return out
+    return out, payload.encode()
 
 
 def get_suggestion(db: Session, suggestion_id: str) -> SuggestionRecord:

@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import Any, Literal
 
 import anyio
-from fastapi import APIRouter, Request, status
+from fastapi import APIRouter, Request, Response, status
 from pydantic import BaseModel, Field
 
 from backend.api.deps import ActorDep, DbDep
@@ -88,19 +88,20 @@ SUGGEST_SLOTS = 2
 
 @router.post(
     "/suggest",
+    response_model=dict[str, Any],
     responses=ERRORS,
     summary="Suggest the next behavior, with its neighbors and alternatives",
 )
 async def suggest(
     model_id: int, body: SuggestRequest, request: Request, actor: ActorDep
-) -> dict[str, Any]:
+) -> Response:
     settings = request.app.state.settings
     registry = request.app.state.policies
     child = body.child.payload()
 
-    def run() -> dict[str, Any]:
+    def run() -> bytes:
         with session_scope(settings) as db:  # commits the stored suggestion, or rolls back
-            return service.suggest(
+            return service.suggest_encoded(
                 db,
                 registry,
                 model_id,
@@ -109,10 +110,13 @@ async def suggest(
                 child=child,
                 actor=actor,
                 live_session_id=body.live_session_id,
-            )
+            )[1]
 
-    # One worker-thread hop for the whole request (the event loop never runs the policy).
-    return await anyio.to_thread.run_sync(run, limiter=_slots(request.app.state))
+    # One worker-thread hop for the whole request (the event loop never runs the policy). The
+    # body is the stored payload's JSON as is: validating and encoding the nested evidence
+    # again (response_model only documents it) would cost as much as storing it.
+    content = await anyio.to_thread.run_sync(run, limiter=_slots(request.app.state))
+    return Response(content, media_type="application/json")
 
 
 def _slots(state: Any) -> anyio.CapacityLimiter:
