@@ -616,7 +616,10 @@ def test_the_loop_wakes_when_the_response_window_closes_not_a_tick_later() -> No
     }
 
     def until_due(state: dict[str, Any], status: str = "active") -> float:
-        rt = SimpleNamespace(state=state, status=status, mode="assist", clock=lambda: now)
+        rt = SimpleNamespace(
+            state=state, status=status, mode="assist", clock=lambda: now, _asked_heard_t=-1.0
+        )
+        rt._provisional_due = lambda: LiveRuntime._provisional_due(rt)  # type: ignore[arg-type]
         return LiveRuntime._until_due(rt)  # type: ignore[arg-type]
 
     assert until_due(waiting) == pytest.approx(0.021, abs=1e-6)
@@ -628,3 +631,245 @@ def test_the_loop_wakes_when_the_response_window_closes_not_a_tick_later() -> No
     assert until_due({**waiting, "response": {"first_t": 8.5, "last_t": 8.6}}) == TICK_S
     assert until_due({**waiting, "phase": "deciding"}) == TICK_S
     assert until_due(waiting, status="stopped") == TICK_S
+    # a phrase heard after the current suggestion's state: a provisional one is due at once
+    heard = {**waiting, "response": {**waiting["response"], "heard_t": 9.5}, "covers_t": 9.0}
+    assert until_due(heard) == 0.0
+    assert until_due({**heard, "covers_t": 9.5}) == pytest.approx(0.021, abs=1e-6)
+
+
+# --------------------------------------------------------------------------- provisional suggestions
+
+
+def _open_window(c: TestClient, lid: int, ws: Any, skill: int) -> dict[str, Any]:
+    """Start a trial of ``skill`` and return once the robot's S^D has ended (the response
+    window is open and a participant's phrase counts)."""
+    ws.send_json(
+        {"type": "command", "command_id": uuid.uuid4().hex,
+         "command": {"kind": "new_trial", "skill": skill}}
+    )  # fmt: skip
+    st = ws_wait(ws, lambda m: m["type"] == "state" and m["state"]["phase"] == "waiting")["state"]
+    clock = c.get(f"/api/v1/live/{lid}").json()["clock_s"]
+    time.sleep(max(0.0, st["last_action"]["t_end"] - clock) + 0.1)
+    return st
+
+
+def _skill_id(live: dict[str, Any], name: str) -> int:
+    return next(s["id"] for s in live["model"]["skills"] if s["name"] == name)
+
+
+def _stored_phrases(store: Settings, suggestion_id: str) -> list[str]:
+    from backend.db.models import SuggestionRecord
+
+    with session_scope(store) as db:
+        return list(db.get(SuggestionRecord, suggestion_id).state["phrases"])
+
+
+def _suggestion_ids(store: Settings, lid: int) -> list[str]:
+    from sqlalchemy import select
+
+    from backend.db.models import SuggestionRecord
+
+    with session_scope(store) as db:
+        return list(
+            db.scalars(select(SuggestionRecord.id).where(SuggestionRecord.live_session_id == lid))
+        )
+
+
+def test_a_phrase_yields_a_provisional_suggestion_at_once(
+    app_client: TestClient, store: Settings
+) -> None:
+    # Issue #4: a participant's phrase in the response window -> a stored suggestion using it,
+    # pushed to the console at once (not QUIET_S later); it is provisional until the response
+    # is over, a second phrase supersedes it, and a late accept of the superseded one is
+    # refused with nothing recorded.
+    from backend.services.live import QUIET_S
+
+    logic_only(store)
+    c = app_client
+    live = start(c, participant="P08", simulated_participant=None, response_window_s=10.0)
+    lid, model_id = live["id"], live["model_id"]
+    with (
+        c.websocket_connect(f"/api/v1/live/{lid}/console") as ws,
+        c.websocket_connect(f"/api/v1/live/{lid}/stream/participant") as child,
+    ):
+        ws.receive_json()
+        _open_window(c, lid, ws, _skill_id(live, "wh_cow"))
+
+        t0 = time.perf_counter()
+        child.send_json({"type": "phrase", "text": "moo"})
+        first = ws_wait(ws, lambda m: m["type"] == "state" and m["state"]["pending"] is not None)
+        took = time.perf_counter() - t0
+        st = first["state"]
+        a = st["pending"]
+        assert took < QUIET_S / 2, f"the first suggestion took {took * 1000:.0f} ms"
+        assert st["phase"] == "waiting" and st["pending_final"] is False
+        assert "moo" in _stored_phrases(store, a["suggestion_id"])
+        assert a["neighbors"] and a["alternatives"]  # a whole suggestion, as a final one
+
+        # a reconnecting console is shown the current (provisional) suggestion
+        with c.websocket_connect(f"/api/v1/live/{lid}/console") as again:
+            shown = again.receive_json()["state"]
+            assert shown["pending"]["suggestion_id"] == a["suggestion_id"]
+            assert shown["pending_final"] is False
+
+        # the participant goes on: a new suggestion supersedes the first one
+        child.send_json({"type": "phrase", "text": "cow"})
+        second = ws_wait(
+            ws,
+            lambda m: (
+                m["type"] == "state"
+                and m["state"]["pending"] is not None
+                and m["state"]["pending"]["suggestion_id"] != a["suggestion_id"]
+            ),
+        )["state"]
+        b = second["pending"]
+        assert second["pending_final"] is False
+        assert {"moo", "cow"} <= set(_stored_phrases(store, b["suggestion_id"]))
+        assert second["superseded"][-1] == {
+            "suggestion_id": a["suggestion_id"],
+            "behavior_name": a["behavior_name"],
+            "by": b["suggestion_id"],
+        }
+
+        # the wizard's accept of what the console showed before the update: refused, clearly
+        ws.send_json({"type": "command", "command_id": "late-accept",
+                      "command": {"kind": "accept", "suggestion_id": a["suggestion_id"]}})  # fmt: skip
+        late = ws_wait(ws, lambda m: m["type"] == "ack" and m["command_id"] == "late-accept")
+        assert not late["ok"] and late["status"] == 409
+        assert "updated by the participant's response" in late["detail"]
+        assert "nothing was recorded" in late["detail"] and b["suggestion_id"] in late["detail"]
+
+        # quiet for QUIET_S: the same stored suggestion becomes final (the console's view of it
+        # does not change), no suggestion asked again
+        final = ws_wait(ws, lambda m: m["type"] == "state" and m["state"]["pending_final"])
+        assert final["state"]["phase"] == "deciding"
+        assert final["state"]["pending"]["suggestion_id"] == b["suggestion_id"]
+        assert final["state"]["final_at"] - second["pending_at"] >= QUIET_S - 0.05
+        assert sorted(_suggestion_ids(store, lid)) == sorted(
+            [a["suggestion_id"], b["suggestion_id"]]
+        )
+
+        # the accept of the current one is recorded once, against exactly that suggestion
+        msg = {"type": "command", "command_id": "accept-b",
+               "command": {"kind": "accept", "suggestion_id": b["suggestion_id"]}}  # fmt: skip
+        ws.send_json(msg)
+        ok = ws_wait(ws, lambda m: m["type"] == "ack" and m["command_id"] == "accept-b")
+        ws.send_json(msg)
+        rep = ws_wait(ws, lambda m: m["type"] == "ack" and m["command_id"] == "accept-b")
+        assert ok["ok"] and rep["ok"] and rep["result"].get("repeated")
+    ds = c.get(f"/api/v1/models/{model_id}/decisions", params={"live_session_id": lid}).json()
+    assert [(d["suggestion_id"], d["accepted"]) for d in ds] == [(b["suggestion_id"], True)]
+    view = c.get(f"/api/v1/live/{lid}").json()["state"]
+    assert view["decisions"][-1]["final"] is True
+    assert view["score"]["superseded"] == 1 and view["score"]["suggestions"] == 2
+    assert cmd(c, lid, {"kind": "end"}).status_code == 200
+
+
+def test_a_provisional_suggestion_can_be_decided_before_it_is_final(
+    app_client: TestClient, store: Settings
+) -> None:
+    logic_only(store)
+    c = app_client
+    live = start(c, participant="P08", simulated_participant=None, response_window_s=10.0)
+    lid, model_id = live["id"], live["model_id"]
+    with (
+        c.websocket_connect(f"/api/v1/live/{lid}/console") as ws,
+        c.websocket_connect(f"/api/v1/live/{lid}/stream/participant") as child,
+    ):
+        ws.receive_json()
+        _open_window(c, lid, ws, _skill_id(live, "wh_cow"))
+        child.send_json({"type": "phrase", "text": "cow"})
+        st = ws_wait(ws, lambda m: m["type"] == "state" and m["state"]["pending"] is not None)
+        p = st["state"]["pending"]
+        assert st["state"]["pending_final"] is False
+    r = cmd(c, lid, {"kind": "accept", "suggestion_id": p["suggestion_id"]})
+    assert r.status_code == 200, r.text
+    ds = c.get(f"/api/v1/models/{model_id}/decisions", params={"live_session_id": lid}).json()
+    assert [d["suggestion_id"] for d in ds] == [p["suggestion_id"]]
+    view = c.get(f"/api/v1/live/{lid}").json()["state"]
+    assert view["decisions"][-1]["final"] is False  # the log says it was decided early
+    assert cmd(c, lid, {"kind": "end"}).status_code == 200
+
+
+def test_auto_accept_never_takes_a_provisional_suggestion(
+    app_client: TestClient, store: Settings
+) -> None:
+    from backend.services.live import QUIET_S
+
+    logic_only(store)
+    c = app_client
+    live = start(
+        c, participant="P08", simulated_participant=None, response_window_s=10.0, auto_accept_s=0.5
+    )
+    lid, model_id = live["id"], live["model_id"]
+    shown: list[dict[str, Any]] = []
+    with (
+        c.websocket_connect(f"/api/v1/live/{lid}/console") as ws,
+        c.websocket_connect(f"/api/v1/live/{lid}/stream/participant") as child,
+    ):
+        ws.receive_json()
+        _open_window(c, lid, ws, _skill_id(live, "wh_cow"))
+        # The participant keeps talking for 4 x the auto-accept delay: each phrase gives a
+        # certain suggestion, none of them final, so none is taken.
+        talk_until = time.monotonic() + 2.0
+        while time.monotonic() < talk_until:
+            child.send_json({"type": "phrase", "text": "cow"})
+            time.sleep(0.3)
+            child.send_json({"type": "ping"})
+            assert child.receive_json()["type"] == "pong"
+        view = c.get(f"/api/v1/live/{lid}").json()["state"]
+        assert view["pending"] is not None and view["pending"]["certain"]
+        assert view["pending_final"] is False and view["decisions"] == []
+        # quiet: final, then taken by auto-accept auto_accept_s later
+        done = ws_wait(
+            ws,
+            lambda m: shown.append(m) or (m["type"] == "state" and bool(m["state"]["decisions"])),
+        )["state"]
+    finals = [
+        m["state"]["pending"]["suggestion_id"]
+        for m in shown
+        if m["type"] == "state" and m["state"]["pending"] and m["state"]["pending_final"]
+    ]
+    decision = done["decisions"][-1]
+    assert decision["how"] == "auto" and decision["final"] is True
+    assert decision["suggestion_id"] == finals[-1]
+    ds = c.get(f"/api/v1/models/{model_id}/decisions", params={"live_session_id": lid}).json()
+    assert [(d["suggestion_id"], d["how"]) for d in ds] == [(finals[-1], "auto")]
+    final_at = next(
+        m["state"]["final_at"]
+        for m in shown
+        if m["type"] == "state" and m["state"]["pending_final"] and m["state"]["pending"]
+    )
+    assert decision["t"] - final_at >= 0.5 - 0.05  # the delay runs from when it became final
+    assert final_at - view["covers_t"] >= QUIET_S - 0.3
+    assert cmd(c, lid, {"kind": "end"}).status_code == 200
+
+
+def test_a_gesture_ending_yields_a_provisional_suggestion() -> None:
+    # The runtime tracks motion: when the hands have been still GESTURE_PAUSE_S after moving,
+    # the gesture has ended and the loop is woken to ask a suggestion using it.
+    import asyncio
+    from types import SimpleNamespace
+
+    from backend.services.live import GESTURE_PAUSE_S, LiveRuntime
+
+    async def run() -> tuple[bool, dict[str, Any]]:
+        rt = SimpleNamespace(
+            state={"phase": "waiting", "last_action": {"t_end": 1.0}, "response": None},
+            window_frames=[], _moving=[], _active_since=None, _gesture_last_t=None,
+            _wake=asyncio.Event(), clock=lambda: 10.0,
+        )  # fmt: skip
+        rt._mark_response = lambda t, heard=False: LiveRuntime._mark_response(rt, t, heard=heard)  # type: ignore[arg-type]
+        still = [0.0] * 12
+        t = 2.0
+        for i in range(30):  # the right hand sweeps 1 m/s for 0.5 s, then stays still
+            moved = min(i, 10) * 0.05
+            LiveRuntime._on_child_frame(rt, t, [moved, *still[1:]])  # type: ignore[arg-type]
+            if i == 12:
+                assert not rt._wake.is_set(), "no suggestion while the gesture goes on"
+            t += 0.05
+        return rt._wake.is_set(), rt.state["response"]
+
+    woke, resp = asyncio.run(run())
+    assert woke and resp["heard_t"] is not None
+    assert resp["heard_t"] <= resp["last_t"] + 1e-9 < resp["heard_t"] + GESTURE_PAUSE_S

@@ -29,6 +29,15 @@ and takes :class:`Command` messages (browser to server): ``{"type": "command", "
 command idempotent: a console that reconnects resends what was not acknowledged, and a command
 seen before answers its first result again, so nothing is recorded twice. The REST twin is
 ``POST /api/v1/live/{id}/commands``.
+
+A suggestion is pushed the moment a participant's phrase arrives in the response window (or
+a gesture of theirs ends): ``state.pending`` is a stored suggestion (id, neighbors,
+alternatives) with ``state.pending_final`` false while the response may still change it
+(phase ``waiting``; a newer one supersedes it, listed in ``state.superseded``); once the
+participant has been quiet for 1 s, or at the window's deadline, it is final
+(``pending_final`` true, ``final_at``, phase ``deciding``). Either may be accepted; an accept
+of a superseded suggestion is refused (409, nothing recorded); auto-accept only takes a final
+one.
 """
 
 from __future__ import annotations

@@ -6,9 +6,20 @@ arrives (``live_stream_chunks``, flushed every half second), and an in-memory
 
     new trial -> skill (the wizard's pick, or one of today's skills at random) -> the robot
     performs the skill's S^D -> the response window (``response_window_s`` after the action
-    ends, or until the participant's response has ended) -> the policy suggests (stored with
-    ``live_session_id``) -> the wizard accepts or overrides (a stored decision) -> the robot
-    performs the chosen behavior -> ... until ``End`` -> next trial.
+    ends) -> the policy suggests (stored with ``live_session_id``) -> the wizard accepts or
+    overrides (a stored decision) -> the robot performs the chosen behavior -> ... until
+    ``End`` -> next trial.
+
+A suggestion is asked the moment the participant's response gives it something new: each
+phrase that arrives in the response window, and each gesture when it ends, yields a stored
+suggestion pushed to the console at once as a *provisional* one (``state.pending_final`` false,
+phase ``waiting``), superseding the one before it. The response is over when the participant
+has been quiet for ``QUIET_S`` (a second phrase or a gesture still counts), or at the window's
+deadline: the suggestion becomes *final* (phase ``deciding``) -- the current one, when nothing
+was heard or seen since it was asked, else one asked then. The wizard may decide on either;
+an accept names the suggestion the console showed, and one superseded before the accept
+arrived is refused (nothing recorded), so a decision is never recorded against a suggestion
+the wizard did not see. Auto-accept only ever takes a final suggestion.
 
 In Record mode there is no policy: the wizard's stream is the robot's (the robot imitates
 it live and says each of the wizard's phrases as it arrives; the bundle's ``robot_phrases``
@@ -75,6 +86,8 @@ FLUSH_S = 0.5  # streamed data reaches the database at least this often
 TICK_S = 0.05
 PUSH_FRAMES_HZ = 10.0  # the console's skeleton view is decimated to this rate
 QUIET_S = 1.0  # the response has ended when the participant was quiet this long
+GESTURE_PAUSE_S = 0.2  # hands still this long after moving: the gesture has ended
+KEEP_SUPERSEDED = 20  # superseded suggestions remembered, to explain a late accept of one
 ROBOT_TIMEOUT_S = 3.0
 KEEP_COMMANDS = 500
 
@@ -282,9 +295,15 @@ def _new_state() -> dict[str, Any]:
         "deadline_t": None,
         "pending": None,
         "pending_at": None,
+        # provisional (the response may still change it) until the response is over
+        "pending_final": False,
+        "final_at": None,
+        "covers_t": None,  # the pending suggestion's state runs to this moment
+        "superseded": [],
         "response": None,
         "score": {
             "suggestions": 0,
+            "superseded": 0,
             "accepted": 0,
             "overridden": 0,
             "auto": 0,
@@ -340,6 +359,9 @@ class LiveRuntime:
         self._sources_seen: dict[str, float] = {}
         self._received: dict[str, int] = {}
         self._prefetched: dict[int, dict[str, Any]] = {}
+        self._wake = asyncio.Event()  # new response input: suggest now, not at the next tick
+        self._gesture_last_t: float | None = None  # the last moving frame of a gesture
+        self._asked_heard_t = -math.inf  # the response input the last provisional ask covered
 
     # -- clock and summary ---------------------------------------------------------------
 
@@ -495,7 +517,7 @@ class LiveRuntime:
                     emb = await asyncio.to_thread(self.hub.embedder.embed, [m.text])
                     self.window_phrases.append({**phrase, "embedding": emb[0].tolist()})
                     self._active_since = self._active_since or start
-                    self._mark_response(end)
+                    self._mark_response(end, heard=True)
                 self.broadcast({"type": "phrase", "source": source, "phrase": phrase})
             elif isinstance(m, wire.EventIn):
                 if source != "wizard":
@@ -526,15 +548,27 @@ class LiveRuntime:
         t_old, f_old = self._moving[0]
         if t - t_old >= 0.15 and _hands_speed(f_old, frame, t - t_old) > 0.3:
             self._active_since = self._active_since or t
+            self._gesture_last_t = t
             self._mark_response(t)
+        elif self._gesture_last_t is not None and t - self._gesture_last_t >= GESTURE_PAUSE_S:
+            ended, self._gesture_last_t = self._gesture_last_t, None
+            self._mark_response(ended, heard=True)
 
-    def _mark_response(self, t: float) -> None:
+    def _mark_response(self, t: float, *, heard: bool = False) -> None:
+        """Extend the participant's response to ``t``; ``heard``: a phrase arrived or a gesture
+        ended, which the loop answers at once with a provisional suggestion."""
         st = self.state
         last = st.get("last_action")
         if st["phase"] != "waiting" or last is None or t < last["t_end"] - 0.5:
             return
         resp = st.get("response") or {"first_t": round(t, 3)}
         resp["last_t"] = round(max(t, resp.get("last_t", t)), 3)
+        if heard:
+            # never later than now: a suggestion asked now covers it (a future stamp would
+            # ask again at every tick)
+            at = round(min(t, self.clock()), 3)
+            resp["heard_t"] = max(at, resp.get("heard_t", at))
+            self._wake.set()
         st["response"] = resp
 
     def _child_payload(self, start: float, end: float) -> dict[str, Any]:
@@ -585,18 +619,34 @@ class LiveRuntime:
                 raise
             except Exception:  # one bad tick must not end a therapy session
                 log.exception("live session %s: tick failed", self.id)
-            await asyncio.sleep(self._until_due())
+            # A phrase or a gesture's end wakes the loop at once (the suggestion that uses it
+            # is asked now); otherwise it runs at the next tick or when the window closes.
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(self._until_due()):
+                    await self._wake.wait()
+            self._wake.clear()
+
+    def _provisional_due(self) -> bool:
+        """Something new was heard or seen since the current suggestion was asked."""
+        resp = self.state.get("response")
+        heard = None if resp is None else resp.get("heard_t")
+        if heard is None:
+            return False
+        covered = self.state.get("covers_t")
+        return heard > max(-math.inf if covered is None else covered, self._asked_heard_t)
 
     def _until_due(self) -> float:
         """Seconds to the next tick: TICK_S, or less when the response window closes sooner
-        (the participant quiet for QUIET_S, or the deadline), so the suggestion is asked at
-        that moment rather than up to a tick later."""
+        (the participant quiet for QUIET_S, or the deadline), so the suggestion becomes final
+        at that moment rather than up to a tick later; 0 when a provisional one is due."""
         st = self.state
         last = st.get("last_action")
         if self.status != "active" or self.mode != "assist":
             return TICK_S
         if st.get("phase") != "waiting" or last is None:
             return TICK_S
+        if self._provisional_due():
+            return 0.0
         due = [st["deadline_t"]] if st.get("deadline_t") is not None else []
         resp = st.get("response")
         if resp is not None:
@@ -606,6 +656,9 @@ class LiveRuntime:
         return TICK_S if remaining <= 0 else min(TICK_S, remaining + 0.001)
 
     async def _tick(self) -> None:
+        # The loop first: a suggestion that is due is not held up by a flush of the streams.
+        if self.status == "active" and self.mode == "assist":
+            await self._advance()
         now_m = time.monotonic()
         if now_m - self._last_flush >= FLUSH_S:
             await self.flush()
@@ -625,22 +678,37 @@ class LiveRuntime:
                 self.push_state()
             else:
                 self._robot_status = st
-        if self.status != "active" or self.mode != "assist":
-            return
+
+    async def _advance(self) -> None:
+        """One step of the assisted loop: a provisional or final suggestion, or auto-accept."""
         async with self.lock:
+            if self.status != "active":
+                return
             st = self.state
             now = self.clock()
-            if st["phase"] == "waiting":
+            if st["phase"] == "waiting" and st["last_action"] is not None:
                 last = st["last_action"]
                 resp = st.get("response")
                 ended = (
                     resp is not None and now - resp["last_t"] >= QUIET_S and now >= last["t_end"]
                 )
                 if ended or (st["deadline_t"] is not None and now >= st["deadline_t"]):
-                    await self._suggest(now)
+                    await self._finalize(now)
+                elif self._provisional_due():
+                    self._asked_heard_t = resp["heard_t"]  # type: ignore[index]
+                    await self._suggest(now, final=False)
             elif st["phase"] == "deciding" and st["pending"] is not None:
                 auto = self.options.get("auto_accept_s")
-                if auto and st["pending"]["certain"] and now - st["pending_at"] >= float(auto):
+                final_at = st.get("final_at")
+                if final_at is None:  # a state saved before suggestions could be provisional
+                    final_at = st["pending_at"]
+                # Only a final suggestion: a provisional one may still change under the timer.
+                if (
+                    auto
+                    and st.get("pending_final", True)
+                    and st["pending"]["certain"]
+                    and now - final_at >= float(auto)
+                ):
                     sid = st["pending"]["suggestion_id"]
                     try:
                         await self._decide(
@@ -652,13 +720,35 @@ class LiveRuntime:
                     finally:
                         self.push_state()
 
-    async def _suggest(self, now: float) -> None:
+    async def _finalize(self, now: float) -> None:
+        """The response is over: the current suggestion is final if nothing was heard or seen
+        since it was asked (the same stored suggestion, so the wizard's view does not change);
+        otherwise one is asked from the whole window."""
+        st = self.state
+        resp, covered = st.get("response"), st.get("covers_t")
+        if (
+            st.get("pending") is not None
+            and resp is not None
+            and covered is not None
+            and resp["last_t"] <= covered
+        ):
+            st["phase"] = "deciding"
+            st["pending_final"] = True
+            st["final_at"] = round(self.clock(), 3)
+            st["deadline_t"] = None
+            await self.save()
+            self.push_state()
+            return
+        await self._suggest(now, final=True)
+
+    async def _suggest(self, now: float, *, final: bool) -> None:
         st = self.state
         trial, last = st["trial"], st["last_action"]
         start = st["window_start_t"]
         end = min(now, last["t_end"] + self.window_s)
         child = self._child_payload(start, end)
         actor = self.controller
+        previous = st.get("pending")
 
         def run() -> dict[str, Any]:
             with session_scope(self.hub.settings) as db:
@@ -676,13 +766,29 @@ class LiveRuntime:
                     live_session_id=self.id,
                 )
                 if out["behavior"] != "End":  # ready to go the moment it is accepted
-                    self._prefetched = {
-                        int(out["behavior"]): self._fetch_action(db, int(out["behavior"]))
-                    }
-                st["phase"] = "deciding"
+                    b = int(out["behavior"])
+                    self._prefetched = {b: self._prefetched.get(b) or self._fetch_action(db, b)}
+                else:
+                    self._prefetched = {}
+                if previous is not None:
+                    # kept so that a late accept of it is refused with the reason
+                    st.setdefault("superseded", []).append(
+                        {
+                            "suggestion_id": previous["suggestion_id"],
+                            "behavior_name": previous["behavior_name"],
+                            "by": out["suggestion_id"],
+                        }
+                    )
+                    st["superseded"] = st["superseded"][-KEEP_SUPERSEDED:]
+                    st["score"]["superseded"] = st["score"].get("superseded", 0) + 1
                 st["pending"] = out
                 st["pending_at"] = round(self.clock(), 3)
-                st["deadline_t"] = None
+                st["covers_t"] = child["end_s"]
+                st["pending_final"] = final
+                st["final_at"] = st["pending_at"] if final else None
+                if final:
+                    st["phase"] = "deciding"
+                    st["deadline_t"] = None
                 st["score"]["suggestions"] += 1
                 st["notice"] = None
                 self._write(db)
@@ -695,14 +801,26 @@ class LiveRuntime:
             await self.save()
         except PolicyInputError as exc:
             st["notice"] = f"the policy could not answer: {exc}; pick a behavior yourself"
-            st["phase"] = "deciding"
-            st["pending"] = None
-            st["deadline_t"] = None
+            if final:
+                st["phase"] = "deciding"
+                st["pending"] = None
+                st["deadline_t"] = None
+            # a provisional ask that failed leaves the window open: the final one asks again
             await self.save()
         # The bridge gets the suggested action before the console shows it: the head start
-        # lets its retargeting finish before an accept can arrive.
-        await self._prepare_robot()
+        # lets its retargeting finish before an accept can arrive. (A provisional suggestion
+        # of the behavior already prepared is not sent again.)
+        before = None if previous is None else previous.get("behavior")
+        if st.get("pending") is not None and st["pending"].get("behavior") != before:
+            await self._prepare_robot()
         self.push_state()
+
+    def _clear_pending(self) -> None:
+        st = self.state
+        st["pending"] = None
+        st["pending_final"] = False
+        st["final_at"] = None
+        st["covers_t"] = None
 
     def _lose_model(self, why: str) -> None:
         st = self.state
@@ -712,7 +830,7 @@ class LiveRuntime:
             "the session is still recording: log prompts and rewards, then end it"
         )
         st["phase"] = "idle"
-        st["pending"] = None
+        self._clear_pending()
         st["deadline_t"] = None
 
     # -- robot ---------------------------------------------------------------------------
@@ -817,7 +935,9 @@ class LiveRuntime:
         st["window_start_t"] = done["t_start"]
         st["deadline_t"] = round(done["t_end"] + self.window_s, 3)
         st["response"] = None
+        self._clear_pending()
         self._active_since = None
+        self._gesture_last_t = None
         self.window_frames = [(t, f) for t, f in self.window_frames if t >= done["t_start"] - 1.0]
         self.window_phrases = [p for p in self.window_phrases if p["end"] >= done["t_start"] - 1.0]
         for listener in list(self.action_listeners):
@@ -907,7 +1027,7 @@ class LiveRuntime:
         trial["outcome"] = outcome
         st["trials"].append(trial)
         st["trial"] = None
-        st["pending"] = None
+        self._clear_pending()
         st["deadline_t"] = None
         st["response"] = None
         st["phase"] = "idle"
@@ -946,7 +1066,7 @@ class LiveRuntime:
             "decisions": [],
             "stops": 0,
         }
-        st["pending"] = None
+        self._clear_pending()
         st["response"] = None
         if skill is None:
             st["phase"] = "recording"
@@ -1007,6 +1127,18 @@ class LiveRuntime:
             why = st.get("notice") or f"the console is {st['phase']}"
             raise LiveConflictError(f"no suggestion is pending ({why})")
         if pending["suggestion_id"] != suggestion_id:
+            old = next(
+                (x for x in st.get("superseded", []) if x["suggestion_id"] == suggestion_id), None
+            )
+            if old is not None:
+                # Refused, not recorded against either: the wizard decided on evidence the
+                # participant's response has since changed, and has not seen the new one.
+                raise LiveConflictError(
+                    f"suggestion {suggestion_id!r} ({old['behavior_name']}) was updated by the "
+                    f"participant's response before your decision arrived; nothing was recorded. "
+                    f"The current suggestion is {pending['behavior_name']} "
+                    f"({pending['suggestion_id']!r}): decide on it"
+                )
             raise LiveConflictError(
                 f"suggestion {suggestion_id!r} is no longer pending "
                 f"(the pending one is {pending['suggestion_id']!r})"
@@ -1034,6 +1166,7 @@ class LiveRuntime:
                 f"behavior {chosen} is not a behavior of skill {trial['skill_name']} "
                 f"(choose one of {sorted(allowed, key=str)})"
             )
+        was_final = bool(st.get("pending_final"))
         st["pending"] = None  # taken: a second accept of it is refused, not queued
         action = self._prefetched.pop(chosen, None)
         self._prefetched.clear()
@@ -1051,7 +1184,7 @@ class LiveRuntime:
                     how=how,
                     actor=actor,
                 )
-                self._note_decision(decision, pending, chosen)
+                self._note_decision(decision, pending, chosen, final=was_final)
                 result = {"decision": decision}
                 self._remember(command_id, result)
                 st["phase"] = "idle" if chosen == END else "performing"
@@ -1096,7 +1229,7 @@ class LiveRuntime:
             return self._fetch_action(db, behavior)
 
     def _note_decision(
-        self, decision: dict[str, Any], pending: dict[str, Any], chosen: int
+        self, decision: dict[str, Any], pending: dict[str, Any], chosen: int, *, final: bool
     ) -> None:
         st = self.state
         score = st["score"]
@@ -1121,6 +1254,7 @@ class LiveRuntime:
             "accepted": accepted,
             "certain": certain,
             "how": decision["how"],
+            "final": final,  # False: decided while the participant's response could change it
             "supersedes": None,
             "superseded_by": None,
             "t": round(self.clock(), 3),
@@ -1191,6 +1325,7 @@ class LiveRuntime:
         if st["phase"] == "waiting":  # a fresh response window after the pause
             st["deadline_t"] = round(self.clock() + self.window_s, 3)
             st["response"] = None
+            self._gesture_last_t = None
         st["notice"] = None if err is None else f"resumed; robot: {err}"
         result = {"status": "active", "robot_error": err}
         self._remember(command_id, result)
