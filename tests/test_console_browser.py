@@ -175,3 +175,62 @@ def test_console_session_keyboard_only(server: dict[str, Any]) -> None:
     kinds = [e.type for e in demo.events]
     assert "trial_start" in kinds and "emergency_stop" in kinds and "annotations" not in doc
     assert demo.child_joints.n_frames > 0 and demo.robot_joints.n_frames > 0
+
+
+def test_console_marks_a_provisional_suggestion(server: dict[str, Any]) -> None:
+    """A participant's phrase shows a suggestion at once, marked provisional; once the response
+    is over the same suggestion reads final; a reload on the way shows it as it was."""
+    from playwright.sync_api import sync_playwright
+
+    base, api = server["base"], server["api"]
+    live = api.post("/api/v1/live", json={"participant": "P02", "response_window_s": 10.0}).json()
+    lid = live["id"]
+    cow = next(s["id"] for s in live["model"]["skills"] if s["name"] == "wh_cow")
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        page = browser.new_page(viewport={"width": 1280, "height": 800})
+        errors: list[str] = []
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        page.goto(f"{base}/login?next=/console")
+        page.fill("#login-user", "wendy")
+        page.fill("#login-password", "password-wendy")
+        page.keyboard.press("Enter")
+        page.wait_for_selector("#cs-skills input")
+        page.goto(f"{base}/console?live={lid}")
+        page.wait_for_selector(".conn.open")
+        r = api.post(
+            f"/api/v1/live/{lid}/commands",
+            json={"command_id": f"nt-{lid}", "command": {"kind": "new_trial", "skill": cow}},
+        )
+        assert r.status_code == 200, r.text
+        view = api.get(f"/api/v1/live/{lid}").json()
+        time.sleep(max(0.0, view["state"]["last_action"]["t_end"] - view["clock_s"]) + 0.1)
+        card = page.locator("#cs-suggestion")
+        assert "Waiting for the participant" in card.inner_text()
+
+        api.post(f"/api/v1/live/{lid}/stream/participant", json=[{"type": "phrase", "text": "cow"}])
+        page.wait_for_selector("#cs-suggestion.provisional", timeout=5000)
+        assert "updating as the participant responds" in page.locator("#cs-finality").inner_text()
+        shown = _state(page)["pending"]["suggestion_id"]
+        assert card.get_attribute("data-suggestion") == shown
+        assert "final ~1 s after they stop" in page.locator("#cs-countdown").inner_text()
+
+        page.reload()  # a reload shows the current suggestion, still provisional
+        page.wait_for_selector(".conn.open")
+        page.wait_for_selector("#cs-suggestion[data-suggestion]", timeout=5000)
+        if _state(page)["phase"] == "waiting":
+            assert "provisional" in card.get_attribute("class").split()
+        assert card.get_attribute("data-suggestion") == shown
+
+        page.wait_for_selector("#cs-suggestion.final", timeout=5000)
+        assert "FINAL" in page.locator("#cs-finality").inner_text()
+        assert card.get_attribute("data-suggestion") == shown  # the same suggestion, now final
+        page.keyboard.press("Enter")
+        _decided(page, 1)
+        assert _state(page)["decisions"][-1]["suggestion_id"] == shown
+        assert not errors, errors
+        browser.close()
+    api.post(
+        f"/api/v1/live/{lid}/commands",
+        json={"command_id": f"end-{lid}", "command": {"kind": "end"}},
+    )

@@ -1,8 +1,10 @@
 // Console page (/console, /console?live=ID): the wizard runs a DTT session through the robot.
 // Record mode logs a teleoperated demonstration; Assist mode (paper §V-A) shows the robot's
 // suggestion with its certainty and evidence, and the wizard accepts (Enter/space), picks an
-// alternative (1-9) or any behavior (/ to search). State arrives by WebSocket push; a reload
-// resumes the session (its id is in the URL).
+// alternative (1-9) or any behavior (/ to search). A suggestion is shown the moment the
+// participant's phrase (or gesture) arrives, marked provisional while their response may still
+// change it, then final. State arrives by WebSocket push; a reload resumes the session (its id
+// is in the URL).
 import { api } from "../api.js";
 import { clear, h, quoted, seconds } from "../console/dom.js";
 import { LiveSocket } from "../console/socket.js";
@@ -519,14 +521,15 @@ function renderClock(ui, session, state, now) {
     const left = Math.max(0, state.deadline_t - now);
     const acting = state.last_action && now < state.last_action.t_end;
     let text = acting ? `Robot performing ${state.last_action.behavior_name}… ` : "";
-    if (state.response) text += `Participant responding… the suggestion comes ~1 s after they stop (at the latest in ${left.toFixed(1)} s)`;
-    else text += `Response window: next suggestion in ${left.toFixed(1)} s`;
+    if (state.pending) text += `Participant responding… the suggestion updates as they respond; final ~1 s after they stop (at the latest in ${left.toFixed(1)} s)`;
+    else if (state.response) text += `Participant responding… the suggestion comes ~1 s after they stop (at the latest in ${left.toFixed(1)} s)`;
+    else text += `Response window: next suggestion when the participant responds, at the latest in ${left.toFixed(1)} s`;
     ui.countdown.textContent = text;
     fill.style.width = `${Math.min(100, (100 * left) / (session.response_window_s + 3))}%`;
   } else if (state.phase === "deciding" && state.pending) {
     const auto = session.options?.auto_accept_s;
     if (auto && state.pending.certain) {
-      const left = Math.max(0, state.pending_at + auto - now);
+      const left = Math.max(0, (state.final_at ?? state.pending_at) + auto - now); // from when it became final
       ui.countdown.textContent = `Auto-accept in ${left.toFixed(1)} s (certain suggestion) — any key to decide yourself`;
       fill.style.width = `${(100 * left) / auto}%`;
     } else {
@@ -556,11 +559,18 @@ function renderSuggestion(ui, session, state, { accept, choose }) {
     return;
   }
   const certain = p.certain;
-  ui.card.className = `suggestion ${certain ? "certain" : "uncertain"}`;
+  // Provisional: the participant is still responding and the next phrase may replace it.
+  const final = !!state.pending_final;
+  const changed = ui.shownId !== undefined && ui.shownId !== p.suggestion_id;
+  ui.shownId = p.suggestion_id;
+  ui.card.className = `suggestion ${certain ? "certain" : "uncertain"} ${final ? "final" : "provisional"}${changed ? " updated" : ""}`;
+  ui.card.dataset.suggestion = p.suggestion_id;
   ui.acceptBtn = h("button", { type: "button", class: "primary accept", id: "cs-accept", onclick: accept }, "Accept (Enter)");
   const d = p.distance;
   const thr = p.threshold;
   clear(ui.card,
+    h("div", { class: `finality ${final ? "final" : "provisional"}`, id: "cs-finality" },
+      final ? "■ FINAL — the participant's response is over" : "⟳ PROVISIONAL — updating as the participant responds"),
     h("div", { class: "certainty", id: "cs-certainty" }, certain ? "✔ CERTAIN" : "⚠ UNCERTAIN — check the evidence"),
     h("p", { class: "next-label muted" }, `Next for ${p.skill_name}:`),
     h("p", { class: "behavior", id: "cs-behavior" }, p.behavior_name),
@@ -605,7 +615,7 @@ function renderDecisions(ui, state, startCorrect) {
     h("td", {}, d.suggested_name),
     h("td", {}, d.behavior_name),
     h("td", {}, d.certain ? "certain" : "uncertain"),
-    h("td", {}, d.supersedes ? `corrects ${d.supersedes}` : d.accepted ? `accepted${d.how === "auto" ? " (auto)" : ""}` : `overridden (${d.how})`),
+    h("td", {}, (d.supersedes ? `corrects ${d.supersedes}` : d.accepted ? `accepted${d.how === "auto" ? " (auto)" : ""}` : `overridden (${d.how})`) + (d.final === false ? " · while provisional" : "")),
     h("td", {}, d.superseded_by ? `corrected by ${d.superseded_by}` : h("button", { type: "button", class: "correct", onclick: () => startCorrect(d.id) }, "Correct")))));
 }
 
