@@ -1,4 +1,4 @@
-"""Streaming: a participant's phrase arriving -> the suggestion that uses it, in a live session.
+"""Streaming: a participant's phrase arriving -> the suggestions that use it, in a live session.
 
     python benchmarks/bench_streaming.py [--n 20] [--json]
 
@@ -7,19 +7,24 @@ An assisted live session on the sandbox store (simulated sessions + their annota
 console WebSocket (``/api/v1/live/{id}/console``) starts each trial; once the robot's S^D has
 ended, one participant phrase is sent on the participant stream WebSocket
 (``/api/v1/live/{id}/stream/participant``, protocol ``tlfd.live/1``, unstamped so the server
-stamps its arrival); the console then waits for the pushed state whose pending suggestion was
-computed with that phrase (its stored state, ``suggestions.state``, names the phrase: checked
-for every trial). Half the phrases are ones the model was fitted on (already embedded), half
-new wordings (embedded when they arrive). Per trial:
+stamps its arrival); the console then waits for the pushed states: the first whose pending
+suggestion was computed with that phrase (provisional: the participant may still add to the
+response), then the one that makes a suggestion final. Each is checked against the store: its
+stored state (``suggestions.state``) names the phrase. Half the phrases are ones the model was
+fitted on (already embedded), half new wordings (embedded when they arrive). Per trial:
 
 * ``embedded``: phrase sent -> the console's echo of it, which the server pushes after the
   phrase is embedded and in the state window (embedding happens on arrival, not at suggestion);
-* ``to_suggestion``: phrase sent -> the suggestion pushed to the console;
-* ``held``: how long of that the loop waited on purpose: the response is over, and the policy
-  asked, once the participant has been quiet for ``QUIET_S`` (``backend.services.live``), so a
-  second phrase or a gesture still counts; computed from the server's own stamps;
-* ``after_hold``: ``to_suggestion - held``: asking the policy, storing the suggestion and
-  pushing it, once the loop may suggest.
+* ``to_first``: phrase sent -> the first suggestion using it pushed to the console (issue #4's
+  target, <= 50 ms): the loop asks the policy the moment a phrase arrives;
+* ``to_final``: phrase sent -> the push that makes a suggestion using it final: the response
+  is over once the participant has been quiet for ``QUIET_S`` (``backend.services.live``), so
+  a second phrase or a gesture still counts; auto-accept waits for this one;
+* ``held``: of ``to_final``, the quiet rule's wait, from the server's own stamps (the
+  response's last moment + ``QUIET_S`` - the phrase's arrival).
+
+``final_same`` counts the trials whose final suggestion is the provisional one itself (nothing
+was heard since, so the console's view did not change; a new suggestion otherwise).
 
 The service runs in this process (Starlette's TestClient, as ``bench_console.py``): no robot
 bridge, so the robot's actions end on their own clock.
@@ -95,13 +100,8 @@ def run(n: int) -> dict[str, Any]:
             db, f"bench-{uuid.uuid4().hex[:6]}", "bench-password", "wizard", actor="bench"
         )
         _, token = create_token(db, user, "bench", actor="bench")
-    samples: dict[str, list[float]] = {
-        "embedded": [],
-        "to_suggestion": [],
-        "held": [],
-        "after_hold": [],
-    }
-    used = 0
+    samples: dict[str, list[float]] = {"embedded": [], "to_first": [], "to_final": [], "held": []}
+    used = same = 0
     app = create_app(settings)
     with TestClient(app, headers={"Authorization": f"Bearer {token}"}) as c:
         # A long response window: the suggestion comes when the response is over, not at a deadline.
@@ -126,40 +126,47 @@ def run(n: int) -> dict[str, Any]:
                 text = known[i % len(known)] if i % 2 == 0 else f"{NEW_WORDS[i % 5]} {i}"
                 t0 = time.perf_counter()
                 stream.send_json({"type": "phrase", "text": text})
-                echoed = None
+                echoed = first = None
                 while True:
                     msg = ws.receive_json()
                     now = time.perf_counter()
                     if msg["type"] == "phrase" and msg["phrase"]["text"] == text:
                         echoed = now
-                    if msg["type"] == "state" and msg["state"]["pending"] is not None:
-                        pushed, st = now, msg["state"]
+                    if msg["type"] != "state" or msg["state"]["pending"] is None:
+                        continue
+                    if first is None:
+                        first = (now, msg["state"])
+                    if msg["state"]["pending_final"]:
+                        final = (now, msg["state"])
                         break
-                sid = st["pending"]["suggestion_id"]
-                with session_scope(settings) as db:
-                    rec = db.get(SuggestionRecord, sid)
-                    phrases = rec.state["phrases"] if rec is not None else []
-                if text not in phrases:
-                    raise SystemExit(f"trial {i}: suggestion {sid} was made without {text!r}")
+                for _, st in (first, final):
+                    sid = st["pending"]["suggestion_id"]
+                    with session_scope(settings) as db:
+                        rec = db.get(SuggestionRecord, sid)
+                        phrases = rec.state["phrases"] if rec is not None else []
+                    if text not in phrases:
+                        raise SystemExit(f"trial {i}: suggestion {sid} was made without {text!r}")
                 used += 1
-                # Server stamps (session seconds): the phrase's end is its arrival; the loop
-                # may suggest QUIET_S after the response's last moment.
-                held = (st["response"]["last_t"] + QUIET_S) - st["response"]["first_t"]
-                total = (pushed - t0) * 1000
+                same += first[1]["pending"]["suggestion_id"] == final[1]["pending"]["suggestion_id"]
+                # Server stamps (session seconds): the phrase's end is its arrival; the response
+                # is over QUIET_S after its last moment.
+                resp = final[1]["response"]
+                held = (resp["last_t"] + QUIET_S) - resp["first_t"]
                 samples["embedded"].append((echoed - t0) * 1000 if echoed else float("nan"))
-                samples["to_suggestion"].append(total)
+                samples["to_first"].append((first[0] - t0) * 1000)
+                samples["to_final"].append((final[0] - t0) * 1000)
                 samples["held"].append(held * 1000)
-                samples["after_hold"].append(total - held * 1000)
                 print(
                     f"  {i + 1}/{n} {text!r}: embedded {samples['embedded'][-1]:.1f} ms, "
-                    f"suggestion {total:.1f} ms (held {held * 1000:.0f} ms, "
-                    f"after {total - held * 1000:.1f} ms)",
+                    f"first suggestion {samples['to_first'][-1]:.1f} ms, "
+                    f"final {samples['to_final'][-1]:.1f} ms (held {held * 1000:.0f} ms)",
                     file=sys.stderr,
                 )
             _cmd(ws, "end")
     return {
         "trials": n,
         "suggestions_using_the_phrase": used,
+        "final_same": same,
         "quiet_s": QUIET_S,
         **{k: _pct(v) for k, v in samples.items()},
     }
@@ -175,11 +182,12 @@ def main() -> int:
         print(json.dumps(out, indent=2))
         return 0
     print(
-        f"streaming: {out['suggestions_using_the_phrase']}/{out['trials']} suggestions used the "
-        f"phrase just sent (quiet rule {out['quiet_s']:g} s)"
+        f"streaming: {out['suggestions_using_the_phrase']}/{out['trials']} trials' first and "
+        f"final suggestions used the phrase just sent; {out['final_same']} final ones were the "
+        f"first itself (quiet rule {out['quiet_s']:g} s)"
     )
     print(f"{'latency':<15}{'n':>4}{'p50 ms':>10}{'p95 ms':>10}{'max ms':>10}")
-    for k in ("embedded", "to_suggestion", "held", "after_hold"):
+    for k in ("embedded", "to_first", "to_final", "held"):
         r = out[k]
         print(f"{k:<15}{r['n']:>4}{r['p50_ms']:>10.2f}{r['p95_ms']:>10.2f}{r['max_ms']:>10.2f}")
     return 0
