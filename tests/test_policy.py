@@ -244,6 +244,83 @@ def test_online_entries_are_used_listed_undone_and_folded(
         policy.add_online_entry(state, 10**6)
 
 
+# --------------------------------------------------------------------------- the pooled response role
+
+
+def test_behavior_roles_follow_the_trial_structure(oracle: BehaviorModel) -> None:
+    from tests.policy_fixtures import _policy
+
+    policy = _policy("default")
+    names = oracle.params["oracle"]["behaviors"]
+    expected = {"sd": "opener", "prompt": "prompt"}  # praise and rewards: consequences
+    for skill in policy.skills_:
+        roles = policy._role_model.roles[skill]
+        assert roles[END] == "End"
+        for b in oracle.behaviors_of_skill(skill):
+            label = names[b].split("/")[1]
+            assert roles[b] == expected.get(label, "consequence"), (names[b], roles[b])
+
+
+def test_pooling_the_response_decision_beats_each_skill_alone() -> None:
+    from backend.learning.policy import _CONTEXT_WEIGHT, _ROLE_K, ROLES
+    from tests.policy_fixtures import _policy
+
+    # Each skill holds a handful of response decisions (after its S^D or a prompt); all skills
+    # together tell a right answer from a wrong one and from none far better, the decision of
+    # every demonstration made with its participant left out (a new child).
+    rm = _policy("default")._role_model
+    for kind, examples in rm.examples.items():
+        feats, ctx, labels, _ = rm._packed[kind]
+        pooled, own = [], []
+        for x in examples:
+            p, voters = rm.probabilities(x.entry.skill, x.features, x.context, exclude=x.group)
+            assert abs(p.sum() - 1.0) < 1e-9
+            assert all(examples[o].group != x.group for o, _ in voters)
+            pooled.append(ROLES[int(np.argmax(p))] == x.role)
+            # The same vote among the skill's own demonstrations only.
+            d = np.linalg.norm(feats - x.features, axis=1)
+            d = d + _CONTEXT_WEIGHT * np.abs(ctx - x.context).sum(axis=1)
+            same = [y.entry.skill == x.entry.skill and y.group != x.group for y in examples]
+            d[~np.array(same)] = np.inf
+            w = np.zeros(len(ROLES))
+            for j in [j for j in np.argsort(d)[:_ROLE_K] if np.isfinite(d[j])]:
+                w[labels[j]] += 1.0 / (d[j] + 0.05)
+            own.append(w.any() and ROLES[int(np.argmax(w))] == x.role)
+        assert len(examples) > 30
+        assert np.mean(pooled) > np.mean(own) + 0.1, (kind, np.mean(pooled), np.mean(own))
+
+
+def test_response_step_shows_the_pooled_evidence() -> None:
+    from tests.policy_fixtures import _policy
+
+    policy = _policy("default")
+    rm = policy._role_model
+    skill = next(s for s in policy.skills_ if rm.kinds[s] == "motion")
+    entry = next(e for e in policy.table(skill) if len(e.history) == 1)
+    s = policy.suggest(_state_of(entry))
+    doc = json.loads(json.dumps(s.to_dict()))
+    response = doc["response"]
+    assert response["after"] == "opener"
+    assert set(response["roles"]) == {"consequence", "opener", "prompt", "End"}
+    assert abs(sum(response["roles"].values()) - 1.0) < 1e-3
+    assert {"spoke", "moved", "rewarded_gesture_in_child"} <= set(response["features"])
+    # Demonstrations of other skills vote too, each named so a therapist can open it.
+    assert len({x["skill"] for x in response["examples"]}) >= 2
+    assert all(
+        {"entry_id", "session_id", "role", "distance"} <= set(x) for x in response["examples"]
+    )
+    assert all("role" in n["joint_summary"] for n in doc["neighbors"])
+    # After a consequence the trial ends: no response to judge.
+    after_praise = next(
+        e for e in policy.table(skill) if rm.roles[skill].get(e.history[-1]) == "consequence"
+    )
+    assert policy.suggest(_state_of(after_praise)).response is None
+    # The paper's policy is literal: no pooled role.
+    paper = _policy("paper")
+    assert paper.suggest(_state_of(paper.table(skill)[0])).response is None
+    assert PolicyParams().role_model and not PolicyParams(preset="paper").role_model
+
+
 # --------------------------------------------------------------------------- executed actions
 
 

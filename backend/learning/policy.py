@@ -37,7 +37,11 @@ Two presets:
     accurate as 10 or 20 Hz here, and 4-16x less DTW work), and executed actions mapped to
     their behavior (the history) by the nearest learned action's phrase first, its gesture
     second (``executed_gesture_weight``: an S^D and a prompt often carry the same modelled
-    gesture, and eq. 4's attention then lets the gesture decide). Forearm-unit joints
+    gesture, and eq. 4's attention then lets the gesture decide), and the response step
+    decided by protocol role pooled across skills (``role_model``: after the S^D or a prompt,
+    the child's response measured against what its own skill asks, against every skill's
+    demonstrations, gives the odds of consequence, S^D again, prompt and ``End``; a skill's
+    table holds too few such decisions to learn them alone). Forearm-unit joints
     (``scale_joints``: a window's forearm estimate is noisy), mirrored-arm matching
     (``mirror_invariant``), K > 1, local scaling (``local_scaling``) and gesture response
     features (``gesture_features``: the child's motion against the modelled gestures by
@@ -113,6 +117,7 @@ _PRESETS: dict[str, dict[str, Any]] = {
         "response_features": False,
         "gesture_features": False,
         "executed_gesture_weight": None,
+        "role_model": False,
     },
     "default": {
         "k": 1,
@@ -135,6 +140,7 @@ _PRESETS: dict[str, dict[str, Any]] = {
         "response_features": True,
         "gesture_features": False,
         "executed_gesture_weight": 0.2,
+        "role_model": True,
     },
 }
 PRESETS = tuple(_PRESETS)
@@ -228,6 +234,13 @@ class PolicyParams:
         paper) by D_a to the nearest learned action; a number: by the phrase distance plus
         this weight times the gesture distance (both in units of their median within the
         skill), so the words decide and the gesture breaks near-ties.
+    role_model:
+        Decide the response step (after the S^D or a prompt) by protocol role, pooled across
+        skills: the child's response measured against what its own skill asks (see
+        :class:`_RoleModel`) gives the probability of consequence, S^D again, prompt and
+        ``End``; every entry's distance grows by ``_ROLE_WEIGHT`` times one minus the
+        probability of its behavior's role, so the skill's own entries of the likely role
+        decide which behavior (which praise, which reward).
     """
 
     preset: str = "default"
@@ -249,6 +262,7 @@ class PolicyParams:
     missing_phrase_distance: float | None = None
     response_features: bool | None = None
     gesture_features: bool | None = None
+    role_model: bool | None = None
     history_penalty: float | str | None = field(default="preset")
     term_scale: str | None = field(default="preset")
     executed_gesture_weight: float | str | None = field(default="preset")
@@ -581,6 +595,9 @@ class Suggestion:
     history_match: HistoryMatch
     neighbors: list[Neighbor]
     alternatives: list[Alternative]
+    response: dict[str, Any] | None = None
+    """The pooled response decision (``role_model``): the child's response features, the role
+    probabilities and the other skills' demonstrations that gave them; None when not used."""
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -594,6 +611,7 @@ class Suggestion:
             "history_match": self.history_match,
             "neighbors": [n.to_dict() for n in self.neighbors],
             "alternatives": [a.to_dict() for a in self.alternatives],
+            "response": self.response,
         }
 
 
@@ -1327,6 +1345,272 @@ def _behavior_phrase_banks(
     }
 
 
+# --------------------------------------------------------------------------- the response role
+
+ROLES = ("consequence", "opener", "prompt", "End")
+"""Protocol roles of a skill's behaviors (DTT): the S^D the trial opens with (given again as an
+error correction), a prompt, a consequence (praise, a reward: the trial then ends), ``End``."""
+_ROLE_INDEX = {r: i for i, r in enumerate(ROLES)}
+_ROLE_K = 7  # pooled neighbors that vote on the role
+_ROLE_WEIGHT = 3.0  # D_a units: as much as the largest history penalty, so the role decides
+_CONTEXT_WEIGHT = 2.0  # a pooled example after another role (or count) is this much farther
+_ROLE_FEATURES = {
+    "motion": ("spoke", "moved", "rewarded_gesture_in_child", "child_gesture_in_rewarded",
+               "modelled_gesture_in_child"),
+    "verbal": ("spoke", "rewarded_answer_match", "wrong_answer_match", "behavior_phrase_match"),
+}  # fmt: skip
+
+
+def behavior_roles(entries: Sequence[TableEntry], opener: int | None) -> dict[int, str]:
+    """Each behavior's role from the demonstrated trial structure (no labels): the opener is the
+    behavior trials start with; a behavior mostly followed by ``End`` is a consequence; any other
+    (followed by more robot behavior) is a prompt."""
+    followers: dict[int, list[int]] = {}
+    for e in entries:
+        followers.setdefault(e.history[-1], []).append(e.behavior)
+    roles: dict[int, str] = {END: "End"}
+    for b, nxt in followers.items():
+        if b == opener:
+            roles[b] = "opener"
+        else:
+            roles[b] = "consequence" if np.mean([n == END for n in nxt]) >= 0.5 else "prompt"
+    return roles
+
+
+@dataclass
+class _RoleExample:
+    """A pooled demonstration of the response decision: features relative to its own skill."""
+
+    entry: TableEntry
+    features: np.ndarray
+    context: np.ndarray
+    role: str
+    group: Any
+
+
+class _RoleModel:
+    """The response decision pooled across skills: after the S^D or a prompt, did the child answer
+    as the skill asks (consequence), answer wrongly (the S^D again: error correction), not answer
+    (a prompt), or is it time to give up (``End``)?
+
+    Each skill's table holds a handful of such decisions; all skills' together hold enough to tell
+    a right answer from a wrong one and from none. The child's response is measured relative to
+    what its own skill asks, so the measure means the same in every skill:
+
+    * answered by moving: did the child speak, how far the hands went, and how near the child's
+      motion comes to the correct answers demonstrated in the skill (children whose response the
+      wizard rewarded) and to the robot's own modelled gestures (subsequence DTW, body-relative);
+    * answered in words: did the child speak, how near in meaning to the skill's rewarded answers,
+      to its wrong answers (answered by the S^D again), and to the skill's prompt and consequence
+      phrases (the prompt says the answer, praise repeats it).
+
+    The context is the history's protocol role (the last behavior's role, how often it was
+    repeated, how many prompts were given: the DQN paper's p_t). A pooled weighted KNN maps
+    (features, context) to role probabilities; demonstrations are scored with their own
+    participant left out, as a new participant would be.
+    """
+
+    def __init__(
+        self,
+        policy: KNNPolicy,
+        tables: dict[int, _SkillTable],
+        model: BehaviorModel,
+        kinds: dict[int, str],
+        phrase_banks: dict[int, tuple[np.ndarray, np.ndarray]],
+    ) -> None:
+        self.kinds = kinds
+        self.phrase_banks = phrase_banks
+        self.roles: dict[int, dict[int, str]] = {}
+        self._correct: dict[int, list[tuple[Any, np.ndarray, np.ndarray | None]]] = {}
+        self._wrong_phrases: dict[int, list[tuple[Any, np.ndarray]]] = {}
+        self._correct_phrases: dict[int, list[tuple[Any, np.ndarray]]] = {}
+        self._modelled: dict[int, list[np.ndarray]] = {}
+        group = policy._role_group
+        for s, table in tables.items():
+            self.roles[s] = behavior_roles(table.entries, _opener(model, s))
+            cor, cor_p, wrong_p = [], [], []
+            for e in table.entries:
+                if self.context_role(s, e.history) is None:
+                    continue
+                role = self.roles[s].get(e.behavior, "prompt")
+                g = group(e)
+                if role == "consequence":
+                    if kinds[s] == "motion":
+                        rel = _body_relative(e.child.joints, e.child.rate_hz)
+                        cor.append((g, rel, _active_part(rel)))
+                    cor_p += [(g, v) for _, v in e.child.phrases]
+                elif role == "opener":
+                    wrong_p += [(g, v) for _, v in e.child.phrases]
+            self._correct[s] = cor
+            self._correct_phrases[s] = cor_p
+            self._wrong_phrases[s] = wrong_p
+            if kinds[s] == "motion":
+                self._modelled[s] = _modelled_gestures(model, s, self.roles[s])
+        self.examples: dict[str, list[_RoleExample]] = {"motion": [], "verbal": []}
+        self._features_of: dict[str, np.ndarray] = {}
+        for s, table in tables.items():
+            for e in table.entries:
+                if e.source == "demonstration" and self.context_role(s, e.history) is not None:
+                    g = group(e)
+                    self.examples[kinds[s]].append(
+                        _RoleExample(
+                            e,
+                            self.features(s, e.child, exclude=g),
+                            self.context(s, e.history),
+                            self.roles[s].get(e.behavior, "prompt"),
+                            g,
+                        )
+                    )
+        self._packed = {
+            k: (
+                np.stack([x.features for x in ex]) if ex else np.zeros((0, 1)),
+                np.stack([x.context for x in ex]) if ex else np.zeros((0, 3)),
+                np.array([_ROLE_INDEX[x.role] for x in ex], dtype=np.int64),
+                [x.group for x in ex],
+            )
+            for k, ex in self.examples.items()
+        }
+        self._features_of = {
+            x.entry.entry_id: x.features for ex in self.examples.values() for x in ex
+        }
+
+    # -- what the history says
+
+    def context_role(self, skill: int, history: tuple[int, ...]) -> str | None:
+        """The last behavior's role when it asks the child for a response (opener, prompt)."""
+        role = self.roles.get(skill, {}).get(history[-1])
+        return role if role in ("opener", "prompt") else None
+
+    def context(self, skill: int, history: tuple[int, ...]) -> np.ndarray:
+        roles = self.roles[skill]
+        last = history[-1]
+        n_prompts = sum(roles.get(b) == "prompt" for b in history)
+        return np.array(
+            [
+                float(roles.get(last) == "prompt"),
+                float(min(history.count(last), 3)) / 3.0,
+                float(min(n_prompts, 4)) / 4.0,
+            ]
+        )
+
+    # -- what the child did, relative to the skill
+
+    def features(self, skill: int, child: ChildState, *, exclude: Any = None) -> np.ndarray:
+        spoke = float(bool(child.phrases))
+        if self.kinds[skill] == "motion":
+            rel = _body_relative(child.joints, child.rate_hz)
+            travel = _hand_travel(rel)
+            moved = min(float(travel.max()) / 2.0, 1.0) if len(travel) else 0.0
+            act = _active_part(rel)
+            cor = [(r, a) for g, r, a in self._correct.get(skill, []) if g != exclude]
+            # Both ways: the child's motion holds a rewarded answer, and a rewarded answer's
+            # window holds the child's active motion (a longer motion than the answer misses).
+            to_cor = max((_gesture_similarity(a, rel) for _, a in cor), default=0.0)
+            from_cor = (
+                max((_gesture_similarity(act, r) for r, _ in cor), default=0.0)
+                if act is not None
+                else 0.0
+            )
+            to_model = max(
+                (_gesture_similarity(t, rel) for t in self._modelled.get(skill, [])), default=0.0
+            )
+            return np.array([spoke, moved, to_cor, from_cor, to_model])
+        f = np.zeros(4)
+        f[0] = spoke
+        if child.phrases:
+            q = np.stack([v for _, v in child.phrases])
+
+            def best(bank: list[tuple[Any, np.ndarray]]) -> float:
+                vs = [v for g, v in bank if g != exclude]
+                if not vs or vs[0].shape[0] != q.shape[1]:
+                    return 0.0
+                return float(max(0.0, (q @ np.stack(vs).T).max()))
+
+            f[1] = best(self._correct_phrases.get(skill, []))
+            f[2] = best(self._wrong_phrases.get(skill, []))
+            bank = self.phrase_banks.get(skill)
+            if bank is not None and len(bank[0]) and bank[0].shape[1] == q.shape[1]:
+                f[3] = float(max(0.0, (q @ bank[0].T).max()))
+        return f
+
+    def features_of(self, skill: int, entry: TableEntry, *, exclude: Any = None) -> np.ndarray:
+        """An entry's features (its participant left out, as computed at fit time)."""
+        f = self._features_of.get(entry.entry_id)
+        return f if f is not None else self.features(skill, entry.child, exclude=exclude)
+
+    # -- the pooled decision
+
+    def probabilities(
+        self,
+        skill: int,
+        features: np.ndarray,
+        context: np.ndarray,
+        *,
+        exclude: Any = None,
+    ) -> tuple[np.ndarray, list[tuple[int, float]]]:
+        """Role probabilities (``ROLES`` order) and the pooled examples that voted (index into
+        ``examples[kind]``, distance)."""
+        feats, ctx, labels, groups = self._packed[self.kinds[skill]]
+        p = np.full(len(ROLES), 1.0 / len(ROLES))
+        if len(labels) == 0:
+            return p, []
+        d = np.sqrt(((feats - features) ** 2).sum(axis=1))
+        d = d + _CONTEXT_WEIGHT * np.abs(ctx - context).sum(axis=1)
+        if exclude is not None:
+            d = np.where(np.array([g == exclude for g in groups]), np.inf, d)
+        order = [int(o) for o in np.argsort(d, kind="stable")[:_ROLE_K] if np.isfinite(d[o])]
+        if not order:
+            return p, []
+        w = np.zeros(len(ROLES))
+        for o in order:
+            w[labels[o]] += 1.0 / (float(d[o]) + 0.05)
+        return w / w.sum(), [(o, float(d[o])) for o in order]
+
+    def summary(self, skill: int, f: np.ndarray) -> dict[str, float | int]:
+        """The features by name, as the console shows them."""
+        names = _ROLE_FEATURES[self.kinds[skill]]
+        return {n: round(float(v), 3) for n, v in zip(names, f, strict=True)}
+
+    def role_part(self, skill: int, probs: np.ndarray, entries: Sequence[TableEntry]) -> np.ndarray:
+        """Per table entry, 1 - the probability of its behavior's role (0: the role fits)."""
+        roles = self.roles[skill]
+        return np.array(
+            [1.0 - probs[_ROLE_INDEX[roles.get(e.behavior, "prompt")]] for e in entries]
+        )
+
+
+def _active_part(rel: np.ndarray) -> np.ndarray | None:
+    """The stretch of a body-relative window where a hand is away from rest (None: at rest)."""
+    active = np.flatnonzero(_hand_travel(rel) > _ACTIVE_FOREARMS)
+    if len(active) < 2:
+        return None
+    return np.ascontiguousarray(rel[active[0] : active[-1] + 1])
+
+
+def _gesture_similarity(template: np.ndarray | None, rel: np.ndarray) -> float:
+    """Share of ``template`` the motion ``rel`` reproduces somewhere (either hand): 1 - its
+    subsequence-DTW cost over the cost of staying at rest, floored at 0."""
+    if template is None or len(rel) < 2:
+        return 0.0
+    rest = float(np.linalg.norm(template, axis=1).mean())
+    cost = min(_subsequence_dtw(template, v) for v in (rel, np.ascontiguousarray(_mirror(rel))))
+    return max(0.0, 1.0 - cost / max(rest, _EPS))
+
+
+def _modelled_gestures(model: BehaviorModel, skill: int, roles: dict[int, str]) -> list[np.ndarray]:
+    """The robot's gestures in the skill's S^D and prompts (what the child is asked to do)."""
+    found: list[tuple[int, np.ndarray]] = []
+    for i in np.flatnonzero(model.skill_of_action == skill):
+        if roles.get(int(model.behavior_of_action[i])) not in ("opener", "prompt"):
+            continue
+        a = model.actions[i]
+        part = _active_part(_body_relative(a.joints, a.rate_hz))
+        if part is not None:
+            found.append((len(part), part))
+    found.sort(key=lambda x: -x[0])
+    return [p for _, p in found[:_MAX_TEMPLATES]]
+
+
 def _now() -> str:
     return datetime.now(UTC).isoformat(timespec="seconds").replace("+00:00", "Z")
 
@@ -1456,10 +1740,13 @@ class KNNPolicy:
         }
         motion = {s for s, k in self.response_kind_.items() if k == "motion"}
         use_gestures = self.params_.response_features and self.params_.gesture_features
-        self._response = _ResponseFeatures(
+        banks = (
             _behavior_phrase_banks(model, skills, embedder)
-            if self.params_.response_features
-            else {},
+            if self.params_.response_features or self.params_.role_model
+            else {}
+        )
+        self._response = _ResponseFeatures(
+            banks if self.params_.response_features else {},
             _behavior_gesture_banks(model, skills, motion) if use_gestures else {},
         )
         self._tables: dict[int, _SkillTable] = {}
@@ -1476,6 +1763,13 @@ class KNNPolicy:
         }
         for e in folded:
             self._insert(e)
+        # The response decision pooled across skills, left out per participant over all skills.
+        self._role_grouping = self._calibration_groups(entries)[0]
+        self._role_model = (
+            _RoleModel(self, self._tables, model, self.response_kind_, banks)
+            if self.params_.role_model
+            else None
+        )
         self._fit_weights()
         if self.params_.threshold is not None:
             self.threshold_ = float(self.params_.threshold)
@@ -1530,7 +1824,7 @@ class KNNPolicy:
                 behavior, dist, level = self._soft_vote(
                     table, cand, dmat[i, cand], levels[i, cand], penalty
                 )
-                if level != 0:
+                if level > self._certain_level():
                     right.append(behavior == e.behavior)
                     dists.append(np.inf)
                     continue
@@ -1584,8 +1878,9 @@ class KNNPolicy:
                 continue
             gpart, vpart = self._table_parts(table)
             rpart = _ResponseFeatures.distance(table.response, table.response)
+            opart = self._role_matrix(s, table)
             how, groups = self._calibration_groups(table.entries)
-            self._parts[s] = (gpart, vpart, groups, how, rpart)
+            self._parts[s] = (gpart, vpart, groups, how, rpart, opart)
             kind = self.response_kind_[s]
             rw = _RESPONSE_WEIGHT[kind] if self.params_.response_features else 0.0
             if kind == "motion" and not self.params_.gesture_features:
@@ -1599,7 +1894,7 @@ class KNNPolicy:
                 w = (2.0 / (1.0 + ratio), 2.0 * ratio / (1.0 + ratio))
                 if self.params_.modality_weights != "per_skill":
                     w = base
-                dmat = w[0] * gpart + w[1] * vpart + rw * rpart
+                dmat = w[0] * gpart + w[1] * vpart + rw * rpart + _ROLE_WEIGHT * opart
                 for pen in self._penalty_grid():
                     _, right = self._loo_decisions(table, dmat, groups, penalty=pen)
                     acc = float(np.mean(right)) if right else 0.0
@@ -1609,14 +1904,44 @@ class KNNPolicy:
             self.modality_weights_[s] = best_w
         for s, table in self._tables.items():
             if s in self._parts:
-                gpart, vpart, groups, _, rpart = self._parts[s]
-                self._scaled(table, self._combine(s, gpart, vpart, rpart), groups)  # sets spread
+                gpart, vpart, groups, _, rpart, opart = self._parts[s]
+                self._scaled(table, self._combine(s, gpart, vpart, rpart, opart), groups)
 
     def _combine(
-        self, s: int, gpart: np.ndarray, vpart: np.ndarray, rpart: np.ndarray
+        self, s: int, gpart: np.ndarray, vpart: np.ndarray, rpart: np.ndarray, opart: np.ndarray
     ) -> np.ndarray:
         wg, wv = self.modality_weights_[s]
-        return wg * gpart + wv * vpart + self.response_weight_.get(s, 0.0) * rpart
+        rw = self.response_weight_.get(s, 0.0)
+        return wg * gpart + wv * vpart + rw * rpart + _ROLE_WEIGHT * opart
+
+    def _certain_level(self) -> int:
+        """The softest history a certain suggestion may rest on: the full one (the paper), or,
+        with the pooled role model, the same last behavior given as often (the DQN paper's
+        prompt count: what the protocol's next step depends on)."""
+        return 1 if self._role_model is not None else 0
+
+    def _role_group(self, e: TableEntry) -> Any:
+        """The group an entry is left out with in the pooled role model (its participant)."""
+        key = (e.session_id, e.trial_index)
+        if self._role_grouping == "participant":
+            return self._participant.get(key, e.session_id)
+        return e.session_id if self._role_grouping == "session" else key
+
+    def _role_matrix(self, s: int, table: _SkillTable) -> np.ndarray:
+        """Role parts of the leave-one-participant-out decisions: row i is entry i's query."""
+        n = len(table.entries)
+        out = np.zeros((n, n))
+        rm = self._role_model
+        if rm is None:
+            return out
+        for i, e in enumerate(table.entries):
+            if rm.context_role(s, e.history) is None:
+                continue
+            g = self._role_group(e)
+            f = rm.features_of(s, e, exclude=g)
+            p, _ = rm.probabilities(s, f, rm.context(s, e.history), exclude=g)
+            out[i] = rm.role_part(s, p, table.entries)
+        return out
 
     def _fixed_penalty(self) -> float | None:
         p = self.params_.history_penalty
@@ -1659,9 +1984,9 @@ class KNNPolicy:
         for s, table in self._tables.items():
             if s not in self._parts or sum(e.source == "demonstration" for e in table.entries) < 2:
                 continue
-            gpart, vpart, groups, how, rpart = self._parts[s]
+            gpart, vpart, groups, how, rpart, opart = self._parts[s]
             groups_used.add(how)
-            dmat = self._combine(s, gpart, vpart, rpart) / table.spread[None, :]
+            dmat = self._combine(s, gpart, vpart, rpart, opart) / table.spread[None, :]
             d_s, r_s = self._loo_decisions(table, dmat, groups, penalty=self.history_penalty_[s])
             dists += d_s
             right += r_s
@@ -1790,6 +2115,12 @@ class KNNPolicy:
         summary = entry.child.joint_summary()
         if self.params_.response_features:
             summary |= self._response.summary(entry.skill, self._response(entry.skill, entry.child))
+        rm = self._role_model
+        if rm is not None:
+            summary["role"] = rm.roles[entry.skill].get(entry.behavior, "prompt")
+            if rm.context_role(entry.skill, entry.history) is not None:
+                f = rm.features_of(entry.skill, entry, exclude=self._role_group(entry))
+                summary |= rm.summary(entry.skill, f)
         return Neighbor(
             entry_id=entry.entry_id,
             session_id=entry.session_id,
@@ -1818,11 +2149,17 @@ class KNNPolicy:
             rpart = _ResponseFeatures.distance(
                 self._response(state.skill, state.child)[None, :], table.response
             )
-        dist_all = self._combine(state.skill, gpart, vpart, rpart)[0] / table.spread
+        opart, response = self._role_evidence(table, state)
+        # An entry holding this very state (a demonstration asked again, a state the wizard
+        # taught) is direct evidence: other skills' statistics do not overrule it.
+        opart[(gpart + vpart + rpart) <= 1e-12] = 0.0
+        dist_all = self._combine(state.skill, gpart, vpart, rpart, opart)[0] / table.spread
         levels = self._levels(table, state.history)
         penalty = self.history_penalty_.get(state.skill)
         if penalty is not None:
-            return self._suggest_soft(table, state, dist_all, levels, penalty)
+            out = self._suggest_soft(table, state, dist_all, levels, penalty)
+            out.response = response
+            return out
         match, idx = levels[0]
         behavior, dist, _ = self._vote(table, idx, dist_all[idx])
         certain = match == "full" and dist <= self.threshold_
@@ -1847,7 +2184,44 @@ class KNNPolicy:
             history_match=match,
             neighbors=neighbors,
             alternatives=alternatives,
+            response=response,
         )
+
+    def _role_evidence(
+        self, table: _SkillTable, state: PolicyState
+    ) -> tuple[np.ndarray, dict[str, Any] | None]:
+        """The pooled role model's part of the distance to every entry, and what it saw: the
+        child's response features, the role probabilities and the pooled examples that voted."""
+        rm = self._role_model
+        zero = np.zeros((1, len(table.entries)))
+        if rm is None:
+            return zero, None
+        context = rm.context_role(state.skill, state.history)
+        if context is None:
+            return zero, None
+        f = rm.features(state.skill, state.child)
+        probs, voters = rm.probabilities(state.skill, f, rm.context(state.skill, state.history))
+        kind = rm.kinds[state.skill]
+        examples = rm.examples[kind]
+        evidence = {
+            "after": context,
+            "features": rm.summary(state.skill, f),
+            "roles": {r: round(float(p), 4) for r, p in zip(ROLES, probs, strict=True)},
+            "role": ROLES[int(np.argmax(probs))],
+            "examples": [
+                {
+                    "entry_id": examples[o].entry.entry_id,
+                    "skill": examples[o].entry.skill,
+                    "session_id": examples[o].entry.session_id,
+                    "trial_index": examples[o].entry.trial_index,
+                    "behavior": behavior_name(examples[o].entry.behavior),
+                    "role": examples[o].role,
+                    "distance": _round(d),
+                }
+                for o, d in voters
+            ],
+        }
+        return rm.role_part(state.skill, probs, table.entries)[None, :], evidence
 
     def _suggest_soft(
         self,
@@ -1873,7 +2247,7 @@ class KNNPolicy:
             skill=state.skill,
             history=state.history,
             behavior=behavior,
-            certain=bool(lv == 0 and dist <= self.threshold_),
+            certain=bool(lv <= self._certain_level() and dist <= self.threshold_),
             distance=dist,
             threshold=self.threshold_,
             history_match=_LEVEL_NAMES[lv],
