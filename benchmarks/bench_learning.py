@@ -185,14 +185,19 @@ def speed(embedder: PhraseEmbedder) -> None:
 
 
 def scaling(embedder: PhraseEmbedder, factors: list[int]) -> None:
-    print("== scaling with data size (default preset, one run each, ratios to 1x)")
+    print(
+        "== scaling with data size (default preset; time from an untraced run, memory from a traced one; ratios to 1x)"
+    )
     base_t = base_m = None
     for f in factors:
         demos = simulate_dataset(n_participants=4 * f, random_state=0)
         trials = _trials(demos)
         learn_behavior_model(trials[:9], embedder=embedder)
-        tracemalloc.start()
+        # Time and memory from two runs: tracemalloc slows allocation-heavy Python (the
+        # clustering stage ran 4x slower under it), so the timed run is untraced.
         res = learn_behavior_model(trials, embedder=embedder)
+        tracemalloc.start()
+        learn_behavior_model(trials, embedder=embedder)
         _, peak = tracemalloc.get_traced_memory()
         tracemalloc.stop()
         t = res.timing_s["total"]
