@@ -168,6 +168,24 @@ def test_json_columns_encode_as_before_except_the_pre_encoded_ones() -> None:
     assert json.loads(encode_json({1: "int keys"})) == {"1": "int keys"}  # json.dumps' way
 
 
+def test_the_stored_state_is_the_states_own_dict_with_its_data() -> None:
+    import json
+
+    from backend.learning.policy import ChildState
+    from backend.services.policy import _encoded_state
+
+    rng = np.random.default_rng(3)
+    joints = rng.normal(size=(30, 12))
+    joints[4], joints[7, 3] = np.nan, np.nan  # a lost frame, a lost channel
+    emb = rng.normal(size=384)
+    for child in (
+        ChildState(joints=joints, rate_hz=15.0, phrases=(("sad", emb / np.linalg.norm(emb)),)),
+        ChildState(joints=np.zeros((0, 12)), rate_hz=20.0, start_s=1.0, end_s=2.5),
+    ):
+        expected = json.loads(json.dumps(child.to_dict(include_data=True)))
+        assert json.loads(_encoded_state(child)) == expected
+
+
 def test_online_layer_learns_lists_undoes_and_folds(client: TestClient, model_id: int) -> None:
     body = _first_trial_state(client, model_id)
     # A history never seen (the S^D three times) still yields a suggestion, on a softened match.

@@ -20,13 +20,18 @@ class JSONText(str):
     """A JSON column's value already encoded (:func:`encode_json`): stored as it is."""
 
 
-def encode_json(value: Any) -> JSONText:
+def encode_json(value: Any, *, numpy: bool = False) -> JSONText:
     """``value`` as JSON text for a JSON column, encoded by orjson: ~10x faster than json.dumps
     on a suggestion's numbers (the live path stores one per request). NaN becomes null (valid
-    JSON on both engines); what orjson cannot encode goes through json.dumps as usual."""
+    JSON on both engines); what orjson cannot encode goes through json.dumps as usual.
+    ``numpy``: float64 arrays in ``value`` are written as nested lists."""
     try:
-        return JSONText(orjson.dumps(value).decode())
+        return JSONText(
+            orjson.dumps(value, option=orjson.OPT_SERIALIZE_NUMPY if numpy else None).decode()
+        )
     except TypeError:
+        if numpy:
+            raise  # json.dumps cannot write arrays either
         return JSONText(json.dumps(value))
 
 

@@ -17,12 +17,12 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from sqlalchemy import insert, select
+from sqlalchemy import bindparam, insert, select
 from sqlalchemy.orm import Session
 
 from backend.config import Settings
 from backend.db.models import Decision, ModelVersion, OnlineEntry, SuggestionRecord, utcnow
-from backend.db.session import encode_json
+from backend.db.session import JSONText, encode_json
 from backend.learning.distance import ActionDistance
 from backend.learning.policy import (
     END,
@@ -289,7 +289,7 @@ def suggest_encoded(
     """:func:`suggest`, also giving the suggestion as JSON: the stored payload's exact text,
     which the HTTP route sends as its body (encoded once, not again by the web framework)."""
     # Only the status column: the whole row (tens of kB of JSON) is read once, at fit time.
-    status = db.scalar(select(ModelVersion.status).where(ModelVersion.id == version_id))
+    status = db.execute(_VERSION_STATUS, {"version_id": version_id}).scalar()
     if status is None:
         raise ModelNotFoundError(version_id)
     if status != "ready":  # withdrawn while its policy sat in the cache
@@ -308,7 +308,7 @@ def suggest_encoded(
     # A Core INSERT with the JSON already encoded by orjson: the ORM's unit of work and
     # json.dumps of ~15 kB of numbers (the state) were most of a suggestion's database time.
     db.execute(
-        insert(SuggestionRecord.__table__),
+        _INSERT_SUGGESTION,
         {
             "id": s.suggestion_id,
             "version_id": version_id,
@@ -321,12 +321,28 @@ def suggest_encoded(
             "threshold": float(s.threshold),
             "history_match": s.history_match,
             "payload": payload,
-            "state": encode_json(state.child.to_dict(include_data=True)),
+            "state": _encoded_state(state.child),
             "created_by": actor,
             "created_at": utcnow(),
         },
     )
     return out, payload.encode()
+
+
+# Built once: building and hashing these statements per request cost more than running them.
+_VERSION_STATUS = select(ModelVersion.__table__.c.status).where(
+    ModelVersion.__table__.c.id == bindparam("version_id")
+)
+_INSERT_SUGGESTION = insert(SuggestionRecord.__table__)
+
+
+def _encoded_state(child: ChildState) -> JSONText:
+    """``child.to_dict(include_data=True)`` as JSON, its arrays written by orjson straight from
+    numpy (NaN as null, as ``to_dict`` writes lost tracking) instead of as Python lists first."""
+    data = child.to_dict()
+    data["frames"] = np.ascontiguousarray(child.joints, dtype=np.float64)
+    data["embeddings"] = [np.ascontiguousarray(e, dtype=np.float64) for _, e in child.phrases]
+    return encode_json(data, numpy=True)
 
 
 def get_suggestion(db: Session, suggestion_id: str) -> SuggestionRecord:
