@@ -133,3 +133,31 @@ def test_one_to_many_is_fast_enough_for_the_live_policy(embedder) -> None:
         times.append(time.perf_counter() - t0)
     # The target is 5 ms p50 (benchmarks/bench_learning.py); the bound leaves room for a busy CI box.
     assert float(np.median(times)) < 0.05
+
+
+def test_small_batches_embed_on_one_thread_and_agree_with_batches(embedder) -> None:
+    import torch
+
+    from backend.learning.embedding import PhraseEmbedder, load_sentence_model
+
+    seen: list[int] = []
+    before = torch.get_num_threads()
+    fresh = PhraseEmbedder(model=embedder.model)
+    st = load_sentence_model(fresh.model)
+    original = st.encode
+
+    def spy(*args, **kwargs):  # what torch runs the encoding with
+        seen.append(torch.get_num_threads())
+        return original(*args, **kwargs)
+
+    st.encode = spy
+    try:
+        one = fresh.embed(["touch your nose please"])
+        many = fresh.embed([f"phrase number {i}" for i in range(40)] + ["touch your nose please"])
+    finally:
+        del st.encode
+    assert seen[0] == 1 and torch.get_num_threads() == before
+    assert seen[1] == before  # a learning-sized batch keeps torch's threads
+    # One thread or many, the vectors are the same.
+    again = PhraseEmbedder(model=embedder.model).embed(["touch your nose please"])
+    assert np.allclose(one, again) and np.allclose(one[0], many[-1])
