@@ -62,6 +62,20 @@ def test_cuts() -> None:
     assert adjusted_rand_score(truth, lab) == 1.0
 
 
+def test_silhouettes_along_a_tree_equal_sklearns() -> None:
+    from sklearn.metrics import silhouette_score
+
+    from backend.learning.clustering import _NestedSilhouette
+
+    rng = np.random.default_rng(7)
+    pts = np.concatenate([rng.normal(c, 0.4, size=(25, 2)) for c in ((0, 0), (3, 0), (0, 3))])
+    d = np.linalg.norm(pts[:, None] - pts[None], axis=2)
+    tree, score = linkage_tree(d), _NestedSilhouette(d)
+    for k in range(2, 40):  # in order, as silhouette_cut asks, singletons included
+        lab = labels_at(tree, len(d), n_clusters=k)
+        assert score(lab) == pytest.approx(silhouette_score(d, lab, metric="precomputed"))
+
+
 def test_multiscale_snn_and_split_by_opening() -> None:
     rng = np.random.default_rng(1)
     pts = np.concatenate([rng.normal(c, 0.05, size=(12, 2)) for c in ((0, 0), (3, 0), (0, 3))])

@@ -132,14 +132,59 @@ def silhouette_cut(
         d = 0.5 * (m + m.T)
         np.fill_diagonal(d, 0.0)
         sym.append(d)
+    scorers = [_NestedSilhouette(d) for d in sym]
     for k in range(2, hi + 1):
         lab = labels_at(tree, n, n_clusters=k)
         if len(np.unique(lab)) < 2:
             continue
-        s = float(np.mean([silhouette_score(d, lab, metric="precomputed") for d in sym]))
+        s = float(np.mean([score(lab) for score in scorers]))
         if s > best_s:
             best_k, best_s = k, s
     return (best_k, best_s) if best_s > min_silhouette else (1, 0.0)
+
+
+class _NestedSilhouette:
+    """Mean silhouette (sklearn's definition) of the cuts of one dendrogram, one after another.
+
+    The cuts of a tree are nested, so going from k to k + 1 clusters splits one cluster: the
+    per-item distance sums to each cluster are kept by cluster (its smallest member and size
+    name it within nested partitions) and only the two new clusters' sums are computed: a cut
+    costs O(n k) instead of O(n^2) (the 10x scaling run spent 20 s in sklearn's silhouette).
+    """
+
+    def __init__(self, distances: np.ndarray) -> None:
+        self.d = distances
+        self.sums: dict[tuple[int, int], np.ndarray] = {}
+
+    def __call__(self, labels: np.ndarray) -> float:
+        n = len(labels)
+        order = np.argsort(labels, kind="stable")
+        bounds = np.flatnonzero(np.diff(labels[order])) + 1
+        groups = np.split(order, bounds)
+        keys = [(int(g.min()), len(g)) for g in groups]
+        cols = []
+        for key, g in zip(keys, groups, strict=True):
+            col = self.sums.get(key)
+            if col is None:
+                col = self.d[:, g].sum(axis=1)
+                self.sums[key] = col
+            cols.append(col)
+        self.sums = {key: self.sums[key] for key in keys}  # keep the current partition only
+        sizes = np.array([len(g) for g in groups], dtype=np.float64)
+        own = np.empty(n, dtype=np.int64)
+        for c, g in enumerate(groups):
+            own[g] = c
+        totals = np.stack(cols, axis=1)  # (n, k): item's summed distance to each cluster
+        rows = np.arange(n)
+        own_size = sizes[own]
+        a = np.where(own_size > 1, totals[rows, own] / np.maximum(own_size - 1, 1), 0.0)
+        means = totals / sizes[None, :]
+        means[rows, own] = np.inf
+        b = means.min(axis=1)
+        denom = np.maximum(a, b)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            sil = np.where((own_size > 1) & (denom > 0), (b - a) / denom, 0.0)
+        return float(sil.mean())
 
 
 def choose_cut(
