@@ -186,6 +186,20 @@ def test_the_stored_state_is_the_states_own_dict_with_its_data() -> None:
         assert json.loads(_encoded_state(child)) == expected
 
 
+def test_suggest_bodies_parse_as_json_loads_reads_them(client: TestClient, model_id: int) -> None:
+    import json
+
+    body = _first_trial_state(client, model_id)
+    url = f"/api/v1/models/{model_id}/suggest"
+    headers = {"Content-Type": "application/json"}
+    # NaN is not JSON, but json.loads reads it (and so did this route): still accepted.
+    nan = json.dumps({**body, "child": {**body["child"], "start_s": float("nan")}})
+    assert "NaN" in nan
+    assert client.post(url, content=nan, headers=headers).status_code == 200
+    bad = client.post(url, content=b'{"skill": ', headers=headers)
+    assert bad.status_code == 422 and bad.json()["detail"] == "body[10]: JSON decode error"
+
+
 def test_online_layer_learns_lists_undoes_and_folds(client: TestClient, model_id: int) -> None:
     body = _first_trial_state(client, model_id)
     # A history never seen (the S^D three times) still yields a suggestion, on a softened match.

@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import json
+from collections.abc import Callable, Coroutine
 from typing import Any, Literal
 
 import anyio
+import orjson
 from fastapi import APIRouter, Request, Response, status
+from fastapi.routing import APIRoute
 from pydantic import BaseModel, Field
 
 from backend.api.deps import ActorDep, DbDep
@@ -13,7 +17,35 @@ from backend.api.schemas import ErrorOut
 from backend.db.session import session_scope
 from backend.services import policy as service
 
-router = APIRouter(prefix="/api/v1/models/{model_id}", tags=["suggestions"])
+
+class _OrjsonBodyRequest(Request):
+    """A request whose JSON body orjson parses (a suggestion's ~11 kB of frames: json.loads
+    was a tenth of the event loop's time per suggestion). What orjson refuses (NaN, which
+    json.loads reads; malformed JSON) goes through json.loads, as before."""
+
+    async def json(self) -> Any:
+        if not hasattr(self, "_json"):
+            body = await self.body()
+            try:
+                self._json = orjson.loads(body)
+            except orjson.JSONDecodeError:
+                self._json = json.loads(body)
+        return self._json
+
+
+class _OrjsonBodyRoute(APIRoute):
+    def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
+        handler = super().get_route_handler()
+
+        async def handle(request: Request) -> Response:
+            return await handler(_OrjsonBodyRequest(request.scope, request.receive))
+
+        return handle
+
+
+router = APIRouter(
+    prefix="/api/v1/models/{model_id}", tags=["suggestions"], route_class=_OrjsonBodyRoute
+)
 
 ERRORS: dict[int | str, dict[str, Any]] = {
     404: {"model": ErrorOut},
