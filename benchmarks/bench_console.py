@@ -47,24 +47,13 @@ from backend.config import Settings
 from backend.db.session import session_scope
 from backend.live.sandbox import store_sandbox
 from backend.services.users import create_token, create_user
+from benchmarks.latency import latency_summary
 
 
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-def _pct(xs: list[float]) -> dict[str, Any]:
-    if not xs:
-        return {"n": 0, "p50_ms": None, "p95_ms": None, "max_ms": None}
-    a = np.asarray(xs)
-    return {
-        "n": len(xs),
-        "p50_ms": round(float(np.percentile(a, 50)), 2),
-        "p95_ms": round(float(np.percentile(a, 95)), 2),
-        "max_ms": round(float(a.max()), 2),
-    }
 
 
 def _commanded(client: TestClient) -> list[float] | None:
@@ -220,7 +209,7 @@ def run(n: int, *, bridge: bool, database_url: str | None) -> dict[str, Any]:
         "store": "postgresql" if url.startswith("postgresql") else "sqlite",
         "bridge": bridge,
         "robot_acknowledged": robot_ok,
-        **{k: _pct(v) for k, v in samples.items()},
+        **{k: latency_summary(v) for k, v in samples.items()},
     }
 
 

@@ -42,8 +42,6 @@ import uuid
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -56,21 +54,10 @@ from backend.db.session import session_scope
 from backend.live.sandbox import store_sandbox
 from backend.services.live import QUIET_S
 from backend.services.users import create_token, create_user
+from benchmarks.latency import latency_summary
 
 # New wordings (never in the fitted sessions): embedded when they arrive.
 NEW_WORDS = ("a cow says moo", "i want the ball please", "bye bye", "it is a cow", "more please")
-
-
-def _pct(xs: list[float]) -> dict[str, Any]:
-    if not xs:
-        return {"n": 0, "p50_ms": None, "p95_ms": None, "max_ms": None}
-    a = np.asarray(xs)
-    return {
-        "n": len(xs),
-        "p50_ms": round(float(np.percentile(a, 50)), 2),
-        "p95_ms": round(float(np.percentile(a, 95)), 2),
-        "max_ms": round(float(a.max()), 2),
-    }
 
 
 def _cmd(ws: Any, kind: str, **kw: Any) -> None:
@@ -168,7 +155,7 @@ def run(n: int) -> dict[str, Any]:
         "suggestions_using_the_phrase": used,
         "final_same": same,
         "quiet_s": QUIET_S,
-        **{k: _pct(v) for k, v in samples.items()},
+        **{k: latency_summary(v) for k, v in samples.items()},
     }
 
 
