@@ -2,7 +2,7 @@
 // Commands carry an id and stay in an outbox until the server acknowledges them; after a
 // dropped connection they are sent again, and the server answers a repeated id with its first
 // result, so a decision is never lost nor recorded twice.
-import { uid } from "./dom.js";
+import { uid } from "../dom.js";
 
 export class LiveSocket {
   constructor(liveId, { onMessage, onStatus, takeover = false }) {

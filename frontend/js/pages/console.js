@@ -6,7 +6,7 @@
 // change it, then final. State arrives by WebSocket push; a reload resumes the session (its id
 // is in the URL).
 import { api } from "../api.js";
-import { clear, h, quoted, seconds } from "../console/dom.js";
+import { clear, h, quoted, seconds } from "../dom.js";
 import { LiveSocket } from "../console/socket.js";
 import { SkeletonView } from "../console/skeleton.js";
 

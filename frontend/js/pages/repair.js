@@ -3,7 +3,7 @@
 // draft (so a reload keeps it); saving makes a new model version.
 import { repairApi } from "../repair/client.js";
 import { renderDetail } from "../repair/detail.js";
-import { h, pct, quoted } from "../repair/dom.js";
+import { h, pct, quoted } from "../dom.js";
 import { pick } from "../repair/picker.js";
 import { PAGE, renderTree } from "../repair/tree.js";
 

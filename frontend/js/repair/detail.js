@@ -1,6 +1,6 @@
 // The selected action: what was said, where it came from, its arm trajectory (uPlot), and
 // what can be done with it.
-import { h, quoted } from "./dom.js";
+import { h, quoted } from "../dom.js";
 
 let uPlotModule = null;
 let chart = null;

@@ -1,6 +1,6 @@
 // A searchable list of behaviors in a modal dialog: the keyboard path for moving an action
 // (and for choosing the behavior to merge). Resolves with the chosen option, or null.
-import { h } from "./dom.js";
+import { h } from "../dom.js";
 
 /**
  * @param {string} title what is being chosen, e.g. "Move action 12 to…"

@@ -1,6 +1,6 @@
 // Skills -> behaviors -> action cards. Cards are paged per behavior (PAGE at a time), so a
 // model of thousands of actions puts only a few hundred cards in the DOM.
-import { h, quoted } from "./dom.js";
+import { h, quoted } from "../dom.js";
 
 export const PAGE = 12;
 

@@ -1,4 +1,4 @@
-// Element builder for the console: data always goes in as text nodes or attributes, never as HTML.
+// Element builder shared by the pages: data always goes in as text nodes or attributes, never as HTML.
 export function h(tag, attrs = {}, ...children) {
   const el = document.createElement(tag);
   for (const [k, v] of Object.entries(attrs || {})) {
@@ -31,4 +31,8 @@ export function seconds(x) {
 
 export function uid() {
   return (crypto.randomUUID ? crypto.randomUUID() : `${Date.now()}-${Math.random()}`).replace(/-/g, "");
+}
+
+export function pct(x) {
+  return x === null || x === undefined ? "–" : `${Math.round(x * 1000) / 10}%`;
 }
