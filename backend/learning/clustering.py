@@ -827,8 +827,13 @@ def split_by_opening(
     return out.astype(np.int64)
 
 
-GESTURE_WEIGHTS = (0.25, 0.5, 1.0, 2.0, 4.0)
-"""Relative weights of D_a's gesture part tried per skill by :func:`reweigh_by_opening`."""
+GESTURE_WEIGHTS = (0.1, 0.3, 1.0)
+"""Relative weights of D_a's gesture part tried per skill by :func:`reweigh_by_opening`: the
+words may be trusted more than eq. 4 says, never less. Within one skill the gesture mostly
+repeats (the S^D's demonstration comes back in the prompt, in another style) while the words
+change; upweighting it (x2, x4) let near-rest motion decide talk-only skills (manding's S^D
+merged with its rewards) and cost behavior accuracy on the simulated datasets (0.801 with
+this grid, 0.774 with 0.25..4)."""
 
 
 def reweigh_by_opening(

@@ -39,7 +39,7 @@ Two presets (:data:`PRESETS`); any field of :class:`LearningParams` overrides it
       the highest mean silhouette (none below 0.25); actions whose nearest neighbours lie
       mostly in other skills, spread over at least half of them (praise), form one behavior
       per skill instead of being split by wording (never a trial's opening action); per
-      skill, D_a's gesture part is reweighed (x0.25..x4) against its verbal part so the
+      skill, D_a's gesture part is reweighed (x0.1..x1) against its verbal part so the
       trial-opening actions stand apart best (``behavior_modality="opening"``: an imitation
       S^D and its prompt share the gesture and differ in words); a behavior cluster is split along its own
       dendrogram where the split separates trial-opening from never-opening actions
