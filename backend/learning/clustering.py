@@ -570,6 +570,11 @@ class TwoStageClustering:
         n = len(d)
         k_trials = int(trial_of_action.max(initial=-1)) + 1
         trials = [np.flatnonzero(trial_of_action == k) for k in range(k_trials)]
+        # DTT: a trial opens with its S^D; every level below uses which actions open one.
+        opens = np.zeros(n, dtype=bool)
+        for idx in trials:
+            if len(idx):
+                opens[int(idx.min())] = True
 
         # Stage 1: behaviors per trial.
         tau = self._stage1_threshold(d, trials)
@@ -607,10 +612,7 @@ class TwoStageClustering:
             # DTT: a trial opens with its S^D, which names the skill; consequences (praise,
             # rewards) are shared by all skills. The behavior holding the trial's first
             # action weighs opening_weight times the others in D_B.
-            first = {k: int(idx.min()) for k, idx in enumerate(trials) if len(idx)}
-            opening = np.array(
-                [first.get(int(owner[i]), -1) in set(b.tolist()) for i, b in enumerate(beh)]
-            )
+            opening = np.array([bool(opens[b].any()) for b in beh], dtype=bool)
             base = weights if self.discriminative else np.ones(n_b)
             weights = np.where(
                 opening, self.opening_weight * np.maximum(base.max(initial=1.0), 1e-9), base
@@ -655,14 +657,10 @@ class TwoStageClustering:
             if self.skill_graph == "snn":
                 sub = skill_graph_distances(orig, n_neighbors=self.skill_neighbors)
             elif self.skill_graph == "action_knn":
-                first_actions = np.zeros(n, dtype=bool)
-                for idx in trials:
-                    if len(idx):
-                        first_actions[int(idx.min())] = True
                 sub = action_neighbor_trial_distances(
                     d,
                     trial_of_action,
-                    weights=np.where(first_actions, self.opening_weight or 1.0, 1.0),
+                    weights=np.where(opens, self.opening_weight or 1.0, 1.0),
                 )[np.ix_(live, live)]
             else:
                 sub = orig
@@ -696,10 +694,6 @@ class TwoStageClustering:
             spread_wide = foreign_skill_count(d, skill_of_action) >= 0.5 * min(k, n_skills - 1)
             shared = (spread >= 0.5) & spread_wide & (skill_of_action >= 0)
             self.cross_skill_spread_ = spread
-        opens = np.zeros(n, dtype=bool)
-        for idx in trials:
-            if len(idx):
-                opens[int(idx.min())] = True
         # A trial opens with its S^D, never with a consequence: an opening action is not
         # shared praise even when its words are shared by sibling skills ("do this").
         shared &= ~opens
