@@ -281,6 +281,9 @@ class LearningResult:
     thresholds per session, D_a scales, cut heights) and the sessions learned from.
     ``warnings`` has one line per problematic trial, naming it. ``timing_s`` has the keys
     ``segment``, ``embed``, ``distances``, ``clustering`` and ``total`` (seconds).
+    ``distances`` is D_a, ``distance_parts`` its gesture and verbal parts (they sum to it
+    when ``combine="sum"``), ``trial_of_action`` the trial index of each action: what
+    :meth:`TwoStageClustering.fit` was given, so clustering can be re-run without D_a.
     """
 
     model: BehaviorModel
@@ -289,6 +292,8 @@ class LearningResult:
     distance: ActionDistance
     distances: np.ndarray | None = None
     clustering: TwoStageClustering | None = None
+    distance_parts: tuple[np.ndarray, np.ndarray] | None = None
+    trial_of_action: np.ndarray | None = None
 
 
 def body_frame(
@@ -448,7 +453,16 @@ def learn_behavior_model(
             "n_trials": len(trials),
         },
     )
-    return LearningResult(model, warnings, timing, metric, distances, clus)
+    return LearningResult(
+        model,
+        warnings,
+        timing,
+        metric,
+        distances,
+        clus,
+        distance_parts=parts,
+        trial_of_action=np.asarray(trial_of_action, dtype=np.int64),
+    )
 
 
 def _finite(x: float) -> float | None:

@@ -1,0 +1,187 @@
+"""Score clustering parameters in seconds: D_a is computed once per dataset and cached.
+
+Segmentation, embedding and DTW take most of a learning run; the two-stage clustering on a
+144-trial dataset takes a fraction of a second. This script learns each simulated dataset
+once with the default preset, stores D_a, its gesture and verbal parts, the trial of each
+action and the matched annotation of each action (``.cache/clustering-sweep/``), then re-fits
+only :class:`~backend.learning.clustering.TwoStageClustering` with the given overrides and
+prints the spec's skill and behavior accuracy per dataset (the same scores as
+``bench_learning.py``, which remains the benchmark of record).
+
+    python benchmarks/clustering_sweep.py                              # the defaults
+    python benchmarks/clustering_sweep.py --set skill_cut=n_clusters n_skills=12
+    python benchmarks/clustering_sweep.py --oracle-skills              # stage 3 alone
+    python benchmarks/clustering_sweep.py --datasets 0,alt --rebuild
+
+``--oracle-skills`` gives stage 3 the annotated skill of every trial, so behavior accuracy
+measures the within-skill clustering alone. Only clustering parameters may be overridden:
+the others change D_a, which the cache holds fixed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import inspect
+import json
+import os
+import sys
+import time
+from collections import Counter
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from backend.learning import clustering as clustering_module
+from backend.learning.clustering import TwoStageClustering
+from backend.learning.metrics import clustering_accuracy, match_model_actions
+from backend.learning.pipeline import LearningParams, learn_behavior_model
+from backend.learning.recordings import trial_recordings
+from backend.simulation import SimulationConfig, simulate_dataset
+
+ROOT = Path(__file__).resolve().parents[1]
+DATASETS: dict[str, tuple[int, SimulationConfig | None]] = {
+    "0": (0, None),
+    "1": (1, None),
+    "2": (2, None),
+    "3": (3, None),
+    "nao": (0, SimulationConfig(robot_scale=True)),
+    "alt": (0, SimulationConfig(wording="alternative")),
+    "mixed": (5, SimulationConfig(wording="mixed", n_wizards=2)),
+    "h7": (7, None),
+    "h11": (11, SimulationConfig(wording="mixed", n_wizards=2)),
+}
+"""The datasets of ``bench_learning.py``'s quality section (h7, h11: its held-out pair)."""
+
+CLUSTERING_FIELDS = frozenset(inspect.signature(TwoStageClustering).parameters)
+
+
+def parse_overrides(items: Sequence[str]) -> dict:
+    """``key=value`` pairs (values parsed as JSON, else kept as text); clustering keys only."""
+    out: dict = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        if not sep:
+            raise SystemExit(f"--set {item!r}: expected key=value")
+        if key not in CLUSTERING_FIELDS:
+            raise SystemExit(
+                f"--set {key}: not a clustering parameter (D_a is cached; known: "
+                f"{', '.join(sorted(CLUSTERING_FIELDS))})"
+            )
+        try:
+            out[key] = json.loads(raw)
+        except json.JSONDecodeError:
+            out[key] = raw
+    return out
+
+
+def build(name: str, cache: Path) -> Path:
+    """Learn dataset ``name`` once with the default preset and store what clustering needs."""
+    seed, config = DATASETS[name]
+    demos = simulate_dataset(random_state=seed, config=config)
+    trials = [t for d in demos for t in trial_recordings(d)]
+    result = learn_behavior_model(trials, params=LearningParams())
+    assert result.distance_parts is not None and result.trial_of_action is not None
+    matching = match_model_actions(demos, result.model)
+    # Per learned action, the annotated skill and behavior it matches ("" when none).
+    skill_of = [""] * len(result.model.actions)
+    behavior_of = [""] * len(result.model.actions)
+    for true, found in zip(matching.true, matching.found_of_true.tolist(), strict=True):
+        if found >= 0:
+            skill_of[found], behavior_of[found] = true.skill, true.behavior
+    path = cache / f"{name}.npz"
+    np.savez_compressed(
+        path,
+        distances=result.distances,
+        gesture_part=result.distance_parts[0],
+        verbal_part=result.distance_parts[1],
+        trial_of_action=result.trial_of_action,
+        found_of_true=matching.found_of_true,
+        true_skill=np.array([t.skill for t in matching.true]),
+        true_label=np.array([t.label for t in matching.true]),
+        action_skill=np.array(skill_of),
+        action_behavior=np.array(behavior_of),
+    )
+    return path
+
+
+def trial_skills(data: dict) -> np.ndarray:
+    """Per trial, the annotated skill most of its matched actions carry (ids by name)."""
+    owner = data["trial_of_action"]
+    names = sorted({s for s in data["action_skill"].tolist() if s})
+    out = np.zeros(int(owner.max(initial=-1)) + 1, dtype=np.int64)
+    for k in range(len(out)):
+        votes = Counter(s for s in data["action_skill"][owner == k].tolist() if s)
+        out[k] = names.index(votes.most_common(1)[0][0]) if votes else 0
+    return out
+
+
+def score(data: dict, overrides: dict, *, oracle_skills: bool) -> tuple[float, float, int, int]:
+    """Skill and behavior accuracy (spec definitions) and cluster counts for one dataset."""
+    clus = LearningParams(**overrides).clustering()
+    parts = (data["gesture_part"], data["verbal_part"])
+    if oracle_skills:
+        truth = trial_skills(data)
+        keep = clustering_module._prune_and_relabel
+        clustering_module._prune_and_relabel = lambda labels, min_size: truth.copy()
+        try:
+            clus.fit(data["distances"], data["trial_of_action"], modality_terms=parts)
+        finally:
+            clustering_module._prune_and_relabel = keep
+    else:
+        clus.fit(data["distances"], data["trial_of_action"], modality_terms=parts)
+    found = data["found_of_true"]
+    matched = found >= 0
+    skills = np.where(matched, clus.skill_of_action_[np.maximum(found, 0)], -1)
+    behaviors = np.where(matched, clus.behavior_of_action_[np.maximum(found, 0)], -1)
+    n_skills = len({int(s) for s in clus.trial_skill_ if s >= 0})
+    n_behaviors = len({int(b) for b in clus.behavior_of_action_ if b >= 0})
+    return (
+        clustering_accuracy(data["true_skill"].tolist(), skills),
+        clustering_accuracy(data["true_label"].tolist(), behaviors),
+        n_skills,
+        n_behaviors,
+    )
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--datasets", default=",".join(DATASETS), help="comma-separated names")
+    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", dest="overrides")
+    ap.add_argument("--oracle-skills", action="store_true", help="annotated skills for stage 3")
+    ap.add_argument("--cache", type=Path, default=ROOT / ".cache" / "clustering-sweep")
+    ap.add_argument("--rebuild", action="store_true", help="recompute the cached D_a")
+    args = ap.parse_args(argv)
+    overrides = parse_overrides(args.overrides)
+    names = [n for n in args.datasets.split(",") if n]
+    unknown = [n for n in names if n not in DATASETS]
+    if unknown:
+        raise SystemExit(f"unknown datasets {unknown}; known: {', '.join(DATASETS)}")
+    args.cache.mkdir(parents=True, exist_ok=True)
+    rows = []
+    print(f"overrides {overrides or '{}'}{' (oracle skills)' if args.oracle_skills else ''}")
+    for name in names:
+        path = args.cache / f"{name}.npz"
+        if args.rebuild or not path.exists():
+            t0 = time.perf_counter()
+            build(name, args.cache)
+            print(f"  cached {name} in {time.perf_counter() - t0:.1f} s", file=sys.stderr)
+        with np.load(path) as npz:
+            data = {k: npz[k] for k in npz.files}
+        t0 = time.perf_counter()
+        skill_acc, behavior_acc, n_s, n_b = score(data, overrides, oracle_skills=args.oracle_skills)
+        rows.append((skill_acc, behavior_acc))
+        print(
+            f"  {name:<6} skills {skill_acc:.3f} (n={n_s:>2}) behaviors {behavior_acc:.3f} "
+            f"(n={n_b:>2}) clustering {time.perf_counter() - t0:.2f} s"
+        )
+    mean = np.mean(rows, axis=0)
+    print(f"  mean   skills {mean[0]:.3f}        behaviors {mean[1]:.3f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
