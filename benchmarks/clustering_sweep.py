@@ -21,6 +21,7 @@ the others change D_a, which the cache holds fixed.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import inspect
 import json
 import os
@@ -56,7 +57,10 @@ DATASETS: dict[str, tuple[int, SimulationConfig | None]] = {
 }
 """The datasets of ``bench_learning.py``'s quality section (h7, h11: its held-out pair)."""
 
-CLUSTERING_FIELDS = frozenset(inspect.signature(TwoStageClustering).parameters)
+CLUSTERING_FIELDS = frozenset(inspect.signature(TwoStageClustering).parameters) & frozenset(
+    f.name for f in dataclasses.fields(LearningParams)
+)
+"""The learning parameters that reach only the clustering (the others change D_a)."""
 
 
 def parse_overrides(items: Sequence[str]) -> dict:
