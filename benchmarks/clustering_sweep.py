@@ -108,6 +108,7 @@ def build(name: str, cache: Path) -> Path:
         true_label=np.array([t.label for t in matching.true]),
         action_skill=np.array(skill_of),
         action_behavior=np.array(behavior_of),
+        phrase=np.array([a.phrase or "" for a in result.model.actions]),
     )
     return path
 
@@ -127,16 +128,17 @@ def score(data: dict, overrides: dict, *, oracle_skills: bool) -> tuple[float, f
     """Skill and behavior accuracy (spec definitions) and cluster counts for one dataset."""
     clus = LearningParams(**overrides).clustering()
     parts = (data["gesture_part"], data["verbal_part"])
+    fit_data = {"modality_terms": parts, "phrases": [p or None for p in data["phrase"].tolist()]}
     if oracle_skills:
         truth = trial_skills(data)
         keep = clustering_module._prune_and_relabel
         clustering_module._prune_and_relabel = lambda labels, min_size: truth.copy()
         try:
-            clus.fit(data["distances"], data["trial_of_action"], modality_terms=parts)
+            clus.fit(data["distances"], data["trial_of_action"], **fit_data)
         finally:
             clustering_module._prune_and_relabel = keep
     else:
-        clus.fit(data["distances"], data["trial_of_action"], modality_terms=parts)
+        clus.fit(data["distances"], data["trial_of_action"], **fit_data)
     found = data["found_of_true"]
     matched = found >= 0
     skills = np.where(matched, clus.skill_of_action_[np.maximum(found, 0)], -1)

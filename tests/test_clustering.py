@@ -21,6 +21,7 @@ from backend.learning.clustering import (
     shared_neighbor_distances,
     skill_graph_distances,
     split_by_opening,
+    worded_like,
 )
 from backend.learning.distance import ActionDistance
 from backend.learning.metrics import score_clustering
@@ -177,7 +178,12 @@ def test_learn_default_and_paper_presets_on_simulated_sessions(small_dataset, em
             assert np.allclose(res.distance_parts[0] + res.distance_parts[1], res.distances)
         assert len(res.trial_of_action) == len(m.actions)
         refit = LearningParams(preset=preset).clustering()
-        refit.fit(res.distances, res.trial_of_action, modality_terms=res.distance_parts)
+        refit.fit(
+            res.distances,
+            res.trial_of_action,
+            modality_terms=res.distance_parts,
+            phrases=[a.phrase for a in m.actions],
+        )
         refit_behaviors = np.where(
             refit.behavior_of_action_ >= 0, refit.behavior_of_action_, PRUNED
         )
@@ -267,7 +273,12 @@ def test_bad_input_completes_with_warnings_and_no_nan(embedder) -> None:
             assert np.allclose(res.distance_parts[0] + res.distance_parts[1], res.distances)
         assert len(res.trial_of_action) == len(m.actions)
         refit = LearningParams(preset=preset).clustering()
-        refit.fit(res.distances, res.trial_of_action, modality_terms=res.distance_parts)
+        refit.fit(
+            res.distances,
+            res.trial_of_action,
+            modality_terms=res.distance_parts,
+            phrases=[a.phrase for a in m.actions],
+        )
         refit_behaviors = np.where(
             refit.behavior_of_action_ >= 0, refit.behavior_of_action_, PRUNED
         )
@@ -330,3 +341,39 @@ def test_reweigh_by_opening_lets_the_words_separate_an_imitation_sd_from_its_pro
     # Without two opening and two other actions there is nothing to judge by: D_a as is.
     same, w1 = reweigh_by_opening(gesture[:3, :3], verbal[:3, :3], np.array([True, False, False]))
     assert w1 == 1.0 and np.allclose(same, gesture[:3, :3] + verbal[:3, :3])
+
+
+def test_worded_like_marks_a_wording_that_opens_some_trial_of_the_same_skill() -> None:
+    phrases = ["Who says moo", "the cow says moo", "who  says moo", None, "who says moo", "cow"]
+    opens = np.array([True, False, False, True, False, False])
+    skills = np.array([0, 0, 0, 0, 1, -1])
+    out = worded_like(phrases, opens, skills)
+    # Case and spacing aside; silent actions only by their own mark; never across skills.
+    assert out.tolist() == [True, False, True, True, False, False]
+
+
+def test_wording_roles_keep_an_error_correction_sd_apart_from_a_prompt_worded_alike() -> None:
+    # One skill, 8 trials: S^D ("who says moo"), in half of them an error correction (the S^D
+    # again, mid-trial) and a prompt ("the cow says moo"), then praise. D_a cannot tell the
+    # S^D from the prompt (0.1 apart, as close as two S^Ds); only where each wording comes can.
+    rng = np.random.default_rng(3)
+    kinds, trial_of, phrases = [], [], []
+    words = {"sd": "who says moo", "prompt": "the cow says moo", "praise": "good job"}
+    for k in range(8):
+        acts = ["sd"] + (["sd", "prompt"] if k % 2 else ["prompt"]) + ["praise"]
+        kinds += acts
+        trial_of += [k] * len(acts)
+        phrases += [words[a] for a in acts]
+    kinds_arr = np.array(kinds)
+    praise = kinds_arr == "praise"
+    d = np.where(praise[:, None] == praise[None, :], 0.1, 1.0) + rng.uniform(
+        0, 0.02, (len(kinds),) * 2
+    )
+    d = 0.5 * (d + d.T)
+    np.fill_diagonal(d, 0.0)
+    common = dict(skill_cut="n_clusters", n_skills=1, min_skill_trials=1)
+    with_roles = TwoStageClustering(**common, wording_roles=True).fit(d, trial_of, phrases=phrases)
+    assert with_roles.opening_worded_.tolist() == (kinds_arr == "sd").tolist()
+    assert adjusted_rand_score(kinds, with_roles.behavior_of_action_) == 1.0
+    without = TwoStageClustering(**common).fit(d, trial_of, phrases=phrases)
+    assert adjusted_rand_score(kinds, without.behavior_of_action_) < 1.0

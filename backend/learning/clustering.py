@@ -419,6 +419,11 @@ class TwoStageClustering:
         Skill clusters with fewer trials are pruned (their actions get ``PRUNED``).
     max_behaviors_per_skill:
         Upper bound of the silhouette search in stage 3.
+    wording_roles:
+        Stage 3 reads roles from where each wording comes in trials (:func:`worded_like`): a
+        skill's S^D-worded actions are one behavior, clustered apart from its others, and
+        only actions worded like a trial's ending can be shared praise (needs ``phrases``
+        in :meth:`fit`).
 
     Fitted attributes
     -----------------
@@ -434,6 +439,9 @@ class TwoStageClustering:
         Skill id per trial (``-1`` pruned), ids ``0..S-1`` by decreasing size.
     skill_of_action_, behavior_of_action_:
         Per action (``-1`` pruned); behavior ids are global.
+    opening_worded_:
+        Per action: it opens its trial or (``wording_roles``) is worded exactly like an
+        opening action of its skill (:func:`worded_like`).
     """
 
     def __init__(
@@ -462,6 +470,7 @@ class TwoStageClustering:
         behavior_cap_slack: int = 0,
         opening_alpha: float = 0.01,
         behavior_modality: str = "fixed",
+        wording_roles: bool = False,
     ) -> None:
         if skill_graph not in ("none", "snn", "action_knn"):
             raise ValueError(
@@ -472,6 +481,7 @@ class TwoStageClustering:
                 f"behavior_modality must be 'fixed' or 'opening', got {behavior_modality!r}"
             )
         self.behavior_modality = behavior_modality
+        self.wording_roles = wording_roles
         self.opening_split = opening_split
         self.behavior_cap = behavior_cap
         self.behavior_cap_slack = behavior_cap_slack
@@ -551,6 +561,57 @@ class TwoStageClustering:
             best = max(best, len(labs))
         return best
 
+    def _skill_behaviors(
+        self,
+        skill: int,
+        idx: np.ndarray,
+        distances: np.ndarray,
+        modality_terms: tuple[np.ndarray, np.ndarray] | None,
+        opens: np.ndarray,
+        tau: float,
+        trial_of_action: np.ndarray,
+    ) -> np.ndarray:
+        """Stage 3 for one skill's own (not shared) actions ``idx``: behavior labels 0..m-1."""
+        if len(idx) == 0:
+            return np.zeros(0, dtype=np.int64)
+        sub = distances[np.ix_(idx, idx)]
+        if self.behavior_modality == "opening" and modality_terms is not None:
+            sub, w = reweigh_by_opening(
+                modality_terms[0][np.ix_(idx, idx)],
+                modality_terms[1][np.ix_(idx, idx)],
+                opens[idx],
+            )
+            self.behavior_gesture_weight_[skill] = w
+        sd = self.opening_worded_[idx]
+        if self.wording_roles and sd.any() and (~sd).any():
+            # A skill has one S^D (its instruction, in a few wordings): the S^D-worded actions
+            # are one behavior, the others are clustered apart from them (an S^D and a prompt
+            # can be worded alike, "who says moo" and "the cow says moo", and share a gesture).
+            rest = np.flatnonzero(~sd)
+            lab = np.zeros(len(idx), dtype=np.int64)
+            lab[rest] = 1 + self._rest_behaviors(
+                sub[np.ix_(rest, rest)], idx[rest], tau, trial_of_action
+            )
+            return lab
+        lab = self._rest_behaviors(sub, idx, tau, trial_of_action)
+        if self.opening_split:
+            lab = split_by_opening(sub, lab, opens[idx], linkage_method=self.linkage)
+        return lab
+
+    def _rest_behaviors(
+        self, sub: np.ndarray, idx: np.ndarray, tau: float, trial_of_action: np.ndarray
+    ) -> np.ndarray:
+        """Labels of a skill's actions ``idx`` (their D_a ``sub``), by the stage-3 cut."""
+        if len(idx) < 2:
+            return np.zeros(len(idx), dtype=np.int64)
+        cap = None
+        if self.behavior_cap == "trial":
+            cap = min(
+                self.max_behaviors_per_skill,
+                self._trial_behavior_count(idx, trial_of_action) + self.behavior_cap_slack,
+            )
+        return self._cluster_behaviors(sub, tau, cap)
+
     # ------------------------------------------------------------------ fit
 
     def fit(
@@ -559,11 +620,13 @@ class TwoStageClustering:
         trial_of_action: Sequence[int],
         *,
         modality_terms: tuple[np.ndarray, np.ndarray] | None = None,
+        phrases: Sequence[str | None] | None = None,
     ) -> TwoStageClustering:
         """Cluster actions given their ``(n, n)`` D_a matrix and the trial index (0..K-1) of each.
 
         ``modality_terms``: D_a's gesture and verbal parts (``alpha * gesture`` and
         ``beta * verbal``, summing to ``distances``), for ``behavior_modality="opening"``.
+        ``phrases``: each action's robot phrase (``None``: silent), for ``wording_roles``.
         """
         d = np.asarray(distances, dtype=np.float64)
         trial_of_action = np.asarray(trial_of_action, dtype=np.int64)
@@ -694,9 +757,23 @@ class TwoStageClustering:
             spread_wide = foreign_skill_count(d, skill_of_action) >= 0.5 * min(k, n_skills - 1)
             shared = (spread >= 0.5) & spread_wide & (skill_of_action >= 0)
             self.cross_skill_spread_ = spread
-        # A trial opens with its S^D, never with a consequence: an opening action is not
-        # shared praise even when its words are shared by sibling skills ("do this").
-        shared &= ~opens
+        # DTT places each role in a trial: the S^D opens it (and comes back when an error
+        # correction re-delivers it), a consequence ends it. A wizard words each behavior from
+        # a few variants, so a wording's place in other trials tells an action's role.
+        sd_worded = opens.copy()
+        if self.wording_roles and phrases is not None:
+            sd_worded = worded_like(phrases, opens, skill_of_action)
+            closes = np.zeros(n, dtype=bool)
+            for idx in trials:
+                if len(idx):
+                    closes[int(idx.max())] = True
+            # Shared praise is a consequence: a prompt worded alike across skills ("the
+            # answer is sad", "the answer is cow") is not.
+            shared &= worded_like(phrases, closes, skill_of_action)
+        self.opening_worded_ = sd_worded
+        # A trial opens with its S^D, never with a consequence: an S^D is not shared praise
+        # even when its words are shared by sibling skills ("do this").
+        shared &= ~sd_worded
         behavior_of_action = np.full(n, -1, dtype=np.int64)
         self.behavior_gesture_weight_: dict[int, float] = {}
         next_id = 0
@@ -704,32 +781,16 @@ class TwoStageClustering:
             members = np.flatnonzero(skill_of_action == s)
             # Actions whose neighbours lie mostly in other skills (praise: every skill ends
             # with it, in ever-changing words) form one behavior of the skill.
-            groups = [members[~shared[members]], members[shared[members]]]
-            for g, idx in enumerate(groups):
+            own, common = members[~shared[members]], members[shared[members]]
+            for idx, lab in (
+                (
+                    own,
+                    self._skill_behaviors(s, own, d, modality_terms, opens, tau, trial_of_action),
+                ),
+                (common, np.zeros(len(common), dtype=np.int64)),
+            ):
                 if len(idx) == 0:
                     continue
-                if g == 1:
-                    lab = np.zeros(len(idx), dtype=np.int64)
-                else:
-                    cap = None
-                    if self.behavior_cap == "trial":
-                        cap = self.max_behaviors_per_skill
-                        cap = min(
-                            cap,
-                            self._trial_behavior_count(idx, trial_of_action)
-                            + self.behavior_cap_slack,
-                        )
-                    sub = d[np.ix_(idx, idx)]
-                    if self.behavior_modality == "opening" and modality_terms is not None:
-                        sub, w = reweigh_by_opening(
-                            modality_terms[0][np.ix_(idx, idx)],
-                            modality_terms[1][np.ix_(idx, idx)],
-                            opens[idx],
-                        )
-                        self.behavior_gesture_weight_[s] = w
-                    lab = self._cluster_behaviors(sub, tau, cap)
-                    if self.opening_split:
-                        lab = split_by_opening(sub, lab, opens[idx], linkage_method=self.linkage)
                 behavior_of_action[idx] = lab + next_id
                 next_id += int(lab.max(initial=-1)) + 1
         self.skill_of_action_ = skill_of_action
@@ -764,6 +825,35 @@ def foreign_skill_count(
     for i in range(n):
         nb = skill_of_action[nearest[i]]
         out[i] = len(set(nb[(nb != skill_of_action[i]) & (nb >= 0)].tolist()))
+    return out
+
+
+def _wording(phrase: str) -> str:
+    return " ".join(phrase.lower().split())
+
+
+def worded_like(
+    phrases: Sequence[str | None], marked: np.ndarray, skill_of_action: np.ndarray
+) -> np.ndarray:
+    """Per action: it is ``marked`` itself, or worded exactly (case and spacing aside) like a
+    marked action of its own skill.
+
+    With ``marked`` the trial-opening actions: a wizard words a skill's S^D from a few
+    variants, again when an error correction re-delivers it mid-trial, and a prompt or a
+    consequence never opens a trial; so an action worded like an opening of its skill is that
+    skill's S^D wherever it comes. Silent and pruned (skill ``-1``) actions count only when
+    marked themselves.
+    """
+    marked = np.asarray(marked, dtype=bool)
+    out = marked.copy()
+    skills = np.asarray(skill_of_action, dtype=np.int64)
+    wordings: dict[int, set[str]] = {}
+    for i in np.flatnonzero(marked & (skills >= 0)):
+        if phrases[i]:
+            wordings.setdefault(int(skills[i]), set()).add(_wording(phrases[i]))
+    for i, (p, s) in enumerate(zip(phrases, skills.tolist(), strict=True)):
+        if p and s >= 0 and _wording(p) in wordings.get(s, ()):
+            out[i] = True
     return out
 
 

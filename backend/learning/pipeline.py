@@ -46,7 +46,15 @@ Two presets (:data:`PRESETS`); any field of :class:`LearningParams` overrides it
       (Fisher's exact test, p < 0.01): the S^D opens a DTT trial, a prompt never does; a
       skill's silhouette search stops at one more behavior than its richest trial shows in
       stage 1 (``behavior_cap="trial"``): a skill's behaviors are what its trials do, wording
-      variants of one behavior are not new behaviors.
+      variants of one behavior are not new behaviors; ``wording_roles``: DTT places each
+      role in a trial (the S^D opens it and comes back in an error correction, a consequence
+      ends it) and a wizard words each behavior from a few variants, so an action worded
+      exactly like an opening of its skill is the skill's one S^D behavior, clustered apart
+      from the skill's other actions (an S^D and a prompt can be worded alike, "who says
+      moo" and "the cow says moo"), and only actions worded like a trial's ending can be
+      shared praise (prompts worded alike across skills, "the answer is sad", are not); with
+      the cap at the richest trial's count (no slack), behavior accuracy on nine simulated
+      datasets 0.799 -> 0.872, and 0.845 -> 0.930 given the true skills.
 """
 
 from __future__ import annotations
@@ -116,8 +124,9 @@ PRESETS: dict[str, dict[str, Any]] = {
         "skill_neighbors": "multiscale",
         "opening_split": True,
         "behavior_cap": "trial",
-        "behavior_cap_slack": 1,
+        "behavior_cap_slack": 0,
         "behavior_modality": "opening",
+        "wording_roles": True,
     },
 }
 PRESETS["paper"] = {
@@ -145,6 +154,7 @@ PRESETS["paper"] = {
     "behavior_cap": "fixed",
     "behavior_cap_slack": 0,
     "behavior_modality": "fixed",
+    "wording_roles": False,
 }
 
 
@@ -202,6 +212,7 @@ class LearningParams:
     behavior_cap: str | None = None
     behavior_cap_slack: int | None = None
     behavior_modality: str | None = None
+    wording_roles: bool | None = None
     random_state: int = 0
     extra: dict[str, Any] = field(default_factory=dict)
 
@@ -270,6 +281,7 @@ class LearningParams:
             behavior_cap=self.behavior_cap,
             behavior_cap_slack=self.behavior_cap_slack,
             behavior_modality=self.behavior_modality,
+            wording_roles=self.wording_roles,
         )
 
 
@@ -411,6 +423,7 @@ def learn_behavior_model(
         distances,
         np.asarray(trial_of_action, dtype=np.int64) if actions else np.zeros(0, np.int64),
         modality_terms=parts if params.combine == "sum" else None,
+        phrases=[a.phrase for a in actions],
     )
     report("clustering", 1.0)
     timing["clustering"] = time.perf_counter() - t0
