@@ -350,6 +350,13 @@ def test_worded_like_marks_a_wording_that_opens_some_trial_of_the_same_skill() -
     out = worded_like(phrases, opens, skills)
     # Case and spacing aside; silent actions only by their own mark; never across skills.
     assert out.tolist() == [True, False, True, True, False, False]
+    # A share: "cow" ends one of its two uses, "good job" both.
+    ends = np.array([False, True, True, True, True])
+    phrases = ["cow", "cow", "good job", "good job", "yay"]
+    majority = worded_like(phrases, ends, np.zeros(5, dtype=np.int64), share=0.5)
+    assert majority.tolist() == [True, True, True, True, True]
+    strict = worded_like(phrases, ends, np.zeros(5, dtype=np.int64), share=0.75)
+    assert strict.tolist() == [False, True, True, True, True]
 
 
 def test_wording_roles_keep_an_error_correction_sd_apart_from_a_prompt_worded_alike() -> None:
@@ -377,3 +384,31 @@ def test_wording_roles_keep_an_error_correction_sd_apart_from_a_prompt_worded_al
     assert adjusted_rand_score(kinds, with_roles.behavior_of_action_) == 1.0
     without = TwoStageClustering(**common).fit(d, trial_of, phrases=phrases)
     assert adjusted_rand_score(kinds, without.behavior_of_action_) < 1.0
+
+
+def test_wording_roles_keep_a_reward_apart_from_a_prompt_worded_alike() -> None:
+    # Manding, 8 trials: S^D, then in half the trials a prompt ("say i want the song"), then
+    # the reward ("here is your song"), which ends the trial. Reward and prompt are as close
+    # as two prompts; the reward's place (it ends its trials) tells them apart.
+    rng = np.random.default_rng(4)
+    words = {
+        "sd": "what do you want",
+        "prompt": "say i want the song",
+        "reward": "here is your song",
+    }
+    kinds, trial_of = [], []
+    for k in range(8):
+        acts = ["sd"] + (["prompt"] if k % 2 else []) + ["reward"]
+        kinds += acts
+        trial_of += [k] * len(acts)
+    kinds_arr = np.array(kinds)
+    sd = kinds_arr == "sd"
+    d = np.where(sd[:, None] == sd[None, :], 0.1, 1.0) + rng.uniform(0, 0.02, (len(kinds),) * 2)
+    d = 0.5 * (d + d.T)
+    np.fill_diagonal(d, 0.0)
+    clus = TwoStageClustering(
+        skill_cut="n_clusters", n_skills=1, min_skill_trials=1, wording_roles=True
+    )
+    clus.fit(d, trial_of, phrases=[words[k] for k in kinds])
+    assert clus.closing_worded_.tolist() == (kinds_arr == "reward").tolist()
+    assert adjusted_rand_score(kinds, clus.behavior_of_action_) == 1.0

@@ -421,9 +421,9 @@ class TwoStageClustering:
         Upper bound of the silhouette search in stage 3.
     wording_roles:
         Stage 3 reads roles from where each wording comes in trials (:func:`worded_like`): a
-        skill's S^D-worded actions are one behavior, clustered apart from its others, and
-        only actions worded like a trial's ending can be shared praise (needs ``phrases``
-        in :meth:`fit`).
+        skill's S^D-worded actions are one behavior; its consequence-worded actions and its
+        others (prompts) are clustered apart; only consequence-worded actions can be shared
+        praise (needs ``phrases`` in :meth:`fit`).
 
     Fitted attributes
     -----------------
@@ -439,9 +439,10 @@ class TwoStageClustering:
         Skill id per trial (``-1`` pruned), ids ``0..S-1`` by decreasing size.
     skill_of_action_, behavior_of_action_:
         Per action (``-1`` pruned); behavior ids are global.
-    opening_worded_:
-        Per action: it opens its trial or (``wording_roles``) is worded exactly like an
-        opening action of its skill (:func:`worded_like`).
+    opening_worded_, closing_worded_:
+        Per action: it opens its trial or (``wording_roles``) is worded like an opening
+        action of its skill; (``wording_roles``) it is worded like the actions that end
+        their trials, and not like an opening (:func:`worded_like`).
     """
 
     def __init__(
@@ -585,13 +586,21 @@ class TwoStageClustering:
         sd = self.opening_worded_[idx]
         if self.wording_roles and sd.any() and (~sd).any():
             # A skill has one S^D (its instruction, in a few wordings): the S^D-worded actions
-            # are one behavior, the others are clustered apart from them (an S^D and a prompt
-            # can be worded alike, "who says moo" and "the cow says moo", and share a gesture).
-            rest = np.flatnonzero(~sd)
+            # are one behavior, and the others are clustered apart from them (an S^D and a
+            # prompt can be worded alike, "who says moo" and "the cow says moo", and share a
+            # gesture), consequences apart from prompts (the reward "here is your song" and
+            # the prompt "say i want the song").
             lab = np.zeros(len(idx), dtype=np.int64)
-            lab[rest] = 1 + self._rest_behaviors(
-                sub[np.ix_(rest, rest)], idx[rest], tau, trial_of_action
-            )
+            end = self.closing_worded_[idx]
+            first = 1
+            for part in (np.flatnonzero(~sd & end), np.flatnonzero(~sd & ~end)):
+                if len(part) == 0:
+                    continue
+                sub_lab = self._rest_behaviors(
+                    sub[np.ix_(part, part)], idx[part], tau, trial_of_action
+                )
+                lab[part] = first + sub_lab
+                first += int(sub_lab.max()) + 1
             return lab
         lab = self._rest_behaviors(sub, idx, tau, trial_of_action)
         if self.opening_split:
@@ -761,16 +770,20 @@ class TwoStageClustering:
         # correction re-delivers it), a consequence ends it. A wizard words each behavior from
         # a few variants, so a wording's place in other trials tells an action's role.
         sd_worded = opens.copy()
+        end_worded = np.zeros(n, dtype=bool)
         if self.wording_roles and phrases is not None:
             sd_worded = worded_like(phrases, opens, skill_of_action)
             closes = np.zeros(n, dtype=bool)
             for idx in trials:
                 if len(idx):
                     closes[int(idx.max())] = True
+            # A consequence ends its trial every time; a prompt only when the trial is given up.
+            end_worded = worded_like(phrases, closes, skill_of_action, share=0.5) & ~sd_worded
             # Shared praise is a consequence: a prompt worded alike across skills ("the
             # answer is sad", "the answer is cow") is not.
-            shared &= worded_like(phrases, closes, skill_of_action)
+            shared &= end_worded
         self.opening_worded_ = sd_worded
+        self.closing_worded_ = end_worded
         # A trial opens with its S^D, never with a consequence: an S^D is not shared praise
         # even when its words are shared by sibling skills ("do this").
         shared &= ~sd_worded
@@ -833,26 +846,38 @@ def _wording(phrase: str) -> str:
 
 
 def worded_like(
-    phrases: Sequence[str | None], marked: np.ndarray, skill_of_action: np.ndarray
+    phrases: Sequence[str | None],
+    marked: np.ndarray,
+    skill_of_action: np.ndarray,
+    *,
+    share: float = 0.0,
 ) -> np.ndarray:
-    """Per action: it is ``marked`` itself, or worded exactly (case and spacing aside) like a
-    marked action of its own skill.
+    """Per action: it is ``marked`` itself, or worded exactly (case and spacing aside) like
+    marked actions of its own skill are: at least ``share`` of that wording's uses in the
+    skill are marked (and at least one is).
 
-    With ``marked`` the trial-opening actions: a wizard words a skill's S^D from a few
-    variants, again when an error correction re-delivers it mid-trial, and a prompt or a
-    consequence never opens a trial; so an action worded like an opening of its skill is that
-    skill's S^D wherever it comes. Silent and pruned (skill ``-1``) actions count only when
-    marked themselves.
+    With ``marked`` the trial-opening actions and ``share=0``: a wizard words a skill's S^D
+    from a few variants, again when an error correction re-delivers it mid-trial, and a
+    prompt or a consequence never opens a trial; so an action worded like an opening of its
+    skill is that skill's S^D wherever it comes. With the trial-ending actions and
+    ``share=0.5``: a consequence ends its trial every time, a prompt only when the trial is
+    given up after it. Silent and pruned (skill ``-1``) actions count only when marked
+    themselves.
     """
     marked = np.asarray(marked, dtype=bool)
     out = marked.copy()
     skills = np.asarray(skill_of_action, dtype=np.int64)
-    wordings: dict[int, set[str]] = {}
-    for i in np.flatnonzero(marked & (skills >= 0)):
-        if phrases[i]:
-            wordings.setdefault(int(skills[i]), set()).add(_wording(phrases[i]))
+    uses: dict[tuple[int, str], list[int]] = {}  # (skill, wording) -> [uses, marked uses]
+    keys: list[tuple[int, str] | None] = []
     for i, (p, s) in enumerate(zip(phrases, skills.tolist(), strict=True)):
-        if p and s >= 0 and _wording(p) in wordings.get(s, ()):
+        key = (s, _wording(p)) if p and s >= 0 else None
+        keys.append(key)
+        if key is not None:
+            u = uses.setdefault(key, [0, 0])
+            u[0] += 1
+            u[1] += int(marked[i])
+    for i, key in enumerate(keys):
+        if key is not None and uses[key][1] > 0 and uses[key][1] >= share * uses[key][0]:
             out[i] = True
     return out
 

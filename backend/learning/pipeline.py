@@ -49,12 +49,14 @@ Two presets (:data:`PRESETS`); any field of :class:`LearningParams` overrides it
       variants of one behavior are not new behaviors; ``wording_roles``: DTT places each
       role in a trial (the S^D opens it and comes back in an error correction, a consequence
       ends it) and a wizard words each behavior from a few variants, so an action worded
-      exactly like an opening of its skill is the skill's one S^D behavior, clustered apart
-      from the skill's other actions (an S^D and a prompt can be worded alike, "who says
-      moo" and "the cow says moo"), and only actions worded like a trial's ending can be
-      shared praise (prompts worded alike across skills, "the answer is sad", are not); with
-      the cap at the richest trial's count (no slack), behavior accuracy on nine simulated
-      datasets 0.799 -> 0.872, and 0.845 -> 0.930 given the true skills.
+      exactly like an opening of its skill is the skill's one S^D behavior, and actions
+      worded like trial endings (in most of their uses) are consequences, clustered apart
+      from the skill's prompts (an S^D and a prompt can be worded alike, "who says moo" and
+      "the cow says moo", a reward and a prompt too, "here is your song" and "say i want the
+      song"); only consequences can be shared praise (prompts worded alike across skills,
+      "the answer is sad", are not). With the cap at the richest trial's count (no slack),
+      behavior accuracy on nine simulated datasets 0.799 -> 0.874, and 0.845 -> 0.932 given
+      the true skills; the unrepaired policy 0.720 -> 0.814 (bench_policy.py).
 """
 
 from __future__ import annotations
