@@ -344,11 +344,12 @@ def test_reweigh_by_opening_lets_the_words_separate_an_imitation_sd_from_its_pro
 
 
 def test_worded_like_marks_a_wording_that_opens_some_trial_of_the_same_skill() -> None:
-    phrases = ["Who says moo", "the cow says moo", "who  says moo", None, "who says moo", "cow"]
+    phrases = ["Who says moo?", "the cow says moo", "who  says moo", None, "who says moo", "cow"]
     opens = np.array([True, False, False, True, False, False])
     skills = np.array([0, 0, 0, 0, 1, -1])
     out = worded_like(phrases, opens, skills)
-    # Case and spacing aside; silent actions only by their own mark; never across skills.
+    # Case, punctuation and spacing aside; silent actions only by their own mark; never across
+    # skills.
     assert out.tolist() == [True, False, True, True, False, False]
     # A share: "cow" ends one of its two uses, "good job" both.
     ends = np.array([False, True, True, True, True])

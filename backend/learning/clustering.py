@@ -62,6 +62,7 @@ structure").
 
 from __future__ import annotations
 
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -842,7 +843,9 @@ def foreign_skill_count(
 
 
 def _wording(phrase: str) -> str:
-    return " ".join(phrase.lower().split())
+    """A phrase as a wording: case, punctuation and spacing aside (speech-to-text and typing
+    differ in exactly those)."""
+    return " ".join(re.sub(r"[^\w\s]", "", phrase.lower()).split())
 
 
 def worded_like(
@@ -852,9 +855,9 @@ def worded_like(
     *,
     share: float = 0.0,
 ) -> np.ndarray:
-    """Per action: it is ``marked`` itself, or worded exactly (case and spacing aside) like
-    marked actions of its own skill are: at least ``share`` of that wording's uses in the
-    skill are marked (and at least one is).
+    """Per action: it is ``marked`` itself, or worded exactly (case, punctuation and spacing
+    aside) like marked actions of its own skill are: at least ``share`` of that wording's uses
+    in the skill are marked (and at least one is).
 
     With ``marked`` the trial-opening actions and ``share=0``: a wizard words a skill's S^D
     from a few variants, again when an error correction re-delivers it mid-trial, and a
