@@ -157,6 +157,25 @@ def small_dataset() -> list:
     return simulate_dataset(n_participants=2, n_sessions=2, random_state=3)
 
 
+def assert_refits(res, preset: str) -> None:
+    """What clustering was given is kept, so it can be re-fitted without D_a
+    (clustering_sweep.py): the refit gives the stored behaviors."""
+    m = res.model
+    assert res.distance_parts is not None and res.trial_of_action is not None
+    if m.params["learning"]["combine"] == "sum":
+        assert np.allclose(res.distance_parts[0] + res.distance_parts[1], res.distances)
+    assert len(res.trial_of_action) == len(m.actions)
+    refit = LearningParams(preset=preset).clustering()
+    refit.fit(
+        res.distances,
+        res.trial_of_action,
+        modality_terms=res.distance_parts,
+        phrases=[a.phrase for a in m.actions],
+    )
+    refit_behaviors = np.where(refit.behavior_of_action_ >= 0, refit.behavior_of_action_, PRUNED)
+    assert np.array_equal(refit_behaviors, m.behavior_of_action)
+
+
 def test_learn_default_and_paper_presets_on_simulated_sessions(small_dataset, embedder) -> None:
     trials = [t for d in small_dataset for t in trial_recordings(d)]
     seen: list[tuple[str, float]] = []
@@ -172,22 +191,7 @@ def test_learn_default_and_paper_presets_on_simulated_sessions(small_dataset, em
         assert len(m.actions) > len(trials)
         assert set(res.timing_s) >= {"embed", "distances", "clustering", "total"}
         assert np.isfinite(res.distances).all()
-        # What clustering was given, so it can be re-fitted without D_a (clustering_sweep.py).
-        assert res.distance_parts is not None and res.trial_of_action is not None
-        if res.model.params["learning"]["combine"] == "sum":
-            assert np.allclose(res.distance_parts[0] + res.distance_parts[1], res.distances)
-        assert len(res.trial_of_action) == len(m.actions)
-        refit = LearningParams(preset=preset).clustering()
-        refit.fit(
-            res.distances,
-            res.trial_of_action,
-            modality_terms=res.distance_parts,
-            phrases=[a.phrase for a in m.actions],
-        )
-        refit_behaviors = np.where(
-            refit.behavior_of_action_ >= 0, refit.behavior_of_action_, PRUNED
-        )
-        assert np.array_equal(refit_behaviors, m.behavior_of_action)
+        assert_refits(res, preset)
         assert json.loads(json.dumps(m.params))["learning"]["preset"] == preset
         assert m.params["sessions"] == sorted({t.session_id for t in trials})
         assert set(m.trial_skill) == {t.key for t in trials}
@@ -267,22 +271,7 @@ def test_bad_input_completes_with_warnings_and_no_nan(embedder) -> None:
         m = res.model
         assert m.trial_skill[("S-test", 4)] == PRUNED
         assert np.isfinite(res.distances).all()
-        # What clustering was given, so it can be re-fitted without D_a (clustering_sweep.py).
-        assert res.distance_parts is not None and res.trial_of_action is not None
-        if res.model.params["learning"]["combine"] == "sum":
-            assert np.allclose(res.distance_parts[0] + res.distance_parts[1], res.distances)
-        assert len(res.trial_of_action) == len(m.actions)
-        refit = LearningParams(preset=preset).clustering()
-        refit.fit(
-            res.distances,
-            res.trial_of_action,
-            modality_terms=res.distance_parts,
-            phrases=[a.phrase for a in m.actions],
-        )
-        refit_behaviors = np.where(
-            refit.behavior_of_action_ >= 0, refit.behavior_of_action_, PRUNED
-        )
-        assert np.array_equal(refit_behaviors, m.behavior_of_action)
+        assert_refits(res, preset)
         assert all(np.isfinite(a.joints).all() for a in m.actions)
         assert "NaN" not in json.dumps(m.params)
     empty = learn_behavior_model([quiet], embedder=embedder)
