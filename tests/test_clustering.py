@@ -345,8 +345,10 @@ def test_worded_like_marks_a_wording_that_opens_some_trial_of_the_same_skill() -
     phrases = ["cow", "cow", "good job", "good job", "yay"]
     majority = worded_like(phrases, ends, np.zeros(5, dtype=np.int64), share=0.5)
     assert majority.tolist() == [True, True, True, True, True]
+    # A worded action is judged by its wording: the "cow" that ended a trial (given up after
+    # that prompt) is not a consequence when most uses of "cow" do not end one.
     strict = worded_like(phrases, ends, np.zeros(5, dtype=np.int64), share=0.75)
-    assert strict.tolist() == [False, True, True, True, True]
+    assert strict.tolist() == [False, False, True, True, True]
 
 
 def test_wording_roles_keep_an_error_correction_sd_apart_from_a_prompt_worded_alike() -> None:

@@ -855,17 +855,16 @@ def worded_like(
     *,
     share: float = 0.0,
 ) -> np.ndarray:
-    """Per action: it is ``marked`` itself, or worded exactly (case, punctuation and spacing
-    aside) like marked actions of its own skill are: at least ``share`` of that wording's uses
-    in the skill are marked (and at least one is).
+    """Per action: worded exactly (case, punctuation and spacing aside) like marked actions of
+    its own skill are: at least ``share`` of that wording's uses in the skill are marked (and at
+    least one is); an action without a phrase, or outside any skill, only when it is marked.
 
     With ``marked`` the trial-opening actions and ``share=0``: a wizard words a skill's S^D
     from a few variants, again when an error correction re-delivers it mid-trial, and a
     prompt or a consequence never opens a trial; so an action worded like an opening of its
     skill is that skill's S^D wherever it comes. With the trial-ending actions and
     ``share=0.5``: a consequence ends its trial every time, a prompt only when the trial is
-    given up after it. Silent and pruned (skill ``-1``) actions count only when marked
-    themselves.
+    given up after it.
     """
     marked = np.asarray(marked, dtype=bool)
     out = marked.copy()
@@ -880,8 +879,8 @@ def worded_like(
             u[0] += 1
             u[1] += int(marked[i])
     for i, key in enumerate(keys):
-        if key is not None and uses[key][1] > 0 and uses[key][1] >= share * uses[key][0]:
-            out[i] = True
+        if key is not None:  # a worded action is judged by its wording's uses
+            out[i] = uses[key][1] > 0 and uses[key][1] >= share * uses[key][0]
     return out
 
 
