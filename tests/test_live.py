@@ -7,6 +7,7 @@ from __future__ import annotations
 import time
 import uuid
 from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from typing import Any
 
 import pytest
@@ -657,6 +658,24 @@ def _skill_id(live: dict[str, Any], name: str) -> int:
     return next(s["id"] for s in live["model"]["skills"] if s["name"] == name)
 
 
+@contextmanager
+def _response_window(
+    c: TestClient, *, skill: str = "wh_cow", **body: Any
+) -> Iterator[tuple[dict[str, Any], Any, Any]]:
+    """A live session with P08 and no simulated participant (the test speaks for the child),
+    its console and participant sockets open, and a trial of ``skill`` in its response window:
+    yields (the session, the console socket, the participant socket)."""
+    live = start(c, participant="P08", simulated_participant=None, response_window_s=10.0, **body)
+    lid = live["id"]
+    with (
+        c.websocket_connect(f"/api/v1/live/{lid}/console") as ws,
+        c.websocket_connect(f"/api/v1/live/{lid}/stream/participant") as child,
+    ):
+        ws.receive_json()
+        _open_window(c, lid, ws, _skill_id(live, skill))
+        yield live, ws, child
+
+
 def _stored_phrases(store: Settings, suggestion_id: str) -> list[str]:
     from backend.db.models import SuggestionRecord
 
@@ -686,15 +705,8 @@ def test_a_phrase_yields_a_provisional_suggestion_at_once(
 
     logic_only(store)
     c = app_client
-    live = start(c, participant="P08", simulated_participant=None, response_window_s=10.0)
-    lid, model_id = live["id"], live["model_id"]
-    with (
-        c.websocket_connect(f"/api/v1/live/{lid}/console") as ws,
-        c.websocket_connect(f"/api/v1/live/{lid}/stream/participant") as child,
-    ):
-        ws.receive_json()
-        _open_window(c, lid, ws, _skill_id(live, "wh_cow"))
-
+    with _response_window(c) as (live, ws, child):
+        lid, model_id = live["id"], live["model_id"]
         t0 = time.perf_counter()
         child.send_json({"type": "phrase", "text": "moo"})
         first = ws_wait(ws, lambda m: m["type"] == "state" and m["state"]["pending"] is not None)
@@ -770,14 +782,8 @@ def test_a_provisional_suggestion_can_be_decided_before_it_is_final(
 ) -> None:
     logic_only(store)
     c = app_client
-    live = start(c, participant="P08", simulated_participant=None, response_window_s=10.0)
-    lid, model_id = live["id"], live["model_id"]
-    with (
-        c.websocket_connect(f"/api/v1/live/{lid}/console") as ws,
-        c.websocket_connect(f"/api/v1/live/{lid}/stream/participant") as child,
-    ):
-        ws.receive_json()
-        _open_window(c, lid, ws, _skill_id(live, "wh_cow"))
+    with _response_window(c) as (live, ws, child):
+        lid, model_id = live["id"], live["model_id"]
         child.send_json({"type": "phrase", "text": "cow"})
         st = ws_wait(ws, lambda m: m["type"] == "state" and m["state"]["pending"] is not None)
         p = st["state"]["pending"]
@@ -798,17 +804,9 @@ def test_auto_accept_never_takes_a_provisional_suggestion(
 
     logic_only(store)
     c = app_client
-    live = start(
-        c, participant="P08", simulated_participant=None, response_window_s=10.0, auto_accept_s=0.5
-    )
-    lid, model_id = live["id"], live["model_id"]
     shown: list[dict[str, Any]] = []
-    with (
-        c.websocket_connect(f"/api/v1/live/{lid}/console") as ws,
-        c.websocket_connect(f"/api/v1/live/{lid}/stream/participant") as child,
-    ):
-        ws.receive_json()
-        _open_window(c, lid, ws, _skill_id(live, "wh_cow"))
+    with _response_window(c, auto_accept_s=0.5) as (live, ws, child):
+        lid, model_id = live["id"], live["model_id"]
         # The participant keeps talking for 4 x the auto-accept delay: each phrase gives a
         # certain suggestion, none of them final, so none is taken.
         talk_until = time.monotonic() + 2.0
