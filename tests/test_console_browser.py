@@ -69,21 +69,28 @@ def _decided(page: Any, n: int) -> None:
     page.wait_for_function(f"window.tlfdConsole.state.decisions.length >= {n}", timeout=10_000)
 
 
+def _signed_in_console(p: Any, base: str) -> tuple[Any, Any, list[str]]:
+    """Chromium on the console page, signed in as the wizard, its skills loaded: (browser,
+    page, the page's uncaught errors as they happen)."""
+    browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+    page = browser.new_page(viewport={"width": 1280, "height": 800})
+    errors: list[str] = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    page.goto(f"{base}/login?next=/console")
+    page.fill("#login-user", "wendy")
+    page.fill("#login-password", "password-wendy")
+    page.keyboard.press("Enter")
+    page.wait_for_selector("#cs-skills input")  # the model's skills have loaded
+    return browser, page, errors
+
+
 def test_console_session_keyboard_only(server: dict[str, Any]) -> None:
     from playwright.sync_api import TimeoutError as PlaywrightTimeout
     from playwright.sync_api import sync_playwright
 
     base, api = server["base"], server["api"]
     with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
-        page = browser.new_page(viewport={"width": 1280, "height": 800})
-        errors: list[str] = []
-        page.on("pageerror", lambda e: errors.append(str(e)))
-        page.goto(f"{base}/login?next=/console")
-        page.fill("#login-user", "wendy")
-        page.fill("#login-password", "password-wendy")
-        page.keyboard.press("Enter")
-        page.wait_for_selector("#cs-skills input")  # the model's skills have loaded
+        browser, page, errors = _signed_in_console(p, base)
 
         # choose participant, model, today's skills; a simulated participant; start
         page.fill("#cs-participant", "P01")
@@ -187,15 +194,7 @@ def test_console_marks_a_provisional_suggestion(server: dict[str, Any]) -> None:
     lid = live["id"]
     cow = next(s["id"] for s in live["model"]["skills"] if s["name"] == "wh_cow")
     with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
-        page = browser.new_page(viewport={"width": 1280, "height": 800})
-        errors: list[str] = []
-        page.on("pageerror", lambda e: errors.append(str(e)))
-        page.goto(f"{base}/login?next=/console")
-        page.fill("#login-user", "wendy")
-        page.fill("#login-password", "password-wendy")
-        page.keyboard.press("Enter")
-        page.wait_for_selector("#cs-skills input")
+        browser, page, errors = _signed_in_console(p, base)
         page.goto(f"{base}/console?live={lid}")
         page.wait_for_selector(".conn.open")
         r = api.post(
