@@ -755,7 +755,7 @@ class LiveRuntime:
                 why = _version_usable(db, self.version_id)  # type: ignore[arg-type]
                 if why:
                     raise LiveInputError(why)
-                out = policy_service.suggest(
+                out, _ = policy_service.suggest(
                     db,
                     self.hub.policies,
                     self.version_id,  # type: ignore[arg-type]

@@ -261,33 +261,11 @@ def suggest(
     child: dict[str, Any],
     actor: str,
     live_session_id: int | None = None,
-) -> dict[str, Any]:
-    """Ask the policy for the next behavior and store the suggestion with its evidence."""
-    return suggest_encoded(
-        db,
-        registry,
-        version_id,
-        skill=skill,
-        history=history,
-        child=child,
-        actor=actor,
-        live_session_id=live_session_id,
-    )[0]
-
-
-def suggest_encoded(
-    db: Session,
-    registry: PolicyRegistry,
-    version_id: int,
-    *,
-    skill: int,
-    history: list[int],
-    child: dict[str, Any],
-    actor: str,
-    live_session_id: int | None = None,
 ) -> tuple[dict[str, Any], bytes]:
-    """:func:`suggest`, also giving the suggestion as JSON: the stored payload's exact text,
-    which the HTTP route sends as its body (encoded once, not again by the web framework)."""
+    """Ask the policy for the next behavior and store the suggestion with its evidence.
+
+    Returns the suggestion and its JSON: the stored payload's exact text, which the HTTP route
+    sends as its body (encoded once, not again by the web framework)."""
     # Only the status column: the whole row (tens of kB of JSON) is read once, at fit time.
     status = db.execute(_VERSION_STATUS, {"version_id": version_id}).scalar()
     if status is None:

@@ -133,7 +133,7 @@ async def suggest(
 
     def run() -> bytes:
         with session_scope(settings) as db:  # commits the stored suggestion, or rolls back
-            return service.suggest_encoded(
+            return service.suggest(
                 db,
                 registry,
                 model_id,
