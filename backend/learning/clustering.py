@@ -643,11 +643,13 @@ class TwoStageClustering:
         n = len(d)
         k_trials = int(trial_of_action.max(initial=-1)) + 1
         trials = [np.flatnonzero(trial_of_action == k) for k in range(k_trials)]
-        # DTT: a trial opens with its S^D; every level below uses which actions open one.
+        # DTT: a trial opens with its S^D and ends with its consequence; the levels below use both.
         opens = np.zeros(n, dtype=bool)
+        closes = np.zeros(n, dtype=bool)
         for idx in trials:
             if len(idx):
                 opens[int(idx.min())] = True
+                closes[int(idx.max())] = True
 
         # Stage 1: behaviors per trial.
         tau = self._stage1_threshold(d, trials)
@@ -774,10 +776,6 @@ class TwoStageClustering:
         end_worded = np.zeros(n, dtype=bool)
         if self.wording_roles and phrases is not None:
             sd_worded = worded_like(phrases, opens, skill_of_action)
-            closes = np.zeros(n, dtype=bool)
-            for idx in trials:
-                if len(idx):
-                    closes[int(idx.max())] = True
             # A consequence ends its trial every time; a prompt only when the trial is given up.
             end_worded = worded_like(phrases, closes, skill_of_action, share=0.5) & ~sd_worded
             # Shared praise is a consequence: a prompt worded alike across skills ("the
