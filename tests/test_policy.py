@@ -310,11 +310,14 @@ def test_response_step_shows_the_pooled_evidence() -> None:
         {"entry_id", "session_id", "role", "distance"} <= set(x) for x in response["examples"]
     )
     assert all("role" in n["joint_summary"] for n in doc["neighbors"])
-    # After a consequence the trial ends: no response to judge.
+    # After a consequence the demonstrations (of every skill) say the trial ends.
     after_praise = next(
         e for e in policy.table(skill) if rm.roles[skill].get(e.history[-1]) == "consequence"
     )
-    assert policy.suggest(_state_of(after_praise)).response is None
+    s = policy.suggest(_state_of(after_praise))
+    assert s.response is not None and s.response["after"] == "consequence"
+    assert max(s.response["roles"], key=s.response["roles"].get) == "End"
+    assert s.behavior == END
     # The paper's policy is literal: no pooled role.
     paper = _policy("paper")
     assert paper.suggest(_state_of(paper.table(skill)[0])).response is None

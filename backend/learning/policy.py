@@ -1354,9 +1354,13 @@ _ROLE_INDEX = {r: i for i, r in enumerate(ROLES)}
 _ROLE_K = 7  # pooled neighbors that vote on the role
 _ROLE_WEIGHT = 3.0  # D_a units: as much as the largest history penalty, so the role decides
 _CONTEXT_WEIGHT = 2.0  # a pooled example after another role (or count) is this much farther
+_QUIET_S = 3.0
+"""Seconds without movement after which a child has not answered (the short end of DTT's
+3-5 s response window): a wizard praises a right gesture while it is made, corrects a wrong
+one right after it, and prompts only once the window has passed in stillness."""
 _ROLE_FEATURES = {
     "motion": ("spoke", "moved", "rewarded_gesture_in_child", "child_gesture_in_rewarded",
-               "modelled_gesture_in_child"),
+               "modelled_gesture_in_child", "still_for"),
     "verbal": ("spoke", "rewarded_answer_match", "wrong_answer_match", "behavior_phrase_match"),
 }  # fmt: skip
 
@@ -1397,15 +1401,19 @@ class _RoleModel:
     a right answer from a wrong one and from none. The child's response is measured relative to
     what its own skill asks, so the measure means the same in every skill:
 
-    * answered by moving: did the child speak, how far the hands went, and how near the child's
+    * answered by moving: did the child speak, how far the hands went, how near the child's
       motion comes to the correct answers demonstrated in the skill (children whose response the
-      wizard rewarded) and to the robot's own modelled gestures (subsequence DTW, body-relative);
+      wizard rewarded) and to the robot's own modelled gestures (subsequence DTW, body-relative),
+      and how long the hands have been still (a wrong gesture is corrected right after it, a
+      missing answer only once the response window has passed);
     * answered in words: did the child speak, how near in meaning to the skill's rewarded answers,
       to its wrong answers (answered by the S^D again), and to the skill's prompt and consequence
       phrases (the prompt says the answer, praise repeats it).
 
     The context is the history's protocol role (the last behavior's role, how often it was
-    repeated, how many prompts were given: the DQN paper's p_t). A pooled weighted KNN maps
+    repeated, how many prompts were given: the DQN paper's p_t). After a consequence the same
+    pooled vote says what the demonstrations did next (the trial ended), so one skill's sparse
+    table cannot make a nearer state of another history win there. A pooled weighted KNN maps
     (features, context) to role probabilities; demonstrations are scored with their own
     participant left out, as a new participant would be.
     """
@@ -1430,8 +1438,8 @@ class _RoleModel:
             self.roles[s] = behavior_roles(table.entries, _opener(model, s))
             cor, cor_p, wrong_p = [], [], []
             for e in table.entries:
-                if self.context_role(s, e.history) is None:
-                    continue
+                if self.context_role(s, e.history) not in ("opener", "prompt"):
+                    continue  # the child's answers are those to the S^D and prompts
                 role = self.roles[s].get(e.behavior, "prompt")
                 g = group(e)
                 if role == "consequence":
@@ -1464,7 +1472,7 @@ class _RoleModel:
         self._packed = {
             k: (
                 np.stack([x.features for x in ex]) if ex else np.zeros((0, 1)),
-                np.stack([x.context for x in ex]) if ex else np.zeros((0, 3)),
+                np.stack([x.context for x in ex]) if ex else np.zeros((0, 4)),
                 np.array([_ROLE_INDEX[x.role] for x in ex], dtype=np.int64),
                 [x.group for x in ex],
             )
@@ -1477,9 +1485,10 @@ class _RoleModel:
     # -- what the history says
 
     def context_role(self, skill: int, history: tuple[int, ...]) -> str | None:
-        """The last behavior's role when it asks the child for a response (opener, prompt)."""
+        """The last behavior's role when the protocol decides what follows: after the S^D or a
+        prompt the child's response does; after a consequence, the trial (almost always) ends."""
         role = self.roles.get(skill, {}).get(history[-1])
-        return role if role in ("opener", "prompt") else None
+        return role if role in ("opener", "prompt", "consequence") else None
 
     def context(self, skill: int, history: tuple[int, ...]) -> np.ndarray:
         roles = self.roles[skill]
@@ -1488,6 +1497,7 @@ class _RoleModel:
         return np.array(
             [
                 float(roles.get(last) == "prompt"),
+                float(roles.get(last) == "consequence"),
                 float(min(history.count(last), 3)) / 3.0,
                 float(min(n_prompts, 4)) / 4.0,
             ]
@@ -1514,7 +1524,7 @@ class _RoleModel:
             to_model = max(
                 (_gesture_similarity(t, rel) for t in self._modelled.get(skill, [])), default=0.0
             )
-            return np.array([spoke, moved, to_cor, from_cor, to_model])
+            return np.array([spoke, moved, to_cor, from_cor, to_model, _still_share(rel)])
         f = np.zeros(4)
         f[0] = spoke
         if child.phrases:
@@ -1577,6 +1587,14 @@ class _RoleModel:
         return np.array(
             [1.0 - probs[_ROLE_INDEX[roles.get(e.behavior, "prompt")]] for e in entries]
         )
+
+
+def _still_share(rel: np.ndarray) -> float:
+    """How long the hands have been still at the window's end (since the last frame a hand was
+    away from rest, or the whole window), as a share of :data:`_QUIET_S` (capped at 1)."""
+    active = np.flatnonzero(_hand_travel(rel) > _ACTIVE_FOREARMS)
+    still = len(rel) - 1 - int(active[-1]) if len(active) else len(rel)
+    return min(still / _GESTURE_HZ / _QUIET_S, 1.0)
 
 
 def _active_part(rel: np.ndarray) -> np.ndarray | None:
