@@ -7,7 +7,8 @@ metrics (backend.learning.metrics.score_clustering) on simulated sessions of the
 size (4 participants x 4 sessions x 9 trials = 144 trials) for several seeds and two
 differently configured simulations (NAO-scale robot motion; a wizard with other wording; two
 wizards with mixed wording), plus two held-out datasets (seed 7; seed 11 with two wizards)
-that were not looked at while the default preset was designed, averaged apart.
+that were not looked at while the default preset was first designed, and seven fresh ones
+(``FRESH``) that no setting was chosen on, each group averaged apart.
 """
 
 from __future__ import annotations
@@ -33,6 +34,9 @@ from backend.learning.pipeline import LearningParams, learn_behavior_model
 from backend.learning.recordings import trial_recordings
 from backend.simulation import SimulationConfig, simulate_dataset
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import clustering_sweep  # its FRESH datasets
+
 MSR = Path(__file__).resolve().parents[2] / "shared" / "data" / "msr-action3d-arm-gestures.json"
 
 
@@ -49,6 +53,12 @@ def _row(name: str, s: dict, t: float) -> str:
     )
 
 
+FRESH: list[tuple[str, int, SimulationConfig | None]] = [
+    (f"fresh: {name}", seed, cfg) for name, (seed, cfg) in clustering_sweep.FRESH.items()
+]
+"""Datasets no default setting was chosen on (``clustering_sweep.py --datasets fresh``)."""
+
+
 def quality(embedder: PhraseEmbedder, seeds: list[int]) -> None:
     print("== quality: spec metrics, default vs paper preset (144 trials each)")
     configs = [(f"seed {s}", s, None) for s in seeds]
@@ -63,6 +73,10 @@ def quality(embedder: PhraseEmbedder, seeds: list[int]) -> None:
         ("held out: seed 7", 7, None),
         ("held out: seed 11, 2 wizards, mixed", 11, SimulationConfig(wording="mixed", n_wizards=2)),
     ]
+    n_held = len(configs)
+    # Fresh: first simulated after the last change to the default preset (the two held-out
+    # datasets above had been used in clustering sweeps by then), so no setting saw them.
+    configs += FRESH
     means: dict[str, list[tuple[float, float, float]]] = {"default": [], "paper": []}
     for name, seed, cfg in configs:
         demos = simulate_dataset(random_state=seed, config=cfg)
@@ -79,7 +93,8 @@ def quality(embedder: PhraseEmbedder, seeds: list[int]) -> None:
     for preset, rows in means.items():
         for label, a in (
             (f"{n_main} datasets", np.array(rows[:n_main])),
-            ("2 held-out datasets", np.array(rows[n_main:])),
+            ("2 held-out datasets", np.array(rows[n_main:n_held])),
+            (f"{len(FRESH)} fresh datasets", np.array(rows[n_held:])),
         ):
             print(
                 f"mean over {label} [{preset}]: segF1 {a[:, 0].mean():.3f}  skills acc {a[:, 1].mean():.3f}  behaviors acc {a[:, 2].mean():.3f}"

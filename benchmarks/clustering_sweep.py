@@ -56,6 +56,19 @@ DATASETS: dict[str, tuple[int, SimulationConfig | None]] = {
     "h11": (11, SimulationConfig(wording="mixed", n_wizards=2)),
 }
 """The datasets of ``bench_learning.py``'s quality section (h7, h11: its held-out pair)."""
+FRESH: dict[str, tuple[int, SimulationConfig | None]] = {
+    "s4": (4, None),
+    "s5": (5, None),
+    "s6": (6, None),
+    "s8": (8, None),
+    "m9": (9, SimulationConfig(wording="mixed", n_wizards=2)),
+    "a13": (13, SimulationConfig(wording="alternative")),
+    "n14": (14, SimulationConfig(robot_scale=True)),
+}
+"""``bench_learning.FRESH``: no default setting was chosen on these; check an idea here last
+(``--datasets fresh``), after it has won on the others."""
+DATASETS |= FRESH
+GROUPS = {"main": [n for n in DATASETS if n not in FRESH], "fresh": list(FRESH)}
 
 CLUSTERING_FIELDS = frozenset(inspect.signature(TwoStageClustering).parameters) & frozenset(
     f.name for f in dataclasses.fields(LearningParams)
@@ -155,14 +168,19 @@ def score(data: dict, overrides: dict, *, oracle_skills: bool) -> tuple[float, f
 
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--datasets", default=",".join(DATASETS), help="comma-separated names")
+    ap.add_argument(
+        "--datasets",
+        default="main",
+        help="comma-separated names, or a group: main (the 9 of bench_learning), fresh, all",
+    )
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", dest="overrides")
     ap.add_argument("--oracle-skills", action="store_true", help="annotated skills for stage 3")
     ap.add_argument("--cache", type=Path, default=ROOT / ".cache" / "clustering-sweep")
     ap.add_argument("--rebuild", action="store_true", help="recompute the cached D_a")
     args = ap.parse_args(argv)
     overrides = parse_overrides(args.overrides)
-    names = [n for n in args.datasets.split(",") if n]
+    groups = GROUPS | {"all": list(DATASETS)}
+    names = [m for n in args.datasets.split(",") if n for m in groups.get(n, [n])]
     unknown = [n for n in names if n not in DATASETS]
     if unknown:
         raise SystemExit(f"unknown datasets {unknown}; known: {', '.join(DATASETS)}")
