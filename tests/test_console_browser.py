@@ -113,6 +113,14 @@ def test_console_session_keyboard_only(server: dict[str, Any]) -> None:
         assert page.locator("#cs-evidence .neighbor").count() >= 1
         assert page.locator("#cs-evidence .neighbor").first.inner_text().count("Wizard then") == 1
         assert st["pending"]["behavior_name"] in card.inner_text()
+        # after the S^D, how the pooled vote read the participant's response, in words
+        reading = st["pending"]["response"]
+        assert reading is not None and reading["after"] == "opener"
+        top = max(reading["roles"], key=reading["roles"].get)
+        words = {"consequence": "a right answer", "opener": "a wrong answer", "prompt": "no answer"}
+        shown = page.locator("#cs-reading").inner_text()
+        assert "Response read as" in shown and words[top] in shown, shown
+        assert f"{len(reading['examples'])} demonstrations of" in shown, shown
 
         # accept with Enter
         page.keyboard.press("Enter")

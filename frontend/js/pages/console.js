@@ -12,6 +12,35 @@ import { SkeletonView } from "../console/skeleton.js";
 
 const REWARDS = [["game", "G"], ["video", "V"], ["song", "S"]];
 const MATCH = { full: "full history", softened: "softened history", none: "no matching history" };
+// What each protocol role means for the participant's response (backend ROLES).
+const READ_AS = {
+  consequence: "a right answer",
+  opener: "a wrong answer",
+  prompt: "no answer",
+  End: "time to stop",
+};
+const QUIET_S = 3; // backend _QUIET_S: still_for is a share of it
+
+// The pooled vote on the participant's response, in words: what it was read as, how sure,
+// and the measurements it rests on (so a wizard can see why, not only what).
+function responseReading(r) {
+  if (!r) return null;
+  const ranked = Object.entries(r.roles).sort((a, b) => b[1] - a[1]);
+  const f = r.features || {};
+  const seen = [f.spoke ? "spoke" : "silent"];
+  if (f.moved !== undefined) seen.push(f.moved > 0.25 ? "hands moved" : "hands at rest");
+  if (f.still_for !== undefined) seen.push(`still ${(f.still_for * QUIET_S).toFixed(1)}${f.still_for >= 1 ? "+" : ""} s`);
+  const gesture = Math.max(f.rewarded_gesture_in_child ?? -1, f.child_gesture_in_rewarded ?? -1);
+  if (gesture >= 0) seen.push(`gesture ${(100 * gesture).toFixed(0)}% like a rewarded one`);
+  if (f.rewarded_answer_match !== undefined && f.spoke) {
+    seen.push(`words ${(100 * f.rewarded_answer_match).toFixed(0)}% like a rewarded answer, ${(100 * (f.wrong_answer_match ?? 0)).toFixed(0)}% like a wrong one`);
+  }
+  const skills = new Set((r.examples || []).map((x) => x.skill)).size;
+  return h("p", { class: "reading", id: "cs-reading" },
+    h("b", {}, r.after === "consequence" ? "After the consequence: " : "Response read as "),
+    ranked.filter(([, v]) => v >= 0.05).map(([role, v]) => `${READ_AS[role] || role} ${(100 * v).toFixed(0)}%`).join(" · "),
+    h("span", { class: "muted" }, ` — ${seen.join(", ")}; ${(r.examples || []).length} demonstrations of ${skills} skill${skills === 1 ? "" : "s"} voted`));
+}
 
 function linkStyles() {
   if (!document.querySelector('link[href="/static/console.css"]')) {
@@ -579,6 +608,7 @@ function renderSuggestion(ui, session, state, { accept, choose }) {
     h("div", { class: "dist", title: "the nearest state's distance against the certainty threshold" },
       h("span", { style: `width:${Math.min(100, (100 * (d ?? 0)) / Math.max(1e-9, 2 * (thr || 1)))}%` }),
       h("i", { style: "left:50%" })),
+    responseReading(p.response),
     ui.acceptBtn);
   clear(ui.alternatives, p.alternatives.map((a) => h("li", {},
     h("button", { type: "button", class: "alt", dataset: { rank: a.rank }, onclick: () => choose(a.behavior, "alternative", a.behavior_name) },
