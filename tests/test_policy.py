@@ -402,6 +402,24 @@ def test_gesture_features_tell_the_modelled_gesture_from_rest() -> None:
     assert _subsequence_dtw(seg, np.ascontiguousarray(np.vstack([template * 0, template]))) < 1e-6
 
 
+def test_still_for_measures_the_stillness_at_the_window_end() -> None:
+    """A child who answered and stopped 1 s ago, one still gesturing, one who never moved."""
+    from backend.learning.policy import _QUIET_S, _body_relative, _still_share
+
+    rate = 20.0
+    rest = np.tile(np.array([0.2, 0.0, -0.5, 0.2, 0.0, -0.25] * 2), (100, 1))  # 5 s
+    raised = rest.copy()
+    raised[20:80, 8] += 0.6  # the right hand up from 1 s to 4 s, then down again
+
+    def still(j: np.ndarray) -> float:
+        return _still_share(_body_relative(j, rate)) * _QUIET_S
+
+    assert still(raised) == pytest.approx(1.0, abs=0.3)  # stopped ~1 s before the end
+    assert still(raised[:70]) < 0.3  # the window ends while the hand is up
+    assert still(rest) == pytest.approx(_QUIET_S)  # never moved: capped at the quiet span
+    assert still(np.zeros((0, 12))) == pytest.approx(0.0)  # nothing tracked: no evidence
+
+
 def test_executed_actions_map_to_their_behavior(
     oracle: BehaviorModel, oracle_distance, embedder, test_demos, train_demos
 ) -> None:
