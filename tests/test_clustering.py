@@ -77,6 +77,40 @@ def test_silhouettes_along_a_tree_equal_sklearns() -> None:
         assert score(lab) == pytest.approx(silhouette_score(d, lab, metric="precomputed"))
 
 
+def test_silhouette_tolerance_takes_the_finest_cut_it_cannot_tell_apart() -> None:
+    from backend.learning.clustering import silhouette_cut
+
+    rng = np.random.default_rng(3)
+    # Two pairs of blobs: merging each pair scores 0.728, the four blobs 0.724.
+    centres = ((0, 0), (2.75, 0), (0, 6), (2.75, 6))
+    pts = np.concatenate([rng.normal(c, 0.4, size=(30, 2)) for c in centres])
+    d = np.linalg.norm(pts[:, None] - pts[None], axis=2)
+    tree = linkage_tree(d)
+    assert silhouette_cut(d, tree)[0] == 2
+    assert silhouette_cut(d, tree, tolerance_se=1.0)[0] == 4  # within one standard error
+    lab = choose_cut(d, tree, rule="silhouette", tolerance_se=1.0)
+    assert adjusted_rand_score(np.repeat([0, 1, 2, 3], 30), lab) == 1.0
+    # Clear structure is not over-split: three well-apart blobs stay three.
+    far = np.concatenate([rng.normal(c, 0.3, size=(30, 2)) for c in ((0, 0), (5, 0), (0, 5))])
+    df = np.linalg.norm(far[:, None] - far[None], axis=2)
+    assert silhouette_cut(df, linkage_tree(df), tolerance_se=1.0)[0] == 3
+
+
+def test_small_clusters_join_their_nearest() -> None:
+    from backend.learning.clustering import absorb_small_clusters
+
+    rng = np.random.default_rng(0)
+    pts = np.concatenate([rng.normal(c, 0.3, size=(12, 2)) for c in ((0, 0), (5, 0), (0, 5))])
+    pts = np.vstack([pts, [[4.6, 0.2], [4.8, -0.3]]])  # two odd items near the second blob
+    d = np.linalg.norm(pts[:, None] - pts[None], axis=2)
+    labels = np.r_[np.repeat([0, 1, 2], 12), [3, 3]]
+    out = absorb_small_clusters(labels, d, min_share=0.5)
+    assert out.max() == 2 and (out[-2:] == out[12]).all()  # joined the blob they lie by
+    assert (out[:36] == labels[:36]).all()
+    # Clusters of similar size are left alone.
+    assert (absorb_small_clusters(labels[:36], d[:36, :36], min_share=0.5) == labels[:36]).all()
+
+
 def test_multiscale_snn_and_split_by_opening() -> None:
     rng = np.random.default_rng(1)
     pts = np.concatenate([rng.normal(c, 0.05, size=(12, 2)) for c in ((0, 0), (3, 0), (0, 3))])

@@ -53,6 +53,13 @@ Refinements the default preset switches on (see :class:`TwoStageClustering`):
   stage-1 behaviors one of its trials shows, plus ``behavior_cap_slack`` (alternative
   consequences, e.g. one reward of three per trial), not to a fixed 12: tight wording
   variants no longer win the silhouette as separate behaviors.
+* ``skill_cut_tolerance``: the skill cut is the finest whose silhouette is within half a
+  standard error of the best (``silhouette_cut(tolerance_se=...)``); ``min_skill_share``: a
+  "skill" of fewer than half the median skill's trials gives its trials to their nearest
+  skills (:func:`absorb_small_clusters`). Silhouettes of 10 to 14 skills differ by less than
+  their noise on protocol data, and the costs are not symmetric: two skills merged cost a
+  whole skill's trials (and every suggestion for one of them), a split costs the trials
+  split off; a split-off fragment of a few trials is what the second rule takes back.
 * ``discriminative``: inverse-trial-frequency weights ``log(K / n_b)`` (off by default: with
   praise worded a dozen ways each wording is as rare as an S^D).
 
@@ -62,6 +69,7 @@ structure").
 
 from __future__ import annotations
 
+import math
 import re
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -114,11 +122,15 @@ def silhouette_cut(
     *,
     max_clusters: int | None = None,
     min_silhouette: float = MIN_SILHOUETTE,
+    tolerance_se: float = 0.0,
 ) -> tuple[int, float]:
     """The number of clusters (2..max) whose HAC cut has the highest mean silhouette, and that score.
 
     ``distances`` may be several matrices over the same items: the score of a cut is then the
     mean of its silhouettes on each (a cut must hold in every geometry).
+    ``tolerance_se`` > 0: the finest cut whose mean silhouette is within that many standard
+    errors (of the best cut's per-item silhouettes) of the best one, for data where a cluster
+    merged by mistake costs more than one split by mistake.
     Returns ``(1, 0.0)`` when no cut into two or more clusters reaches ``min_silhouette``
     (one cluster explains the data: splitting noise would only cost repairs).
     """
@@ -134,14 +146,27 @@ def silhouette_cut(
         np.fill_diagonal(d, 0.0)
         sym.append(d)
     scorers = [_NestedSilhouette(d) for d in sym]
+    scores: dict[int, float] = {}
+    items: dict[int, np.ndarray] = {}
     for k in range(2, hi + 1):
         lab = labels_at(tree, n, n_clusters=k)
         if len(np.unique(lab)) < 2:
             continue
-        s = float(np.mean([score(lab) for score in scorers]))
-        if s > best_s:
-            best_k, best_s = k, s
-    return (best_k, best_s) if best_s > min_silhouette else (1, 0.0)
+        per_item = np.mean([score.items(lab) for score in scorers], axis=0)
+        scores[k] = float(per_item.mean())
+        if scores[k] > best_s:
+            best_k, best_s = k, scores[k]
+            items[k] = per_item
+    if best_s <= min_silhouette:
+        return 1, 0.0
+    if tolerance_se > 0:
+        se = float(items[best_k].std()) / math.sqrt(n)
+        near = [
+            k for k, v in scores.items() if v >= best_s - tolerance_se * se and v > min_silhouette
+        ]
+        best_k = max(near)
+        best_s = scores[best_k]
+    return best_k, best_s
 
 
 class _NestedSilhouette:
@@ -158,6 +183,10 @@ class _NestedSilhouette:
         self.sums: dict[tuple[int, int], np.ndarray] = {}
 
     def __call__(self, labels: np.ndarray) -> float:
+        return float(self.items(labels).mean())
+
+    def items(self, labels: np.ndarray) -> np.ndarray:
+        """Per item, its silhouette under ``labels``."""
         n = len(labels)
         order = np.argsort(labels, kind="stable")
         bounds = np.flatnonzero(np.diff(labels[order])) + 1
@@ -185,7 +214,7 @@ class _NestedSilhouette:
         denom = np.maximum(a, b)
         with np.errstate(invalid="ignore", divide="ignore"):
             sil = np.where((own_size > 1) & (denom > 0), (b - a) / denom, 0.0)
-        return float(sil.mean())
+        return sil
 
 
 def choose_cut(
@@ -197,12 +226,13 @@ def choose_cut(
     n_clusters: int | None = None,
     max_clusters: int | None = None,
     score_distances: np.ndarray | Sequence[np.ndarray] | None = None,
+    tolerance_se: float = 0.0,
 ) -> np.ndarray:
     """Cluster labels for one dendrogram by ``rule`` (see the module docstring).
 
     ``score_distances``: the matrix the silhouette is computed on, when the tree was built on
     a transformed one (shared-neighbour distances build the tree; the silhouette of the cut is
-    judged on the original distances).
+    judged on the original distances). ``tolerance_se``: see :func:`silhouette_cut`.
     """
     n = len(distances)
     if n < 2:
@@ -218,6 +248,7 @@ def choose_cut(
             distances if score_distances is None else score_distances,
             tree,
             max_clusters=max_clusters,
+            tolerance_se=tolerance_se,
         )
         return labels_at(tree, n, n_clusters=k)
     raise ValueError(f"unknown cut rule {rule!r} (otsu, silhouette, threshold, n_clusters)")
@@ -420,6 +451,15 @@ class TwoStageClustering:
         Skill clusters with fewer trials are pruned (their actions get ``PRUNED``).
     max_behaviors_per_skill:
         Upper bound of the silhouette search in stage 3.
+    skill_cut_tolerance:
+        ``tolerance_se`` of the skill cut's silhouette search (:func:`silhouette_cut`): the
+        finest cut within that many standard errors of the best. Two skills merged cost a
+        therapist a whole skill's trials and make every suggestion for one of them wrong; a
+        skill split by mistake costs only the trials split off.
+    min_skill_share:
+        A skill holding fewer trials than this share of the median skill's is a few odd
+        trials, not a target skill a therapist taught over sessions: each of its trials joins
+        the skill it is nearest to on average (in the graph the skill tree was built on).
     wording_roles:
         Stage 3 reads roles from where each wording comes in trials (:func:`worded_like`): a
         skill's S^D-worded actions are one behavior; its consequence-worded actions and its
@@ -473,6 +513,8 @@ class TwoStageClustering:
         opening_alpha: float = 0.01,
         behavior_modality: str = "fixed",
         wording_roles: bool = False,
+        skill_cut_tolerance: float = 0.0,
+        min_skill_share: float = 0.0,
     ) -> None:
         if skill_graph not in ("none", "snn", "action_knn"):
             raise ValueError(
@@ -484,6 +526,8 @@ class TwoStageClustering:
             )
         self.behavior_modality = behavior_modality
         self.wording_roles = wording_roles
+        self.skill_cut_tolerance = skill_cut_tolerance
+        self.min_skill_share = min_skill_share
         self.opening_split = opening_split
         self.behavior_cap = behavior_cap
         self.behavior_cap_slack = behavior_cap_slack
@@ -750,7 +794,10 @@ class TwoStageClustering:
                 threshold=self.skill_threshold,
                 n_clusters=self.n_skills,
                 max_clusters=max(2, len(live) // 2),
+                tolerance_se=self.skill_cut_tolerance,
             )
+            if self.skill_cut == "silhouette" and self.min_skill_share > 0:
+                lab = absorb_small_clusters(lab, sub, min_share=self.min_skill_share)
             skill[live] = lab
         skill = _prune_and_relabel(skill, self.min_skill_trials)
         self.trial_skill_ = skill
@@ -973,6 +1020,23 @@ def reweigh_by_opening(
         if s > best_s + 1e-9:
             best_w, best_s, best = w, s, m
     return best, best_w
+
+
+def absorb_small_clusters(
+    labels: np.ndarray, distances: np.ndarray, *, min_share: float
+) -> np.ndarray:
+    """Clusters smaller than ``min_share`` x the median cluster size give up their items: each
+    joins the remaining cluster with the smallest mean distance to it. Labels ``0..k-1``."""
+    lab = np.asarray(labels, dtype=np.int64)
+    sizes = np.bincount(lab)
+    small = sizes < min_share * float(np.median(sizes))
+    if not small.any() or small.all():
+        return lab
+    kept = np.flatnonzero(~small)
+    d = 0.5 * (distances + distances.T)
+    means = np.stack([d[:, lab == c].mean(axis=1) for c in kept], axis=1)
+    out = np.where(small[lab], kept[means.argmin(axis=1)], lab)
+    return np.unique(out, return_inverse=True)[1].astype(np.int64)
 
 
 def _prune_and_relabel(labels: np.ndarray, min_size: int) -> np.ndarray:

@@ -129,6 +129,8 @@ PRESETS: dict[str, dict[str, Any]] = {
         "behavior_cap_slack": 0,
         "behavior_modality": "opening",
         "wording_roles": True,
+        "skill_cut_tolerance": 0.5,
+        "min_skill_share": 0.5,
     },
 }
 PRESETS["paper"] = {
@@ -157,6 +159,8 @@ PRESETS["paper"] = {
     "behavior_cap_slack": 0,
     "behavior_modality": "fixed",
     "wording_roles": False,
+    "skill_cut_tolerance": 0.0,
+    "min_skill_share": 0.0,
 }
 
 
@@ -215,6 +219,8 @@ class LearningParams:
     behavior_cap_slack: int | None = None
     behavior_modality: str | None = None
     wording_roles: bool | None = None
+    skill_cut_tolerance: float | None = None
+    min_skill_share: float | None = None
     random_state: int = 0
     extra: dict[str, Any] = field(default_factory=dict)
 
@@ -284,6 +290,8 @@ class LearningParams:
             behavior_cap_slack=self.behavior_cap_slack,
             behavior_modality=self.behavior_modality,
             wording_roles=self.wording_roles,
+            skill_cut_tolerance=self.skill_cut_tolerance,
+            min_skill_share=self.min_skill_share,
         )
 
 
