@@ -234,6 +234,44 @@ def test_repair_page_end_to_end(server: dict[str, Any], browser: Any, tmp_path: 
     ctx.close()
 
 
+def test_learning_a_new_version_from_the_page(server: dict[str, Any], browser: Any) -> None:
+    """A therapist who knows how many skills were taught learns a model in the browser: the
+    job's progress shows, then the new version opens; a bad count is refused before any job."""
+    api = server["api"]
+    before = {m["id"] for m in api.get(M).json()}
+    page = browser.new_page(viewport={"width": 1280, "height": 800})
+    errors: list[str] = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    _login(page, server["base"], server["small"])
+    page.click("#repair-learn summary")
+    page.fill("#learn-skills", "0")
+    page.click("#learn-start")
+    assert "whole number of at least 1" in page.text_content("#learn-status")
+    assert {m["id"] for m in api.get(M).json()} == before
+
+    page.select_option("#learn-preset", "default")
+    page.fill("#learn-skills", "3")
+    page.fill("#learn-name", "three skills, from the page")
+    page.click("#learn-start")
+    page.wait_for_function(
+        "document.getElementById('learn-status').textContent.includes('learned')",
+        timeout=120_000,
+    )
+    status = page.text_content("#learn-status")
+    new = [m for m in api.get(M).json() if m["id"] not in before]
+    assert len(new) == 1, new
+    model = new[0]
+    assert f"Model #{model['id']} learned: 3 skills" in status, status
+    assert model["name"] == "three skills, from the page" and model["n_skills"] == 3
+    assert model["params"]["n_skills"] == 3 and model["params"]["skill_cut"] == "n_clusters"
+    # the new version is the one the page now shows
+    page.wait_for_function(f"new URLSearchParams(location.search).get('model') === '{model['id']}'")
+    page.wait_for_selector("#repair-tree [data-action]")
+    assert page.locator("#repair-model").input_value() == str(model["id"])
+    assert not errors, errors
+    page.close()
+
+
 def test_first_render_of_4000_actions(server: dict[str, Any], browser: Any, tmp_path: Path) -> None:
     ctx = browser.new_context(viewport={"width": 1280, "height": 800})
     page = ctx.new_page()

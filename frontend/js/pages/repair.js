@@ -33,8 +33,30 @@ function layout() {
     detail: h("aside", { class: "detail", id: "repair-detail", "aria-label": "Selected action" }),
     audit: h("ol", { class: "audit-list" }),
     auditBox: h("details", { class: "audit", id: "repair-audit" }, h("summary", {}, "Audit trail: who changed this model, and when")),
+    learnBox: h("details", { class: "learn", id: "repair-learn" },
+      h("summary", {}, "Learn a new model from the stored sessions")),
+    learnPreset: h("select", { id: "learn-preset" },
+      h("option", { value: "default" }, "default (this project's method)"),
+      h("option", { value: "paper" }, "paper (the method as published)")),
+    learnSkills: h("input", { id: "learn-skills", type: "number", min: 1, max: 200, step: 1, placeholder: "from the data" }),
+    learnName: h("input", { id: "learn-name", type: "text", maxlength: 200, placeholder: "optional" }),
+    learnStart: h("button", { type: "button", id: "learn-start", class: "primary" }, "Learn"),
+    learnProgress: h("progress", { id: "learn-progress", max: 1, value: 0, hidden: true }),
+    learnStatus: h("span", { id: "learn-status", role: "status", "aria-live": "polite" }),
   };
   els.auditBox.append(els.audit);
+  els.learnBox.append(
+    h("p", { class: "muted" },
+      "Segments every stored session, clusters the actions into behaviors and target skills, and stores the " +
+        "result as a new model version (this one is kept). If you know how many target skills were taught, say " +
+        "so: the count is then not guessed from the data."),
+    h("div", { class: "learn-form" },
+      h("label", { for: "learn-preset" }, "Method "), els.learnPreset,
+      h("label", { for: "learn-skills" }, " Target skills taught "), els.learnSkills,
+      h("label", { for: "learn-name" }, " Name "), els.learnName,
+      els.learnStart),
+    h("div", { class: "learn-run" }, els.learnProgress, " ", els.learnStatus),
+  );
   const page = h(
     "div",
     { class: "repair" },
@@ -54,6 +76,7 @@ function layout() {
     els.stale,
     h("div", { class: "repair-main" }, els.tree, els.detail),
     els.auditBox,
+    els.learnBox,
     h(
       "p",
       { class: "keys muted" },
@@ -543,6 +566,51 @@ export async function render(root) {
     }
   }
 
+  // ------------------------------------------------------------------ learning a new version
+  // POST /api/v1/models runs as a job: its stage and progress show until the new model opens.
+  async function learn() {
+    const skills = els.learnSkills.value.trim();
+    if (skills && !(Number.isInteger(Number(skills)) && Number(skills) >= 1)) {
+      els.learnStatus.textContent = `Target skills must be a whole number of at least 1, not "${skills}".`;
+      return;
+    }
+    const body = {
+      preset: els.learnPreset.value,
+      name: els.learnName.value.trim(),
+      params: skills ? { n_skills: Number(skills) } : {},
+    };
+    els.learnStart.disabled = true;
+    els.learnProgress.hidden = false;
+    els.learnProgress.value = 0;
+    els.learnStatus.textContent = "Starting…";
+    try {
+      const job = await repairApi.learn(body);
+      for (;;) {
+        const j = await repairApi.job(job.job_id);
+        if (j.status === "failed") throw new Error(j.error || "learning failed");
+        if (j.status === "succeeded") {
+          const r = j.result;
+          els.learnProgress.value = 1;
+          els.learnStatus.textContent =
+            `Model #${r.model_id} learned: ${r.n_skills} skills, ${r.n_behaviors} behaviors, ${r.n_actions} actions` +
+            (r.timing_s && r.timing_s.total !== undefined ? ` in ${r.timing_s.total.toFixed(1)} s` : "") +
+            (r.warnings && r.warnings.length ? ` · ${r.warnings.length} warning(s): ${r.warnings[0]}` : "");
+          models = await repairApi.models();
+          await switchModel(r.model_id, { keepMessage: true });
+          break;
+        }
+        els.learnProgress.value = j.progress || 0;
+        els.learnStatus.textContent = `${j.status === "queued" ? "Queued" : j.stage || "Learning"} · ${Math.round(100 * (j.progress || 0))}%`;
+        await new Promise((r) => setTimeout(r, 400));
+      }
+    } catch (e) {
+      els.learnStatus.textContent = `Could not learn a model: ${e.message}`;
+    } finally {
+      els.learnStart.disabled = false;
+    }
+  }
+  els.learnStart.addEventListener("click", learn);
+
   // ------------------------------------------------------------------ first render
   try {
     models = await repairApi.models();
@@ -551,7 +619,8 @@ export async function render(root) {
     return;
   }
   if (!models.length) {
-    els.tree.replaceChildren(h("p", {}, "No model yet: learn one first (tlfd learn, or tlfd demo)."));
+    els.tree.replaceChildren(h("p", {}, "No model yet: learn one below (or with tlfd learn)."));
+    els.learnBox.open = true;
     return;
   }
   const asked = Number(new URLSearchParams(location.search).get("model"));

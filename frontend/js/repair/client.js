@@ -22,6 +22,7 @@ export const repairApi = {
   measureImpact: (model) => api(`${M}/${model}/draft/impact`, { method: "POST" }),
   impact: (model) => api(`${M}/${model}/draft/impact`),
   job: (id) => api(`/api/v1/jobs/${id}`),
+  learn: (body) => api(M, { method: "POST", body }),
   perform: (model, action) =>
     api("/api/v1/robot/perform", { method: "POST", body: { model_id: model, action_id: action } }),
 };
