@@ -318,6 +318,13 @@ def test_response_step_shows_the_pooled_evidence() -> None:
     assert s.response is not None and s.response["after"] == "consequence"
     assert max(s.response["roles"], key=s.response["roles"].get) == "End"
     assert s.behavior == END
+    # The wizard's give-up point is read from the demonstrations (the simulator's wizard gives
+    # up after 3 corrections), and the context says when a history reaches it.
+    assert rm.give_up_prompts == 3
+    prompt = next(b for b, r in rm.roles[skill].items() if r == "prompt")
+    opener = next(b for b, r in rm.roles[skill].items() if r == "opener")
+    assert rm.context(skill, (opener, prompt, prompt))[-1] == 0.0
+    assert rm.context(skill, (opener, prompt, prompt, prompt))[-1] == 1.0
     # The paper's policy is literal: no pooled role.
     paper = _policy("paper")
     assert paper.suggest(_state_of(paper.table(skill)[0])).response is None

@@ -1411,7 +1411,9 @@ class _RoleModel:
       phrases (the prompt says the answer, praise repeats it).
 
     The context is the history's protocol role (the last behavior's role, how often it was
-    repeated, how many prompts were given: the DQN paper's p_t). After a consequence the same
+    repeated, how many prompts were given: the DQN paper's p_t; whether as many prompts were
+    given as the demonstrated trials that were given up had: the wizard's own give-up point).
+    After a consequence the same
     pooled vote says what the demonstrations did next (the trial ended), so one skill's sparse
     table cannot make a nearer state of another history win there. A pooled weighted KNN maps
     (features, context) to role probabilities; demonstrations are scored with their own
@@ -1454,6 +1456,15 @@ class _RoleModel:
             self._wrong_phrases[s] = wrong_p
             if kinds[s] == "motion":
                 self._modelled[s] = _modelled_gestures(model, s, self.roles[s])
+        # The wizard's give-up point: the prompts a trial had when it ended without a
+        # consequence (most often), pooled over skills; None if no trial was given up.
+        given_up = [
+            sum(self.roles[s].get(b) == "prompt" for b in e.history)
+            for s, table in tables.items()
+            for e in table.entries
+            if e.behavior == END and self.roles[s].get(e.history[-1]) != "consequence"
+        ]
+        self.give_up_prompts = max(set(given_up), key=given_up.count) if given_up else None
         self.examples: dict[str, list[_RoleExample]] = {"motion": [], "verbal": []}
         self._features_of: dict[str, np.ndarray] = {}
         for s, table in tables.items():
@@ -1472,7 +1483,7 @@ class _RoleModel:
         self._packed = {
             k: (
                 np.stack([x.features for x in ex]) if ex else np.zeros((0, 1)),
-                np.stack([x.context for x in ex]) if ex else np.zeros((0, 4)),
+                np.stack([x.context for x in ex]) if ex else np.zeros((0, 5)),
                 np.array([_ROLE_INDEX[x.role] for x in ex], dtype=np.int64),
                 [x.group for x in ex],
             )
@@ -1500,6 +1511,7 @@ class _RoleModel:
                 float(roles.get(last) == "consequence"),
                 float(min(history.count(last), 3)) / 3.0,
                 float(min(n_prompts, 4)) / 4.0,
+                float(self.give_up_prompts is not None and n_prompts >= self.give_up_prompts),
             ]
         )
 
