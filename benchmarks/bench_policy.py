@@ -3,8 +3,10 @@ wording, the learning curve, and suggestion latency.
 
 Held-out participants: train on three simulated participants, test on the fourth, rotate
 (4 folds), pool the decisions. "Unrepaired" is the model the pipeline learns from the training
-bundles; "repaired" is the annotated model (perfect segmentation and clusters, what a complete
-cluster repair gives). Both presets are scored on the same learned model per fold.
+bundles; "skills given" the same learning told how many target skills were taught (as a
+therapist may say on the Repair page; the count of annotated skills); "repaired" is the
+annotated model (perfect segmentation and clusters, what a complete cluster repair gives).
+Both presets are scored on the same learned model per fold.
 
     python benchmarks/bench_policy.py                 # everything (2.5-10 min on 2 cores)
     python benchmarks/bench_policy.py --quick         # 2 folds, short curve
@@ -106,7 +108,7 @@ def table_one(
     folds: Sequence[str],
     alt: Sequence[Demonstration] | None,
 ) -> dict:
-    from backend.learning.pipeline import learn_behavior_model
+    from backend.learning.pipeline import LearningParams, learn_behavior_model
 
     records: dict[str, list[dict]] = {}
     clustering: list[dict] = []
@@ -118,8 +120,17 @@ def table_one(
         t0 = time.perf_counter()
         learned = learn_behavior_model(trials, embedder=embedder)
         learn_s.append(time.perf_counter() - t0)
+        # What a therapist who enters how many target skills were taught gets (Repair page).
+        n_taught = len({t["skill"] for d in train for t in (d.annotations or {}).get("trials", [])})
+        counted = learn_behavior_model(
+            trials, params=LearningParams(n_skills=n_taught), embedder=embedder
+        )
         oracle = annotated_model(train)
-        conditions = {"unrepaired": (learned.model, learned.distance), "repaired": (oracle, None)}
+        conditions = {
+            "unrepaired": (learned.model, learned.distance),
+            "skills given": (counted.model, counted.distance),
+            "repaired": (oracle, None),
+        }
         for cond, (model, distance) in conditions.items():
             for preset in PRESETS:
                 for name, tests in (("held-out", test), ("unseen wording", alt_of(alt, held))):
@@ -302,7 +313,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         for name in ("held-out", "unseen wording"):
             cols = {
                 f"{cond} {preset}": pool(rec[f"{cond}/{preset}/{name}"])
-                for cond in ("unrepaired", "repaired")
+                for cond in ("unrepaired", "skills given", "repaired")
                 for preset in PRESETS
                 if f"{cond}/{preset}/{name}" in rec
             }

@@ -454,13 +454,13 @@ def format_table(result: dict, *, title: str | None = None) -> str:
 def format_tables_side_by_side(results: dict[str, dict]) -> str:
     """Several policy blocks (e.g. ``{"paper": ..., "default": ...}``) as one Table I."""
     names = list(results)
-    head = "Target skills  Prediction  " + "".join(f"{n[:18]:>20} {'n':>5}" for n in names)
+    head = "Target skills  Prediction  " + "".join(f"{n[:22]:>24} {'n':>5}" for n in names)
     lines = [head]
     for kind, kname in (("all", "All"), ("gestural", "Gestural"), ("verbal", "Verbal")):
         for c, cname in (("all", "All"), ("certain", "Certain"), ("uncertain", "Uncertain")):
             row = f"{kname if c == 'all' else '':<14} {cname:<11} "
             for n in names:
                 cell = results[n]["policy"][kind][c]
-                row += f"{_pct(cell):>20} {cell['n']:>5}"
+                row += f"{_pct(cell):>24} {cell['n']:>5}"
             lines.append(row)
     return "\n".join(lines)
