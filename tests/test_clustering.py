@@ -385,6 +385,32 @@ def test_worded_like_marks_a_wording_that_opens_some_trial_of_the_same_skill() -
     assert strict.tolist() == [False, False, True, True, True]
 
 
+def test_worded_like_reads_a_once_heard_wording_as_the_often_heard_one_it_misspells() -> None:
+    from backend.learning.clustering import RESPELL_SIMILARITY
+
+    phrases = [
+        "what am i feeling",  # the S^D, opening two trials
+        "what am i feeling",
+        "what the am feeling",  # heard once, mid-trial: a recognition error of the S^D
+        "i am sad",  # a prompt, heard twice
+        "i am sad",
+        "i am sat",  # heard once: the prompt misheard
+        "can you show me how i feel",  # heard once, like no other wording: left as it is
+    ]
+    opens = np.array([True, True, False, False, False, False, False])
+    skills = np.zeros(len(phrases), dtype=np.int64)
+    plain = worded_like(phrases, opens, skills)
+    assert plain.tolist() == [True, True, False, False, False, False, False]
+    respelled = worded_like(phrases, opens, skills, respell=RESPELL_SIMILARITY)
+    assert respelled.tolist() == [True, True, True, False, False, False, False]
+    # A once-heard wording that opens a trial keeps its own mark; other skills' wordings
+    # are no model.
+    other = worded_like(
+        phrases, opens, np.r_[np.ones(2), np.zeros(5)].astype(np.int64), respell=0.8
+    )
+    assert not other[2]  # its skill's often-heard wordings are prompts
+
+
 def test_wording_roles_keep_an_error_correction_sd_apart_from_a_prompt_worded_alike() -> None:
     # One skill, 8 trials: S^D ("who says moo"), in half of them an error correction (the S^D
     # again, mid-trial) and a prompt ("the cow says moo"), then praise. D_a cannot tell the

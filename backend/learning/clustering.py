@@ -53,6 +53,9 @@ Refinements the default preset switches on (see :class:`TwoStageClustering`):
   stage-1 behaviors one of its trials shows, plus ``behavior_cap_slack`` (alternative
   consequences, e.g. one reward of three per trial), not to a fixed 12: tight wording
   variants no longer win the silhouette as separate behaviors.
+* ``wording_roles`` reads a wording heard once as the often-heard wording of its skill it is
+  spelled almost like (:data:`RESPELL_SIMILARITY`): speech-to-text turns "what am i feeling"
+  into "what the am feeling" once, and that S^D re-delivered mid-trial was taken for a prompt.
 * ``skill_cut_tolerance``: the skill cut is the finest whose silhouette is within half a
   standard error of the best (``silhouette_cut(tolerance_se=...)``); ``min_skill_share``: a
   "skill" of fewer than half the median skill's trials gives its trials to their nearest
@@ -69,6 +72,7 @@ structure").
 
 from __future__ import annotations
 
+import difflib
 import math
 import re
 from collections.abc import Sequence
@@ -822,9 +826,12 @@ class TwoStageClustering:
         sd_worded = opens.copy()
         end_worded = np.zeros(n, dtype=bool)
         if self.wording_roles and phrases is not None:
-            sd_worded = worded_like(phrases, opens, skill_of_action)
+            sd_worded = worded_like(phrases, opens, skill_of_action, respell=RESPELL_SIMILARITY)
             # A consequence ends its trial every time; a prompt only when the trial is given up.
-            end_worded = worded_like(phrases, closes, skill_of_action, share=0.5) & ~sd_worded
+            end_worded = (
+                worded_like(phrases, closes, skill_of_action, share=0.5, respell=RESPELL_SIMILARITY)
+                & ~sd_worded
+            )
             # Shared praise is a consequence: a prompt worded alike across skills ("the
             # answer is sad", "the answer is cow") is not.
             shared &= end_worded
@@ -899,10 +906,16 @@ def worded_like(
     skill_of_action: np.ndarray,
     *,
     share: float = 0.0,
+    respell: float | None = None,
 ) -> np.ndarray:
     """Per action: worded exactly (case, punctuation and spacing aside) like marked actions of
     its own skill are: at least ``share`` of that wording's uses in the skill are marked (and at
     least one is); an action without a phrase, or outside any skill, only when it is marked.
+
+    With ``respell`` (e.g. :data:`RESPELL_SIMILARITY`), an unmarked action whose wording the
+    skill used only once is judged as the skill's most alike wording used more often, when
+    their spelling is at least that alike (difflib's ratio): a wording heard once is most
+    likely a recognition error of one the wizard uses ("what the am feeling").
 
     With ``marked`` the trial-opening actions and ``share=0``: a wizard words a skill's S^D
     from a few variants, again when an error correction re-delivers it mid-trial, and a
@@ -923,10 +936,26 @@ def worded_like(
             u = uses.setdefault(key, [0, 0])
             u[0] += 1
             u[1] += int(marked[i])
+
+    def judged(key: tuple[int, str]) -> bool:
+        return uses[key][1] > 0 and uses[key][1] >= share * uses[key][0]
+
     for i, key in enumerate(keys):
-        if key is not None:  # a worded action is judged by its wording's uses
-            out[i] = uses[key][1] > 0 and uses[key][1] >= share * uses[key][0]
+        if key is None:
+            continue
+        if respell is not None and uses[key][0] == 1 and not marked[i]:
+            often = [k for k, u in uses.items() if k[0] == key[0] and u[0] > 1]
+            ratios = [difflib.SequenceMatcher(None, key[1], k[1]).ratio() for k in often]
+            if ratios and max(ratios) >= respell:
+                key = often[int(np.argmax(ratios))]
+        out[i] = judged(key)  # a worded action is judged by its wording's uses
     return out
+
+
+RESPELL_SIMILARITY = 0.8
+"""Spelling alikeness (difflib's ratio) at which a wording heard once is taken for one heard
+often: "what the am feeling" / "what am i feeling" 0.83, while a prompt and its S^D share
+less ("the cow says moo" / "who says moo" 0.79)."""
 
 
 def split_by_opening(
