@@ -122,6 +122,7 @@ def build(name: str, cache: Path) -> Path:
         action_skill=np.array(skill_of),
         action_behavior=np.array(behavior_of),
         phrase=np.array([a.phrase or "" for a in result.model.actions]),
+        reward=np.array([r or "" for r in result.rewards or []]),
     )
     return path
 
@@ -141,7 +142,11 @@ def score(data: dict, overrides: dict, *, oracle_skills: bool) -> tuple[float, f
     """Skill and behavior accuracy (spec definitions) and cluster counts for one dataset."""
     clus = LearningParams(**overrides).clustering()
     parts = (data["gesture_part"], data["verbal_part"])
-    fit_data = {"modality_terms": parts, "phrases": [p or None for p in data["phrase"].tolist()]}
+    fit_data = {
+        "modality_terms": parts,
+        "phrases": [p or None for p in data["phrase"].tolist()],
+        "rewards": [r or None for r in data["reward"].tolist()] if "reward" in data else None,
+    }
     if oracle_skills:
         truth = trial_skills(data)
         keep = clustering_module._prune_and_relabel

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -26,7 +27,7 @@ from backend.learning.clustering import (
 from backend.learning.distance import ActionDistance
 from backend.learning.metrics import score_clustering
 from backend.learning.pipeline import PRESETS, LearningParams, learn_behavior_model
-from backend.learning.recordings import PRUNED, TrialRecording, trial_recordings
+from backend.learning.recordings import PRUNED, Action, TrialRecording, trial_recordings
 from tests.learning_fixtures import bump, make_trial
 
 pytest_plugins = ("tests.learning_fixtures",)
@@ -198,13 +199,14 @@ def assert_refits(res, preset: str) -> None:
     assert res.distance_parts is not None and res.trial_of_action is not None
     if m.params["learning"]["combine"] == "sum":
         assert np.allclose(res.distance_parts[0] + res.distance_parts[1], res.distances)
-    assert len(res.trial_of_action) == len(m.actions)
+    assert len(res.trial_of_action) == len(m.actions) == len(res.rewards or [])
     refit = LearningParams(preset=preset).clustering()
     refit.fit(
         res.distances,
         res.trial_of_action,
         modality_terms=res.distance_parts,
         phrases=[a.phrase for a in m.actions],
+        rewards=res.rewards,
     )
     refit_behaviors = np.where(refit.behavior_of_action_ >= 0, refit.behavior_of_action_, PRUNED)
     assert np.array_equal(refit_behaviors, m.behavior_of_action)
@@ -464,3 +466,47 @@ def test_wording_roles_keep_a_reward_apart_from_a_prompt_worded_alike() -> None:
     clus.fit(d, trial_of, phrases=[words[k] for k in kinds])
     assert clus.closing_worded_.tolist() == (kinds_arr == "reward").tolist()
     assert adjusted_rand_score(kinds, clus.behavior_of_action_) == 1.0
+
+
+def test_the_reward_button_names_each_consequence_behavior() -> None:
+    # Manding, 8 trials: S^D, then the reward the child asked for; D_a cannot tell "here is
+    # your song" from "here is your video" (one word apart), the wizard's reward button can.
+    from backend.learning.recordings import rewards_of_actions
+
+    rng = np.random.default_rng(5)
+    given = ["song", "video"] * 4
+    kinds, trial_of, phrases, rewards = [], [], [], []
+    for k, r in enumerate(given):
+        kinds += ["sd", f"reward_{r}"]
+        trial_of += [k, k]
+        phrases += ["what do you want", f"here is your {r}"]
+        rewards += [None, r]
+    sd = np.array(kinds) == "sd"
+    d = np.where(sd[:, None] == sd[None, :], 0.1, 1.0) + rng.uniform(0, 0.02, (len(kinds),) * 2)
+    d = 0.5 * (d + d.T)
+    np.fill_diagonal(d, 0.0)
+    clus = TwoStageClustering(
+        skill_cut="n_clusters", n_skills=1, min_skill_trials=1, wording_roles=True
+    )
+    clus.fit(d, trial_of, phrases=phrases, rewards=rewards)
+    assert adjusted_rand_score(kinds, clus.behavior_of_action_) == 1.0
+    # Without the button the two rewards are one behavior.
+    blind = TwoStageClustering(
+        skill_cut="n_clusters", n_skills=1, min_skill_trials=1, wording_roles=True
+    )
+    blind.fit(d, trial_of, phrases=phrases)
+    assert len(set(blind.behavior_of_action_[~sd].tolist())) == 1
+
+    # The button press goes to the action that starts just after it (or while it is pressed).
+    from backend.demonstrations.bundle import Event
+
+    trial = make_trial(duration_s=12.0, phrases=[(1.0, 2.0, "what do you want")])
+    trial = dataclasses.replace(
+        trial, events=(Event(t=6.9, type="reward", value="song", has_value=True),)
+    )
+    acts = [
+        Action("S-test", 0, 1.0, 2.0, "what do you want", np.zeros((0, 12))),
+        Action("S-test", 0, 4.0, 5.0, "say i want the song", np.zeros((0, 12))),
+        Action("S-test", 0, 7.1, 8.5, "here is your song", np.zeros((0, 12))),
+    ]
+    assert rewards_of_actions(trial, acts) == [None, None, "song"]

@@ -56,6 +56,8 @@ Refinements the default preset switches on (see :class:`TwoStageClustering`):
 * ``wording_roles`` reads a wording heard once as the often-heard wording of its skill it is
   spelled almost like (:data:`RESPELL_SIMILARITY`): speech-to-text turns "what am i feeling"
   into "what the am feeling" once, and that S^D re-delivered mid-trial was taken for a prompt.
+  With ``rewards`` (the wizard's reward button, :func:`~backend.learning.recordings.rewards_of_actions`)
+  a skill's consequences given with the same reward are one behavior, another reward another.
 * ``skill_cut_tolerance``: the skill cut is the finest whose silhouette is within half a
   standard error of the best (``silhouette_cut(tolerance_se=...)``); ``min_skill_share``: a
   "skill" of fewer than half the median skill's trials gives its trials to their nearest
@@ -642,7 +644,14 @@ class TwoStageClustering:
             lab = np.zeros(len(idx), dtype=np.int64)
             end = self.closing_worded_[idx]
             first = 1
-            for part in (np.flatnonzero(~sd & end), np.flatnonzero(~sd & ~end)):
+            consequences = np.flatnonzero(~sd & end)
+            # The wizard's reward button names what a consequence gave ("here is your song"
+            # and "here is your video" differ by one word): one behavior per reward.
+            reward = np.array([self._rewards[i] or "" for i in idx[consequences]], dtype=object)
+            for value in sorted({r for r in reward if r}):
+                lab[consequences[reward == value]] = first
+                first += 1
+            for part in (consequences[reward == ""], np.flatnonzero(~sd & ~end)):
                 if len(part) == 0:
                     continue
                 sub_lab = self._rest_behaviors(
@@ -679,14 +688,19 @@ class TwoStageClustering:
         *,
         modality_terms: tuple[np.ndarray, np.ndarray] | None = None,
         phrases: Sequence[str | None] | None = None,
+        rewards: Sequence[str | None] | None = None,
     ) -> TwoStageClustering:
         """Cluster actions given their ``(n, n)`` D_a matrix and the trial index (0..K-1) of each.
 
         ``modality_terms``: D_a's gesture and verbal parts (``alpha * gesture`` and
         ``beta * verbal``, summing to ``distances``), for ``behavior_modality="opening"``.
         ``phrases``: each action's robot phrase (``None``: silent), for ``wording_roles``.
+        ``rewards``: per action, the reward the wizard's reward button named for it (``None``:
+        none; :func:`~backend.learning.recordings.rewards_of_actions`), for ``wording_roles``:
+        a skill's consequences given with the same reward are one behavior.
         """
         d = np.asarray(distances, dtype=np.float64)
+        self._rewards = list(rewards) if rewards is not None else [None] * len(d)
         trial_of_action = np.asarray(trial_of_action, dtype=np.int64)
         n = len(d)
         k_trials = int(trial_of_action.max(initial=-1)) + 1

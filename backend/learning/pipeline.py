@@ -72,7 +72,13 @@ import numpy as np
 from backend.learning.clustering import TwoStageClustering
 from backend.learning.distance import ActionDistance
 from backend.learning.embedding import PhraseEmbedder
-from backend.learning.recordings import PRUNED, Action, BehaviorModel, TrialRecording
+from backend.learning.recordings import (
+    PRUNED,
+    Action,
+    BehaviorModel,
+    TrialRecording,
+    rewards_of_actions,
+)
 from backend.learning.segmentation import (
     SegmentationParams,
     actions_from_trace,
@@ -304,7 +310,8 @@ class LearningResult:
     ``warnings`` has one line per problematic trial, naming it. ``timing_s`` has the keys
     ``segment``, ``embed``, ``distances``, ``clustering`` and ``total`` (seconds).
     ``distances`` is D_a, ``distance_parts`` its gesture and verbal parts (they sum to it
-    when ``combine="sum"``), ``trial_of_action`` the trial index of each action: what
+    when ``combine="sum"``), ``trial_of_action`` the trial index of each action and
+    ``rewards`` the reward the wizard's button named for it: what
     :meth:`TwoStageClustering.fit` was given, so clustering can be re-run without D_a.
     """
 
@@ -316,6 +323,7 @@ class LearningResult:
     clustering: TwoStageClustering | None = None
     distance_parts: tuple[np.ndarray, np.ndarray] | None = None
     trial_of_action: np.ndarray | None = None
+    rewards: list[str | None] | None = None
 
 
 def body_frame(
@@ -372,6 +380,7 @@ def learn_behavior_model(
     calib = calibrate_sessions(trials, params=seg_params)
     actions: list[Action] = []
     trial_of_action: list[int] = []
+    rewards: list[str | None] = []
     shares: list[float] = []
     for k, trial in enumerate(trials):
         trace = trace_trial(trial, params=seg_params, calibration=calib.get(trial.session_id))
@@ -382,6 +391,7 @@ def learn_behavior_model(
             warnings.append(f"trial {trial.session_id}#{trial.trial_index}: only one action found")
         actions.extend(acts)
         trial_of_action.extend([k] * len(acts))
+        rewards.extend(rewards_of_actions(trial, acts))
         if k % 16 == 0 or k == len(trials) - 1:
             report("segment", (k + 1) / max(len(trials), 1))
     report("segment", 1.0)
@@ -434,6 +444,7 @@ def learn_behavior_model(
         np.asarray(trial_of_action, dtype=np.int64) if actions else np.zeros(0, np.int64),
         modality_terms=parts if params.combine == "sum" else None,
         phrases=[a.phrase for a in actions],
+        rewards=rewards,
     )
     report("clustering", 1.0)
     timing["clustering"] = time.perf_counter() - t0
@@ -485,6 +496,7 @@ def learn_behavior_model(
         clus,
         distance_parts=parts,
         trial_of_action=np.asarray(trial_of_action, dtype=np.int64),
+        rewards=rewards,
     )
 
 

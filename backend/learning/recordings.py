@@ -107,6 +107,27 @@ class Action:
         return (self.session_id, self.trial_index)
 
 
+REWARD_LEAD_S = 0.5
+"""How long before a robot action starts the wizard's reward button may be pressed for it."""
+REWARD_WINDOW_S = 3.0
+"""How long after the reward button the robot action that delivers the reward may start."""
+
+
+def rewards_of_actions(trial: TrialRecording, actions: list[Action]) -> list[str | None]:
+    """Per action of ``trial`` (time order), the reward the wizard's ``reward`` button named for
+    it: the first action starting from ``REWARD_LEAD_S`` before the press to
+    ``REWARD_WINDOW_S`` after it delivers that reward (None for the other actions)."""
+    out: list[str | None] = [None] * len(actions)
+    for e in trial.events:
+        if e.type != "reward" or not e.has_value or e.value is None:
+            continue
+        for i, a in enumerate(actions):
+            if e.t - REWARD_LEAD_S <= a.start_s <= e.t + REWARD_WINDOW_S:
+                out[i] = str(e.value)
+                break
+    return out
+
+
 PRUNED = -1  # label of an action that clustering dropped (a tiny skill cluster) or a repair deleted
 
 
