@@ -153,7 +153,7 @@ def silhouette_cut(
         sym.append(d)
     scorers = [_NestedSilhouette(d) for d in sym]
     scores: dict[int, float] = {}
-    items: dict[int, np.ndarray] = {}
+    best_items = np.zeros(n)  # per-item silhouettes of the best cut (its standard error)
     for k in range(2, hi + 1):
         lab = labels_at(tree, n, n_clusters=k)
         if len(np.unique(lab)) < 2:
@@ -161,12 +161,11 @@ def silhouette_cut(
         per_item = np.mean([score.items(lab) for score in scorers], axis=0)
         scores[k] = float(per_item.mean())
         if scores[k] > best_s:
-            best_k, best_s = k, scores[k]
-            items[k] = per_item
+            best_k, best_s, best_items = k, scores[k], per_item
     if best_s <= min_silhouette:
         return 1, 0.0
     if tolerance_se > 0:
-        se = float(items[best_k].std()) / math.sqrt(n)
+        se = float(best_items.std()) / math.sqrt(n)
         near = [
             k for k, v in scores.items() if v >= best_s - tolerance_se * se and v > min_silhouette
         ]
@@ -622,8 +621,10 @@ class TwoStageClustering:
         opens: np.ndarray,
         tau: float,
         trial_of_action: np.ndarray,
+        rewards: np.ndarray,
     ) -> np.ndarray:
-        """Stage 3 for one skill's own (not shared) actions ``idx``: behavior labels 0..m-1."""
+        """Stage 3 for one skill's own (not shared) actions ``idx``: behavior labels 0..m-1.
+        ``rewards``: per action (all of them), the reward its button named, ``""`` for none."""
         if len(idx) == 0:
             return np.zeros(0, dtype=np.int64)
         sub = distances[np.ix_(idx, idx)]
@@ -647,7 +648,7 @@ class TwoStageClustering:
             consequences = np.flatnonzero(~sd & end)
             # The wizard's reward button names what a consequence gave ("here is your song"
             # and "here is your video" differ by one word): one behavior per reward.
-            reward = np.array([self._rewards[i] or "" for i in idx[consequences]], dtype=object)
+            reward = rewards[idx[consequences]]
             for value in sorted({r for r in reward if r}):
                 lab[consequences[reward == value]] = first
                 first += 1
@@ -700,7 +701,9 @@ class TwoStageClustering:
         a skill's consequences given with the same reward are one behavior.
         """
         d = np.asarray(distances, dtype=np.float64)
-        self._rewards = list(rewards) if rewards is not None else [None] * len(d)
+        reward_of_action = np.array(
+            [r or "" for r in rewards] if rewards is not None else [""] * len(d), dtype=object
+        )
         trial_of_action = np.asarray(trial_of_action, dtype=np.int64)
         n = len(d)
         k_trials = int(trial_of_action.max(initial=-1)) + 1
@@ -865,7 +868,9 @@ class TwoStageClustering:
             for idx, lab in (
                 (
                     own,
-                    self._skill_behaviors(s, own, d, modality_terms, opens, tau, trial_of_action),
+                    self._skill_behaviors(
+                        s, own, d, modality_terms, opens, tau, trial_of_action, reward_of_action
+                    ),
                 ),
                 (common, np.zeros(len(common), dtype=np.int64)),
             ):
@@ -954,11 +959,15 @@ def worded_like(
     def judged(key: tuple[int, str]) -> bool:
         return uses[key][1] > 0 and uses[key][1] >= share * uses[key][0]
 
+    often_heard: dict[int, list[tuple[int, str]]] = {}  # skill -> its wordings used twice or more
+    for k, u in uses.items():
+        if u[0] > 1:
+            often_heard.setdefault(k[0], []).append(k)
     for i, key in enumerate(keys):
         if key is None:
             continue
         if respell is not None and uses[key][0] == 1 and not marked[i]:
-            often = [k for k, u in uses.items() if k[0] == key[0] and u[0] > 1]
+            often = often_heard.get(key[0], [])
             ratios = [difflib.SequenceMatcher(None, key[1], k[1]).ratio() for k in often]
             if ratios and max(ratios) >= respell:
                 key = often[int(np.argmax(ratios))]
