@@ -268,6 +268,13 @@ def test_learning_a_new_version_from_the_page(server: dict[str, Any], browser: A
     page.wait_for_function(f"new URLSearchParams(location.search).get('model') === '{model['id']}'")
     page.wait_for_selector("#repair-tree [data-action]")
     assert page.locator("#repair-model").input_value() == str(model["id"])
+    # its policy accuracy before/after the (empty) draft, measured as a job too
+    page.click('[data-focus="measure"]')
+    page.wait_for_function(
+        "document.getElementById('repair-impact').textContent.includes('before →')",
+        timeout=120_000,
+    )
+    assert "decisions" in page.text_content("#repair-impact")
     assert not errors, errors
     page.close()
 

@@ -504,16 +504,12 @@ export async function render(root) {
     try {
       const job = await repairApi.measureImpact(modelId);
       els.impact.textContent = "Measuring… (replaying the stored demonstrations)";
-      for (;;) {
-        const j = await repairApi.job(job.job_id);
-        if (j.status === "succeeded" || j.status === "failed") {
-          if (j.status === "failed") throw new Error(j.error || "the measurement failed");
-          showImpact({ status: "succeeded", result: j.result });
-          break;
-        }
-        showImpact({ status: j.status, stage: j.stage, progress: j.progress });
-        await new Promise((r) => setTimeout(r, 500));
-      }
+      const result = await repairApi.untilDone(
+        job.job_id,
+        (j) => showImpact({ status: j.status, stage: j.stage, progress: j.progress }),
+        "the measurement failed",
+      );
+      showImpact({ status: "succeeded", result });
     } catch (e) {
       els.impact.textContent = `Policy accuracy before/after not available: ${e.message}`;
     } finally {
@@ -585,24 +581,20 @@ export async function render(root) {
     els.learnStatus.textContent = "Starting…";
     try {
       const job = await repairApi.learn(body);
-      for (;;) {
-        const j = await repairApi.job(job.job_id);
-        if (j.status === "failed") throw new Error(j.error || "learning failed");
-        if (j.status === "succeeded") {
-          const r = j.result;
-          els.learnProgress.value = 1;
-          els.learnStatus.textContent =
-            `Model #${r.model_id} learned: ${r.n_skills} skills, ${r.n_behaviors} behaviors, ${r.n_actions} actions` +
-            (r.timing_s && r.timing_s.total !== undefined ? ` in ${r.timing_s.total.toFixed(1)} s` : "") +
-            (r.warnings && r.warnings.length ? ` · ${r.warnings.length} warning(s): ${r.warnings[0]}` : "");
-          models = await repairApi.models();
-          await switchModel(r.model_id, { keepMessage: true });
-          break;
-        }
-        els.learnProgress.value = j.progress || 0;
-        els.learnStatus.textContent = `${j.status === "queued" ? "Queued" : j.stage || "Learning"} · ${Math.round(100 * (j.progress || 0))}%`;
-        await new Promise((r) => setTimeout(r, 400));
-      }
+      const r = await repairApi.untilDone(
+        job.job_id,
+        (j) => {
+          els.learnProgress.value = j.progress || 0;
+          els.learnStatus.textContent = `${j.status === "queued" ? "Queued" : j.stage || "Learning"} · ${Math.round(100 * (j.progress || 0))}%`;
+        },
+        "learning failed",
+      );
+      els.learnProgress.value = 1;
+      els.learnStatus.textContent =
+        `Model #${r.model_id} learned: ${r.n_skills} skills, ${r.n_behaviors} behaviors, ${r.n_actions} actions` +
+        (r.timing_s && r.timing_s.total !== undefined ? ` in ${r.timing_s.total.toFixed(1)} s` : "") +
+        (r.warnings && r.warnings.length ? ` · ${r.warnings.length} warning(s): ${r.warnings[0]}` : "");
+      await switchModel(r.model_id, { keepMessage: true }); // lists the models again itself
     } catch (e) {
       els.learnStatus.textContent = `Could not learn a model: ${e.message}`;
     } finally {

@@ -3,6 +3,18 @@ import { api } from "../api.js";
 
 const M = "/api/v1/models";
 
+// Poll a job (GET /api/v1/jobs/{id}) until it ends: onProgress(job) while it runs; resolves
+// with its result, rejects with its error.
+async function untilDone(jobId, onProgress, failed) {
+  for (;;) {
+    const j = await api(`/api/v1/jobs/${jobId}`);
+    if (j.status === "succeeded") return j.result;
+    if (j.status === "failed") throw new Error(j.error || failed);
+    onProgress(j);
+    await new Promise((r) => setTimeout(r, 500));
+  }
+}
+
 export const repairApi = {
   models: () => api(M),
   tree: (model) => api(`${M}/${model}`),
@@ -21,7 +33,7 @@ export const repairApi = {
   audit: (model, limit = 100) => api(`${M}/${model}/audit?limit=${limit}`),
   measureImpact: (model) => api(`${M}/${model}/draft/impact`, { method: "POST" }),
   impact: (model) => api(`${M}/${model}/draft/impact`),
-  job: (id) => api(`/api/v1/jobs/${id}`),
+  untilDone,
   learn: (body) => api(M, { method: "POST", body }),
   perform: (model, action) =>
     api("/api/v1/robot/perform", { method: "POST", body: { model_id: model, action_id: action } }),
