@@ -304,6 +304,7 @@ def test_response_step_shows_the_pooled_evidence() -> None:
     assert set(response["roles"]) == {"consequence", "opener", "prompt", "End"}
     assert abs(sum(response["roles"].values()) - 1.0) < 1e-3
     assert {"spoke", "moved", "rewarded_gesture_in_child"} <= set(response["features"])
+    assert 0.0 <= response["features"]["still_for_s"] <= 3.0  # seconds, capped at _QUIET_S
     # Demonstrations of other skills vote too, each named so a therapist can open it.
     assert len({x["skill"] for x in response["examples"]}) >= 2
     assert all(

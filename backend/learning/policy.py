@@ -1589,9 +1589,12 @@ class _RoleModel:
         return w / w.sum(), [(o, float(d[o])) for o in order]
 
     def summary(self, skill: int, f: np.ndarray) -> dict[str, float | int]:
-        """The features by name, as the console shows them."""
+        """The features by name, as the console shows them (stillness in seconds)."""
         names = _ROLE_FEATURES[self.kinds[skill]]
-        return {n: round(float(v), 3) for n, v in zip(names, f, strict=True)}
+        out = {n: round(float(v), 3) for n, v in zip(names, f, strict=True)}
+        if "still_for" in out:
+            out["still_for_s"] = round(out.pop("still_for") * _QUIET_S, 2)
+        return out
 
     def role_part(self, skill: int, probs: np.ndarray, entries: Sequence[TableEntry]) -> np.ndarray:
         """Per table entry, 1 - the probability of its behavior's role (0: the role fits)."""

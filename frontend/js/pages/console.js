@@ -19,7 +19,6 @@ const READ_AS = {
   prompt: "no answer",
   End: "time to stop",
 };
-const QUIET_S = 3; // backend _QUIET_S: still_for is a share of it
 
 // The pooled vote on the participant's response, in words: what it was read as, how sure,
 // and the measurements it rests on (so a wizard can see why, not only what).
@@ -29,7 +28,7 @@ function responseReading(r) {
   const f = r.features || {};
   const seen = [f.spoke ? "spoke" : "silent"];
   if (f.moved !== undefined) seen.push(f.moved > 0.25 ? "hands moved" : "hands at rest");
-  if (f.still_for !== undefined) seen.push(`still ${(f.still_for * QUIET_S).toFixed(1)}${f.still_for >= 1 ? "+" : ""} s`);
+  if (f.still_for_s !== undefined) seen.push(`still ${f.still_for_s.toFixed(1)} s`);
   const gesture = Math.max(f.rewarded_gesture_in_child ?? -1, f.child_gesture_in_rewarded ?? -1);
   if (gesture >= 0) seen.push(`gesture ${(100 * gesture).toFixed(0)}% like a rewarded one`);
   if (f.rewarded_answer_match !== undefined && f.spoke) {
