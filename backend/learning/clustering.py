@@ -36,11 +36,14 @@ Refinements the default preset switches on (see :class:`TwoStageClustering`):
   simulated data), ``"graph"`` (the SNN distances the tree was built on: splits better, but
   shatters clusters much larger than the neighbourhoods, ARI 0.06-0.2 on two or four blobs
   of 36-72 points) or ``"both"`` (the mean of the two silhouettes: a cut must hold in both
-  geometries; the default).
-* ``skill_graph="action_knn"``: the skill tree is built on trial distances from where each
-  action's nearest actions in other trials lie (:func:`action_neighbor_trial_distances`): a
-  skill's gesture done in several styles, or its S^D worded by two wizards, keeps its trials
-  apart on average, but each action's nearest neighbours still come from its skill.
+  geometries; the best with the SNN graph).
+* ``skill_graph="action_knn"`` (the default): the skill tree is built on trial distances from
+  where each action's nearest actions in other trials lie
+  (:func:`action_neighbor_trial_distances`): a skill's gesture done in several styles, or its
+  S^D worded by two wizards, keeps its trials apart on average, but each action's nearest
+  neighbours still come from its skill. Its cut is judged on D_B (``skill_score="distances"``:
+  on the 9 simulated datasets of ``clustering_sweep.py`` "both" gives 0.929 skill accuracy,
+  "graph" 0.381, against 0.934).
 * ``shared_behaviors``: actions whose ``sqrt(n)`` nearest actions lie mostly in other skills,
   spread over at least half of them, are one behavior per skill (praise in many wordings);
   a trial's opening action (its S^D) never is, even when sibling skills share its words.
