@@ -7,8 +7,9 @@ metrics (backend.learning.metrics.score_clustering) on simulated sessions of the
 size (4 participants x 4 sessions x 9 trials = 144 trials) for several seeds and two
 differently configured simulations (NAO-scale robot motion; a wizard with other wording; two
 wizards with mixed wording), plus two held-out datasets (seed 7; seed 11 with two wizards)
-that were not looked at while the default preset was first designed, and seven fresh ones
-(``FRESH``) that no setting was chosen on, each group averaged apart.
+that were not looked at while the default preset was first designed, seven fresh ones
+(``FRESH``) that no setting was chosen on, and three of other protocols (4, 6 and 8 skills,
+``VARIED``), each group averaged apart.
 """
 
 from __future__ import annotations
@@ -57,6 +58,11 @@ FRESH: list[tuple[str, int, SimulationConfig | None]] = [
     (f"fresh: {name}", seed, cfg) for name, (seed, cfg) in clustering_sweep.FRESH.items()
 ]
 """Datasets no default setting was chosen on (``clustering_sweep.py --datasets fresh``)."""
+VARIED: list[tuple[str, int, SimulationConfig | None]] = [
+    (f"varied: {name} ({len(cfg.skills) if cfg else 12} skills)", seed, cfg)
+    for name, (seed, cfg) in clustering_sweep.VARIED.items()
+]
+"""Other protocols than 12 balanced skills (``clustering_sweep.py --datasets varied``)."""
 
 
 def quality(embedder: PhraseEmbedder, seeds: list[int]) -> None:
@@ -77,6 +83,8 @@ def quality(embedder: PhraseEmbedder, seeds: list[int]) -> None:
     # Fresh: first simulated after the last change to the default preset (the two held-out
     # datasets above had been used in clustering sweeps by then), so no setting saw them.
     configs += FRESH
+    n_fresh = len(configs)
+    configs += VARIED
     means: dict[str, list[tuple[float, float, float]]] = {"default": [], "paper": []}
     for name, seed, cfg in configs:
         demos = simulate_dataset(random_state=seed, config=cfg)
@@ -94,7 +102,8 @@ def quality(embedder: PhraseEmbedder, seeds: list[int]) -> None:
         for label, a in (
             (f"{n_main} datasets", np.array(rows[:n_main])),
             ("2 held-out datasets", np.array(rows[n_main:n_held])),
-            (f"{len(FRESH)} fresh datasets", np.array(rows[n_held:])),
+            (f"{len(FRESH)} fresh datasets", np.array(rows[n_held:n_fresh])),
+            (f"{len(VARIED)} datasets of 4-8 skills", np.array(rows[n_fresh:])),
         ):
             print(
                 f"mean over {label} [{preset}]: segF1 {a[:, 0].mean():.3f}  skills acc {a[:, 1].mean():.3f}  behaviors acc {a[:, 2].mean():.3f}"

@@ -67,8 +67,27 @@ FRESH: dict[str, tuple[int, SimulationConfig | None]] = {
 }
 """``bench_learning.FRESH``: no default setting was chosen on these; check an idea here last
 (``--datasets fresh``), after it has won on the others."""
-DATASETS |= FRESH
-GROUPS = {"main": [n for n in DATASETS if n not in FRESH], "fresh": list(FRESH)}
+_K6 = (
+    "emotion_sad", "emotion_angry", "imitation_touch_head",
+    "imitation_wave", "instruction_wave", "wh_time",
+)  # fmt: skip
+_K8 = (
+    "emotion_sad", "emotion_happy", "emotion_angry", "manding",
+    "imitation_raise_arms", "instruction_touch_head", "wh_plane", "wh_cow",
+)  # fmt: skip
+VARIED: dict[str, tuple[int, SimulationConfig | None]] = {
+    "k4": (20, SimulationConfig(skills=("emotion_happy", "manding", "imitation_wave", "wh_cow"))),
+    "k6": (21, SimulationConfig(skills=_K6)),  # both hard pairs, 24 trials a skill
+    "k8a": (22, SimulationConfig(skills=_K8, wording="alternative")),
+}
+"""Other protocols than the 12 balanced skills every other dataset has (4, 6 or 8 skills, so
+more trials each): a check that the cut criteria are not fitted to the count 12."""
+DATASETS |= FRESH | VARIED
+GROUPS = {
+    "main": [n for n in DATASETS if n not in FRESH and n not in VARIED],
+    "fresh": list(FRESH),
+    "varied": list(VARIED),
+}
 
 CLUSTERING_FIELDS = frozenset(inspect.signature(TwoStageClustering).parameters) & frozenset(
     f.name for f in dataclasses.fields(LearningParams)
@@ -176,7 +195,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument(
         "--datasets",
         default="main",
-        help="comma-separated names, or a group: main (the 9 of bench_learning), fresh, all",
+        help="comma-separated names, or a group: main (the 9 of bench_learning), fresh, varied, all",
     )
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", dest="overrides")
     ap.add_argument("--oracle-skills", action="store_true", help="annotated skills for stage 3")

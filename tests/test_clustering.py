@@ -112,6 +112,33 @@ def test_small_clusters_join_their_nearest() -> None:
     assert (absorb_small_clusters(labels[:36], d[:36, :36], min_share=0.5) == labels[:36]).all()
 
 
+def test_split_separated_merges_splits_clusters_the_graph_holds_apart() -> None:
+    from backend.learning.clustering import split_separated_merges
+
+    rng = np.random.default_rng(3)
+    # Four groups of 10: A and B are each other's neighbours only (no shared affinity),
+    # C's two halves share almost as much affinity across as within (one skill), D is far.
+    group = np.repeat([0, 1, 2, 2, 3], [10, 10, 5, 5, 10])
+    half = np.repeat([0, 1, 2, 3, 4], [10, 10, 5, 5, 10])
+    aff = np.where(group[:, None] == group[None], 1.0, 0.0)
+    aff[np.ix_(half == 2, half == 3)] = aff[np.ix_(half == 3, half == 2)] = 0.8
+    aff = np.clip(aff + rng.uniform(0, 0.02, aff.shape), 0, 1)
+    aff = 0.5 * (aff + aff.T)
+    graph = 1.0 - aff
+    np.fill_diagonal(graph, 0.0)
+    # The tree D_B would give: A and B merge first of the groups (they look alike there).
+    db = graph.copy()
+    ab = np.isin(group, (0, 1))
+    db[np.ix_(ab, ab)] = np.minimum(db[np.ix_(ab, ab)], 0.3)
+    np.fill_diagonal(db, 0.0)
+    tree = linkage_tree(db)
+    assert len(set(labels_at(tree, 40, n_clusters=3).tolist())) == 3  # A+B, C, D
+    k = split_separated_merges(tree, aff, 3, max_ratio=0.15)
+    assert k == 4  # A | B split; C's halves are not
+    assert adjusted_rand_score(group, labels_at(tree, 40, n_clusters=k)) == 1.0
+    assert split_separated_merges(tree, aff, 3, max_ratio=0.0) == 3  # off
+
+
 def test_multiscale_snn_and_split_by_opening() -> None:
     rng = np.random.default_rng(1)
     pts = np.concatenate([rng.normal(c, 0.05, size=(12, 2)) for c in ((0, 0), (3, 0), (0, 3))])

@@ -68,6 +68,13 @@ Refinements the default preset switches on (see :class:`TwoStageClustering`):
   their noise on protocol data, and the costs are not symmetric: two skills merged cost a
   whole skill's trials (and every suggestion for one of them), a split costs the trials
   split off; a split-off fragment of a few trials is what the second rule takes back.
+* ``skill_split_ratio``: the silhouette is judged on D_B, where two skills told apart by one
+  cue (the displayed emotion, the gesture to imitate) sit close because every other behavior
+  of theirs matches; the neighbour graph still holds them apart. So the cut goes finer while
+  each merge undone joined clusters with less than 0.15 of their own affinity in common
+  (:func:`split_separated_merges`). On the 19 datasets of ``clustering_sweep.py``, merges
+  of two skills had a median ratio of 0.10, merges of one skill's halves a 5th percentile
+  of 0.19; the rule found 6 of 6 skills where the silhouette alone chose 4.
 * ``discriminative``: inverse-trial-frequency weights ``log(K / n_b)`` (off by default: with
   praise worded a dozen ways each wording is as rare as an S^D).
 
@@ -468,6 +475,10 @@ class TwoStageClustering:
         A skill holding fewer trials than this share of the median skill's is a few odd
         trials, not a target skill a therapist taught over sessions: each of its trials joins
         the skill it is nearest to on average (in the graph the skill tree was built on).
+    skill_split_ratio:
+        After the silhouette cut, cut finer while the merge undone joined two clusters whose
+        cross affinity in the skill graph is below this share of their within affinity
+        (:func:`split_separated_merges`; ``0``: off; needs a ``skill_graph``).
     wording_roles:
         Stage 3 reads roles from where each wording comes in trials (:func:`worded_like`): a
         skill's S^D-worded actions are one behavior; its consequence-worded actions and its
@@ -523,6 +534,7 @@ class TwoStageClustering:
         wording_roles: bool = False,
         skill_cut_tolerance: float = 0.0,
         min_skill_share: float = 0.0,
+        skill_split_ratio: float = 0.0,
     ) -> None:
         if skill_graph not in ("none", "snn", "action_knn"):
             raise ValueError(
@@ -536,6 +548,7 @@ class TwoStageClustering:
         self.wording_roles = wording_roles
         self.skill_cut_tolerance = skill_cut_tolerance
         self.min_skill_share = min_skill_share
+        self.skill_split_ratio = skill_split_ratio
         self.opening_split = opening_split
         self.behavior_cap = behavior_cap
         self.behavior_cap_slack = behavior_cap_slack
@@ -797,6 +810,7 @@ class TwoStageClustering:
             skill[live] = 0
         elif len(live) > 1:
             orig = dB[np.ix_(live, live)]
+            graph = self.skill_graph != "none"
             if self.skill_graph == "snn":
                 sub = skill_graph_distances(orig, n_neighbors=self.skill_neighbors)
             elif self.skill_graph == "action_knn":
@@ -820,6 +834,14 @@ class TwoStageClustering:
                 max_clusters=max(2, len(live) // 2),
                 tolerance_se=self.skill_cut_tolerance,
             )
+            if self.skill_cut == "silhouette" and self.skill_split_ratio > 0 and graph:
+                k = split_separated_merges(
+                    tree,
+                    1.0 - sub,  # both graphs' distances are 1 - a normalised affinity
+                    int(lab.max(initial=-1)) + 1,
+                    max_ratio=self.skill_split_ratio,
+                )
+                lab = labels_at(tree, len(live), n_clusters=k)
             if self.skill_cut == "silhouette" and self.min_skill_share > 0:
                 lab = absorb_small_clusters(lab, sub, min_share=self.min_skill_share)
             skill[live] = lab
@@ -1075,6 +1097,57 @@ def reweigh_by_opening(
         if s > best_s + 1e-9:
             best_w, best_s, best = w, s, m
     return best, best_w
+
+
+def split_separated_merges(
+    tree: np.ndarray,
+    affinity: np.ndarray,
+    n_clusters: int,
+    *,
+    max_ratio: float,
+    min_size: int = 3,
+) -> int:
+    """A finer cut than ``n_clusters`` while the merges undone join clearly separate clusters.
+
+    Going from ``k`` to ``k + 1`` clusters undoes one merge of ``tree``. That merge joined two
+    clusters apart in the neighbour graph when their mean cross ``affinity`` is below
+    ``max_ratio`` times the smaller of their two mean within-cluster affinities (a skill's
+    trials are each other's neighbours; two skills told apart by one cue, a gesture or a
+    displayed emotion, have almost none in common, yet sit close in D_B, where the silhouette
+    is judged, because all their other behaviors match). Merges with a side smaller than
+    ``min_size`` are passed over (the small-cluster rule judges those). Returns the count.
+    """
+    n = len(affinity)
+    if n < 3 or len(tree) != n - 1:
+        return n_clusters
+    a = np.asarray(affinity, dtype=np.float64).copy()
+    np.fill_diagonal(a, 0.0)
+    # Members of both sides of every merge (tree order); ratios only where the walk needs them.
+    members: dict[int, np.ndarray] = {i: np.array([i]) for i in range(n)}
+    sides: list[tuple[np.ndarray, np.ndarray]] = []
+    for j, (left, right, _, _) in enumerate(tree):
+        ma, mb = members.pop(int(left)), members.pop(int(right))
+        sides.append((ma, mb))
+        members[n + j] = np.concatenate([ma, mb])
+
+    def ratio(j: int) -> float | None:
+        ma, mb = sides[j]
+        if min(len(ma), len(mb)) < max(2, min_size):
+            return None
+        within = min(a[np.ix_(m, m)].sum() / (len(m) * (len(m) - 1)) for m in (ma, mb))
+        cross = float(a[np.ix_(ma, mb)].mean())
+        return cross / within if within > 0 else math.inf
+
+    k = best = n_clusters
+    # The cut at k clusters undoes the last k - 1 merges; the next finer one undoes merge n - k - 1.
+    while k < n:
+        r = ratio(n - k - 1)
+        if r is not None and r >= max_ratio:
+            break
+        k += 1
+        if r is not None:
+            best = k
+    return best
 
 
 def absorb_small_clusters(

@@ -137,6 +137,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "wording_roles": True,
         "skill_cut_tolerance": 0.5,
         "min_skill_share": 0.5,
+        "skill_split_ratio": 0.15,
     },
 }
 PRESETS["paper"] = {
@@ -167,6 +168,7 @@ PRESETS["paper"] = {
     "wording_roles": False,
     "skill_cut_tolerance": 0.0,
     "min_skill_share": 0.0,
+    "skill_split_ratio": 0.0,
 }
 
 
@@ -227,6 +229,7 @@ class LearningParams:
     wording_roles: bool | None = None
     skill_cut_tolerance: float | None = None
     min_skill_share: float | None = None
+    skill_split_ratio: float | None = None
     random_state: int = 0
     extra: dict[str, Any] = field(default_factory=dict)
 
@@ -298,6 +301,7 @@ class LearningParams:
             wording_roles=self.wording_roles,
             skill_cut_tolerance=self.skill_cut_tolerance,
             min_skill_share=self.min_skill_share,
+            skill_split_ratio=self.skill_split_ratio,
         )
 
 
