@@ -414,6 +414,26 @@ def test_worded_like_marks_a_wording_that_opens_some_trial_of_the_same_skill() -
     assert strict.tolist() == [False, False, True, True, True]
 
 
+def test_worded_like_asks_sibling_skills_about_a_wording_its_own_skill_never_opened_with() -> None:
+    phrases = [
+        "how do i feel",  # opens trials of skills 0 and 1
+        "how do i feel",
+        "how do i feel",  # skill 2 used it only to re-deliver its S^D
+        "say angry",  # skill 2's prompt: never opens a trial anywhere
+        "say sad",  # skill 0's prompt, also said once by skill 1 where it opened a trial
+        "say sad",
+        "say sad",
+        "say sad",
+    ]
+    opens = np.array([True, True, False, False, False, False, False, True])
+    skills = np.array([0, 1, 2, 2, 0, 0, 0, 1])
+    own = worded_like(phrases, opens, skills)
+    assert own.tolist() == [True, True, False, False, False, False, False, True]
+    shared = worded_like(phrases, opens, skills, other_skills_share=0.5)
+    # "say sad" opened one of its four uses: below half, still a prompt in skill 0.
+    assert shared.tolist() == [True, True, True, False, False, False, False, True]
+
+
 def test_worded_like_reads_a_once_heard_wording_as_the_often_heard_one_it_misspells() -> None:
     from backend.learning.clustering import RESPELL_SIMILARITY
 

@@ -59,6 +59,8 @@ Refinements the default preset switches on (see :class:`TwoStageClustering`):
 * ``wording_roles`` reads a wording heard once as the often-heard wording of its skill it is
   spelled almost like (:data:`RESPELL_SIMILARITY`): speech-to-text turns "what am i feeling"
   into "what the am feeling" once, and that S^D re-delivered mid-trial was taken for a prompt.
+  A wording its skill never opened a trial with is judged by all skills' uses (an S^D variant
+  a skill used only to re-deliver its S^D opens trials of its siblings).
   With ``rewards`` (the wizard's reward button, :func:`~backend.learning.recordings.rewards_of_actions`)
   a skill's consequences given with the same reward are one behavior, another reward another.
 * ``skill_cut_tolerance``: the skill cut is the finest whose silhouette is within half a
@@ -868,7 +870,13 @@ class TwoStageClustering:
         sd_worded = opens.copy()
         end_worded = np.zeros(n, dtype=bool)
         if self.wording_roles and phrases is not None:
-            sd_worded = worded_like(phrases, opens, skill_of_action, respell=RESPELL_SIMILARITY)
+            sd_worded = worded_like(
+                phrases,
+                opens,
+                skill_of_action,
+                respell=RESPELL_SIMILARITY,
+                other_skills_share=0.5,
+            )
             # A consequence ends its trial every time; a prompt only when the trial is given up.
             end_worded = (
                 worded_like(phrases, closes, skill_of_action, share=0.5, respell=RESPELL_SIMILARITY)
@@ -951,6 +959,7 @@ def worded_like(
     *,
     share: float = 0.0,
     respell: float | None = None,
+    other_skills_share: float | None = None,
 ) -> np.ndarray:
     """Per action: worded exactly (case, punctuation and spacing aside) like marked actions of
     its own skill are: at least ``share`` of that wording's uses in the skill are marked (and at
@@ -967,11 +976,17 @@ def worded_like(
     skill is that skill's S^D wherever it comes. With the trial-ending actions and
     ``share=0.5``: a consequence ends its trial every time, a prompt only when the trial is
     given up after it.
+
+    With ``other_skills_share``, a wording its own skill never marked is judged by its uses in
+    all skills instead (marked in at least that share of them): sibling skills share S^D
+    wordings ("how do i feel" for every emotion), and a variant a skill used only when
+    re-delivering its S^D still opened trials of the others.
     """
     marked = np.asarray(marked, dtype=bool)
     out = marked.copy()
     skills = np.asarray(skill_of_action, dtype=np.int64)
     uses: dict[tuple[int, str], list[int]] = {}  # (skill, wording) -> [uses, marked uses]
+    everywhere: dict[str, list[int]] = {}  # wording -> [uses, marked uses] over all skills
     keys: list[tuple[int, str] | None] = []
     for i, (p, s) in enumerate(zip(phrases, skills.tolist(), strict=True)):
         key = (s, _wording(p)) if p and s >= 0 else None
@@ -980,6 +995,9 @@ def worded_like(
             u = uses.setdefault(key, [0, 0])
             u[0] += 1
             u[1] += int(marked[i])
+            g = everywhere.setdefault(key[1], [0, 0])
+            g[0] += 1
+            g[1] += int(marked[i])
 
     def judged(key: tuple[int, str]) -> bool:
         return uses[key][1] > 0 and uses[key][1] >= share * uses[key][0]
@@ -996,6 +1014,10 @@ def worded_like(
             ratios = [difflib.SequenceMatcher(None, key[1], k[1]).ratio() for k in often]
             if ratios and max(ratios) >= respell:
                 key = often[int(np.argmax(ratios))]
+        if other_skills_share is not None and uses[key][1] == 0:
+            g = everywhere[key[1]]
+            out[i] = g[1] > 0 and g[1] >= other_skills_share * g[0]
+            continue
         out[i] = judged(key)  # a worded action is judged by its wording's uses
     return out
 
