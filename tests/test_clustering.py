@@ -112,6 +112,21 @@ def test_small_clusters_join_their_nearest() -> None:
     assert (absorb_small_clusters(labels[:36], d[:36, :36], min_share=0.5) == labels[:36]).all()
 
 
+def test_silhouette_cut_splits_only_above_its_bar() -> None:
+    from backend.learning.clustering import silhouette_cut
+
+    rng = np.random.default_rng(4)
+    # Two groups whose cut scores a silhouette around 0.5: "reasonable", not "strong".
+    x = np.concatenate([rng.normal(0, 0.5, 20), rng.normal(2.2, 0.5, 20)])
+    d = np.abs(x[:, None] - x[None])
+    tree = linkage_tree(d)
+    k, score = silhouette_cut(d, tree)
+    assert k == 2 and 0.4 < score < 0.7
+    assert silhouette_cut(d, tree, min_silhouette=0.7) == (1, 0.0)
+    lab = choose_cut(d, tree, rule="silhouette", min_silhouette=0.7)
+    assert len(set(lab.tolist())) == 1
+
+
 def test_split_separated_merges_splits_clusters_the_graph_holds_apart() -> None:
     from backend.learning.clustering import split_separated_merges
 

@@ -61,6 +61,13 @@ Refinements the default preset switches on (see :class:`TwoStageClustering`):
   into "what the am feeling" once, and that S^D re-delivered mid-trial was taken for a prompt.
   A wording its skill never opened a trial with is judged by all skills' uses (an S^D variant
   a skill used only to re-deliver its S^D opens trials of its siblings).
+  ``prompt_min_silhouette=0.7`` (the default preset): what is left, a skill's prompts, splits
+  only on strong structure (Kaufman & Rousseeuw's 0.71-1.0) instead of any (above 0.25): a
+  wizard rewords and escalates prompts ("say sad", "i am sad", with or without the display),
+  and each pure fragment split off costs as much as a wrong action (``clustering_sweep.py``:
+  behaviors 0.912 -> 0.919 on main, 0.880 -> 0.887 on fresh, better or equal on all 19).
+  Prompt types that differ strongly (a spoken and a modelled prompt) still split; the repair
+  page splits the others.
   With ``rewards`` (the wizard's reward button, :func:`~backend.learning.recordings.rewards_of_actions`)
   a skill's consequences given with the same reward are one behavior, another reward another.
 * ``skill_cut_tolerance``: the skill cut is the finest whose silhouette is within half a
@@ -244,6 +251,7 @@ def choose_cut(
     max_clusters: int | None = None,
     score_distances: np.ndarray | Sequence[np.ndarray] | None = None,
     tolerance_se: float = 0.0,
+    min_silhouette: float = MIN_SILHOUETTE,
 ) -> np.ndarray:
     """Cluster labels for one dendrogram by ``rule`` (see the module docstring).
 
@@ -266,6 +274,7 @@ def choose_cut(
             tree,
             max_clusters=max_clusters,
             tolerance_se=tolerance_se,
+            min_silhouette=min_silhouette,
         )
         return labels_at(tree, n, n_clusters=k)
     raise ValueError(f"unknown cut rule {rule!r} (otsu, silhouette, threshold, n_clusters)")
@@ -481,6 +490,9 @@ class TwoStageClustering:
         After the silhouette cut, cut finer while the merge undone joined two clusters whose
         cross affinity in the skill graph is below this share of their within affinity
         (:func:`split_separated_merges`; ``0``: off; needs a ``skill_graph``).
+    prompt_min_silhouette:
+        With ``wording_roles``, the mean silhouette a cut of a skill's prompts (its actions
+        worded neither like its S^D nor like its consequences) must exceed to split them.
     wording_roles:
         Stage 3 reads roles from where each wording comes in trials (:func:`worded_like`): a
         skill's S^D-worded actions are one behavior; its consequence-worded actions and its
@@ -537,6 +549,7 @@ class TwoStageClustering:
         skill_cut_tolerance: float = 0.0,
         min_skill_share: float = 0.0,
         skill_split_ratio: float = 0.0,
+        prompt_min_silhouette: float = MIN_SILHOUETTE,
     ) -> None:
         if skill_graph not in ("none", "snn", "action_knn"):
             raise ValueError(
@@ -551,6 +564,7 @@ class TwoStageClustering:
         self.skill_cut_tolerance = skill_cut_tolerance
         self.min_skill_share = min_skill_share
         self.skill_split_ratio = skill_split_ratio
+        self.prompt_min_silhouette = prompt_min_silhouette
         self.opening_split = opening_split
         self.behavior_cap = behavior_cap
         self.behavior_cap_slack = behavior_cap_slack
@@ -598,7 +612,11 @@ class TwoStageClustering:
         )
 
     def _cluster_behaviors(
-        self, sub: np.ndarray, tau: float, max_clusters: int | None = None
+        self,
+        sub: np.ndarray,
+        tau: float,
+        max_clusters: int | None = None,
+        min_silhouette: float = MIN_SILHOUETTE,
     ) -> np.ndarray:
         if len(sub) < 2:
             return np.zeros(len(sub), dtype=np.int64)
@@ -615,6 +633,7 @@ class TwoStageClustering:
             rule=self.behavior_cut,
             threshold=self.behavior_threshold,
             max_clusters=max_clusters or self.max_behaviors_per_skill,
+            min_silhouette=min_silhouette,
         )
 
     def _trial_behavior_count(self, idx: np.ndarray, trial_of_action: np.ndarray) -> int:
@@ -670,11 +689,17 @@ class TwoStageClustering:
             for value in sorted({r for r in reward if r}):
                 lab[consequences[reward == value]] = first
                 first += 1
-            for part in (consequences[reward == ""], np.flatnonzero(~sd & ~end)):
+            # What is neither (prompts) splits only on strong structure: a wizard escalates
+            # and rewords prompts within a trial, and a split of one prompt behavior costs
+            # as much as a wrong one.
+            for part, bar in (
+                (consequences[reward == ""], MIN_SILHOUETTE),
+                (np.flatnonzero(~sd & ~end), self.prompt_min_silhouette),
+            ):
                 if len(part) == 0:
                     continue
                 sub_lab = self._rest_behaviors(
-                    sub[np.ix_(part, part)], idx[part], tau, trial_of_action
+                    sub[np.ix_(part, part)], idx[part], tau, trial_of_action, min_silhouette=bar
                 )
                 lab[part] = first + sub_lab
                 first += int(sub_lab.max()) + 1
@@ -685,9 +710,16 @@ class TwoStageClustering:
         return lab
 
     def _rest_behaviors(
-        self, sub: np.ndarray, idx: np.ndarray, tau: float, trial_of_action: np.ndarray
+        self,
+        sub: np.ndarray,
+        idx: np.ndarray,
+        tau: float,
+        trial_of_action: np.ndarray,
+        *,
+        min_silhouette: float = MIN_SILHOUETTE,
     ) -> np.ndarray:
-        """Labels of a skill's actions ``idx`` (their D_a ``sub``), by the stage-3 cut."""
+        """Labels of a skill's actions ``idx`` (their D_a ``sub``), by the stage-3 cut; a
+        silhouette cut splits them only when its mean silhouette exceeds ``min_silhouette``."""
         if len(idx) < 2:
             return np.zeros(len(idx), dtype=np.int64)
         cap = None
@@ -696,7 +728,7 @@ class TwoStageClustering:
                 self.max_behaviors_per_skill,
                 self._trial_behavior_count(idx, trial_of_action) + self.behavior_cap_slack,
             )
-        return self._cluster_behaviors(sub, tau, cap)
+        return self._cluster_behaviors(sub, tau, cap, min_silhouette)
 
     # ------------------------------------------------------------------ fit
 

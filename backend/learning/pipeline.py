@@ -138,6 +138,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "skill_cut_tolerance": 0.5,
         "min_skill_share": 0.5,
         "skill_split_ratio": 0.15,
+        "prompt_min_silhouette": 0.7,
     },
 }
 PRESETS["paper"] = {
@@ -169,6 +170,7 @@ PRESETS["paper"] = {
     "skill_cut_tolerance": 0.0,
     "min_skill_share": 0.0,
     "skill_split_ratio": 0.0,
+    "prompt_min_silhouette": 0.25,
 }
 
 
@@ -230,6 +232,7 @@ class LearningParams:
     skill_cut_tolerance: float | None = None
     min_skill_share: float | None = None
     skill_split_ratio: float | None = None
+    prompt_min_silhouette: float | None = None
     random_state: int = 0
     extra: dict[str, Any] = field(default_factory=dict)
 
@@ -302,6 +305,7 @@ class LearningParams:
             skill_cut_tolerance=self.skill_cut_tolerance,
             min_skill_share=self.min_skill_share,
             skill_split_ratio=self.skill_split_ratio,
+            prompt_min_silhouette=self.prompt_min_silhouette,
         )
 
 
