@@ -8,8 +8,8 @@ size (4 participants x 4 sessions x 9 trials = 144 trials) for several seeds and
 differently configured simulations (NAO-scale robot motion; a wizard with other wording; two
 wizards with mixed wording), plus two held-out datasets (seed 7; seed 11 with two wizards)
 that were not looked at while the default preset was first designed, seven fresh ones
-(``FRESH``) that no setting was chosen on, and three of other protocols (4, 6 and 8 skills,
-``VARIED``), each group averaged apart.
+(``FRESH``) that no setting was chosen on, and five of other protocols and rigs (4, 6 and 8
+skills; 30 / 15 Hz joints; a worse tracker and recogniser: ``VARIED``), each group averaged apart.
 """
 
 from __future__ import annotations
@@ -62,7 +62,7 @@ VARIED: list[tuple[str, int, SimulationConfig | None]] = [
     (f"varied: {name} ({len(cfg.skills) if cfg else 12} skills)", seed, cfg)
     for name, (seed, cfg) in clustering_sweep.VARIED.items()
 ]
-"""Other protocols than 12 balanced skills (``clustering_sweep.py --datasets varied``)."""
+"""Other protocols and rigs (``clustering_sweep.py --datasets varied``)."""
 
 
 def quality(embedder: PhraseEmbedder, seeds: list[int]) -> None:
@@ -103,7 +103,7 @@ def quality(embedder: PhraseEmbedder, seeds: list[int]) -> None:
             (f"{n_main} datasets", np.array(rows[:n_main])),
             ("2 held-out datasets", np.array(rows[n_main:n_held])),
             (f"{len(FRESH)} fresh datasets", np.array(rows[n_held:n_fresh])),
-            (f"{len(VARIED)} datasets of 4-8 skills", np.array(rows[n_fresh:])),
+            (f"{len(VARIED)} varied datasets", np.array(rows[n_fresh:])),
         ):
             print(
                 f"mean over {label} [{preset}]: segF1 {a[:, 0].mean():.3f}  skills acc {a[:, 1].mean():.3f}  behaviors acc {a[:, 2].mean():.3f}"

@@ -79,9 +79,21 @@ VARIED: dict[str, tuple[int, SimulationConfig | None]] = {
     "k4": (20, SimulationConfig(skills=("emotion_happy", "manding", "imitation_wave", "wh_cow"))),
     "k6": (21, SimulationConfig(skills=_K6)),  # both hard pairs, 24 trials a skill
     "k8a": (22, SimulationConfig(skills=_K8, wording="alternative")),
+    "r30": (23, SimulationConfig(rate_hz=30.0, child_rate_hz=15.0)),  # other tracker rates
+    "noisy": (
+        24,
+        SimulationConfig(
+            tracker_jitter_m=0.015,
+            dropout_rate=0.08,
+            swaps_per_min=1.5,
+            outliers_per_min=6.0,
+            stt_error_rate=0.2,
+        ),
+    ),  # a worse tracker and recogniser
 }
-"""Other protocols than the 12 balanced skills every other dataset has (4, 6 or 8 skills, so
-more trials each): a check that the cut criteria are not fitted to the count 12."""
+"""Other protocols and rigs than every other dataset has: 4, 6 or 8 skills instead of 12
+(so more trials each; a check that the cut criteria are not fitted to the count 12), joints
+at 30 / 15 Hz instead of 20, and a worse tracker and speech recogniser."""
 DATASETS |= FRESH | VARIED
 GROUPS = {
     "main": [n for n in DATASETS if n not in FRESH and n not in VARIED],
