@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from collections import Counter
 
@@ -23,7 +24,8 @@ from backend.learning.policy import (
     behavior_of_executed_action,
     typical_actions,
 )
-from backend.learning.recordings import BehaviorModel
+from backend.learning.recordings import Action, BehaviorModel
+from tests.learning_fixtures import make_trial
 from tests.policy_fixtures import *  # noqa: F403
 
 
@@ -374,6 +376,59 @@ def test_default_maps_executed_actions_by_phrase_first(
     assert PolicyParams().executed_gesture_weight == 0.2
     assert PolicyParams(preset="paper").executed_gesture_weight is None  # the paper: D_a
     assert PolicyParams(executed_gesture_weight=None).executed_gesture_weight is None
+
+
+def test_matcher_reads_a_trial_opener_as_an_sd_and_a_pressed_action_as_a_prompt(
+    oracle: BehaviorModel, oracle_distance, embedder
+) -> None:
+    # A wizard who words the S^D like the demonstrations' prompts (or a prompt like their
+    # S^D) is read by position and by the prompt button, not by the words alone.
+    names = oracle.params["oracle"]["behaviors"]
+    kind = np.array(
+        [names[int(b)].split("/")[-1] if b >= 0 else "" for b in oracle.behavior_of_action]
+    )
+    skill = int(oracle.skill_of_action[np.flatnonzero(kind == "prompt")[0]])
+    mine = oracle.skill_of_action == skill
+    prompt = int(np.flatnonzero(mine & (kind == "prompt"))[0])
+    sd = int(np.flatnonzero(mine & (kind == "sd"))[0])
+
+    def query(i: int, matcher: ExecutedActionMatcher, **kw: bool) -> str:
+        a = oracle.actions[i]
+        e = embedder.embed([a.phrase])[0] if a.phrase else None
+        j, _ = matcher.nearest(skill, a.joints, e, session_id=a.session_id, **kw)
+        return str(kind[j])
+
+    plain = ExecutedActionMatcher(oracle, distance=oracle_distance, embedder=embedder)
+    assert query(prompt, plain) == "prompt"  # its own nearest member
+    assert query(prompt, plain, opens_trial=True) == "sd"  # a trial opens with its S^D
+    pressed = ExecutedActionMatcher(
+        oracle, distance=oracle_distance, embedder=embedder, prompted=kind == "prompt"
+    )
+    assert query(sd, pressed, prompted=True) == "prompt"
+    assert query(prompt, pressed, prompted=False) != "prompt"  # like with like
+    # A wizard who never presses the button is matched as before.
+    none = ExecutedActionMatcher(
+        oracle, distance=oracle_distance, embedder=embedder, prompted=np.zeros(len(kind), bool)
+    )
+    assert query(prompt, none, prompted=True) == "prompt" and query(sd, none) == "sd"
+
+
+def test_the_prompt_button_marks_the_action_it_was_pressed_for() -> None:
+    from backend.demonstrations.bundle import Event
+    from backend.learning.recordings import prompted_actions
+
+    trial = make_trial(duration_s=12.0)
+    trial = dataclasses.replace(
+        trial, events=(Event(t=3.9, type="prompt_level", value=2, has_value=True),)
+    )
+    acts = [
+        Action("S-test", 0, 1.0, 2.0, "how am i feeling", np.zeros((0, 12))),
+        Action("S-test", 0, 4.0, 5.0, "how am i feeling", np.zeros((0, 12))),
+        Action("S-test", 0, 5.5, 6.5, "say sad", np.zeros((0, 12))),
+    ]
+    # The first action starting from 0.5 s before the press on: here the re-worded prompt.
+    assert prompted_actions(trial, acts) == [False, True, False]
+    assert prompted_actions(dataclasses.replace(trial, events=()), acts) == [False] * 3
 
 
 def test_fitted_matcher_follows_the_preset(fitted_policy: KNNPolicy) -> None:

@@ -48,7 +48,12 @@ from backend.learning.policy import (
     child_state_from_trial,
     state_window_s,
 )
-from backend.learning.recordings import BehaviorModel, TrialRecording, trial_recordings
+from backend.learning.recordings import (
+    BehaviorModel,
+    TrialRecording,
+    prompted_actions,
+    trial_recordings,
+)
 
 END_LABEL = "End"
 KINDS = ("gestural", "verbal")
@@ -353,6 +358,7 @@ def _replay(
         kind = meta.get("response")
         skill = skill_of_label.get(label)
         history: list[int] = []
+        pressed = prompted_actions(trial, true)  # the wizard's prompt button, per action
         for t in range(1, len(true) + 1):
             prev = true[t - 1]
             nxt_start = true[t].start_s if t < len(true) else trial.end_s
@@ -381,7 +387,11 @@ def _replay(
                 executed = action_from_span(trial, start_s=prev.start_s, end_s=prev.end_s)
                 history.append(
                     matcher.behavior_of(
-                        skill, executed, emb.get(executed.phrase) if executed.phrase else None
+                        skill,
+                        executed,
+                        emb.get(executed.phrase) if executed.phrase else None,
+                        opens_trial=t == 1,
+                        prompted=pressed[t - 1],
                     )
                 )
                 child = child_state_from_trial(trial, start_s=start, end_s=end, embeddings=emb)

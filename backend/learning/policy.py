@@ -70,7 +70,13 @@ import numpy as np
 from scipy.ndimage import median_filter
 
 from backend.learning.distance import ActionDistance, ActionSet
-from backend.learning.recordings import PRUNED, Action, BehaviorModel, TrialRecording
+from backend.learning.recordings import (
+    PRUNED,
+    Action,
+    BehaviorModel,
+    TrialRecording,
+    prompted_actions,
+)
 from backend.learning.segmentation import interpolate_lost
 
 END = -2
@@ -897,15 +903,23 @@ class ExecutedActionMatcher:
         distance: ActionDistance,
         embedder: Any,
         gesture_weight: float | None = None,
+        prompted: np.ndarray | None = None,
     ) -> None:
         self.model = model
         self.distance = distance
         self.embedder = embedder
         self.gesture_weight = gesture_weight
+        # Per learned action: the wizard's prompt button was pressed for it.
+        self.prompted = (
+            np.zeros(len(model.actions), dtype=bool)
+            if prompted is None
+            else np.asarray(prompted, dtype=bool)
+        )
         self.frames: dict[str, BodyFrame] = model_body_frames(model)
         self._normalize = bool(self.frames)
         self._sets: dict[int, tuple[np.ndarray, ActionSet]] = {}
         self._scales: dict[int, tuple[float, float]] = {}
+        self._openers: dict[int, np.ndarray] = {}
 
     def add_sessions(self, trials: Sequence[TrialRecording]) -> None:
         """Learn the body frame of sessions the model was not learned from."""
@@ -936,6 +950,18 @@ class ExecutedActionMatcher:
             self._sets[skill] = (idx, _pack_actions(acts, self))
         return self._sets[skill]
 
+    def _opening(self, skill: int) -> np.ndarray:
+        """Per learned action of ``skill`` (``_skill_set`` order): it opened its trial."""
+        if skill not in self._openers:
+            first: dict[tuple[str, int], tuple[float, int]] = {}
+            for i, a in enumerate(self.model.actions):
+                if a.trial_key not in first or a.start_s < first[a.trial_key][0]:
+                    first[a.trial_key] = (a.start_s, i)
+            opening = {i for _, i in first.values()}
+            idx, _ = self._skill_set(skill)
+            self._openers[skill] = np.array([int(i) in opening for i in idx], dtype=bool)
+        return self._openers[skill]
+
     def _term_scales(self, skill: int, table: ActionSet) -> tuple[float, float]:
         """Median gesture and phrase terms among the skill's own learned actions (the units in
         which the phrase-first distance adds them)."""
@@ -965,11 +991,21 @@ class ExecutedActionMatcher:
         phrase_embedding: np.ndarray | None,
         *,
         session_id: str | None = None,
+        opens_trial: bool = False,
+        prompted: bool = False,
     ) -> tuple[int, float]:
         """(index into ``model.actions``, D_a) of the nearest learned action of ``skill``.
 
         ``joints`` ``(n, 12)`` in metres as recorded (lost frames may be NaN); ``session_id``
         names the session whose body frame applies (needed when the model uses one).
+        ``opens_trial``: the action opened its trial, so it is the skill's S^D (DTT: a trial
+        opens with it, and the console delivers it when the skill is chosen): only learned
+        actions that opened their trials are candidates. Without it, a wizard who words the
+        S^D like the demonstrations' prompts ("same as me" / "watch me like this") would
+        have it read as a prompt from the trial's first step on. ``prompted``: the wizard's
+        prompt button was pressed for it: only learned actions it was pressed for are
+        candidates (when the skill has any), for the same reason ("watch and copy" is worded
+        like the S^D "copy me").
         """
         idx, table = self._skill_set(skill)
         j = np.asarray(joints, dtype=np.float64)
@@ -992,12 +1028,37 @@ class ExecutedActionMatcher:
             table = _with_width(table, dim)
         with _one_thread():
             d = self._distances(skill, _with_width(self.distance.prepare([j], [e]), dim), table)
+        pressed = self.prompted[idx]
+        for wanted in (
+            self._opening(skill) if opens_trial else None,
+            # Like with like: a pressed action is one of the pressed ones, an unpressed one of
+            # the unpressed (when the skill has both: a wizard who never presses is unaffected).
+            pressed == prompted if pressed.any() and not pressed.all() else None,
+        ):
+            if wanted is not None and wanted.any():
+                d = np.where(wanted, d, np.inf)
         k = int(np.argmin(d))
         return int(idx[k]), float(d[k])
 
-    def behavior_of(self, skill: int, action: Action, phrase_embedding: np.ndarray | None) -> int:
-        """The behavior of the learned action nearest to an executed :class:`Action`."""
-        i, _ = self.nearest(skill, action.joints, phrase_embedding, session_id=action.session_id)
+    def behavior_of(
+        self,
+        skill: int,
+        action: Action,
+        phrase_embedding: np.ndarray | None,
+        *,
+        opens_trial: bool = False,
+        prompted: bool = False,
+    ) -> int:
+        """The behavior of the learned action nearest to an executed :class:`Action`
+        (``opens_trial``, ``prompted``: see :meth:`nearest`)."""
+        i, _ = self.nearest(
+            skill,
+            action.joints,
+            phrase_embedding,
+            session_id=action.session_id,
+            opens_trial=opens_trial,
+            prompted=prompted,
+        )
         return int(self.model.behavior_of_action[i])
 
 
@@ -1710,6 +1771,12 @@ class KNNPolicy:
         self._embedder = embedder
         self._matcher: ExecutedActionMatcher | None = None
         by_key = {t.key: t for t in trials}
+        # Which learned actions the wizard's prompt button was pressed for (the executed-action
+        # matcher reads a pressed action only as one of those).
+        self._prompted = np.zeros(len(model.actions), dtype=bool)
+        for key, trial in by_key.items():
+            idx = model.actions_of_trial(key)
+            self._prompted[idx] = prompted_actions(trial, [model.actions[i] for i in idx])
         entries: list[TableEntry] = []
         pending: list[tuple[TrialRecording, int, tuple[int, ...], int, float, float]] = []
         for key, skill in sorted(model.trial_skill.items()):
@@ -2402,6 +2469,7 @@ class KNNPolicy:
                 distance=self._distance,
                 embedder=self._embedder,
                 gesture_weight=self.params_.executed_gesture_weight,
+                prompted=self._prompted,
             )
         return self._matcher
 

@@ -8,7 +8,9 @@ imports nothing of the database or the web. Learning never sees annotations: a
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 
@@ -113,18 +115,44 @@ REWARD_WINDOW_S = 3.0
 """How long after the reward button the robot action that delivers the reward may start."""
 
 
-def rewards_of_actions(trial: TrialRecording, actions: list[Action]) -> list[str | None]:
+class _Timed(Protocol):
+    """Anything with a start time (a learned :class:`Action`, an annotated action)."""
+
+    @property
+    def start_s(self) -> float: ...
+
+
+def _pressed_for(t_s: float, actions: Sequence[_Timed]) -> int | None:
+    """The action a console button pressed at ``t_s`` was for: the first (time order) starting
+    from ``REWARD_LEAD_S`` before the press to ``REWARD_WINDOW_S`` after it."""
+    for i, a in enumerate(actions):
+        if t_s - REWARD_LEAD_S <= a.start_s <= t_s + REWARD_WINDOW_S:
+            return i
+    return None
+
+
+def rewards_of_actions(trial: TrialRecording, actions: Sequence[_Timed]) -> list[str | None]:
     """Per action of ``trial`` (time order), the reward the wizard's ``reward`` button named for
-    it: the first action starting from ``REWARD_LEAD_S`` before the press to
-    ``REWARD_WINDOW_S`` after it delivers that reward (None for the other actions)."""
+    it (:func:`_pressed_for`; None for the other actions)."""
     out: list[str | None] = [None] * len(actions)
     for e in trial.events:
         if e.type != "reward" or not e.has_value or e.value is None:
             continue
-        for i, a in enumerate(actions):
-            if e.t - REWARD_LEAD_S <= a.start_s <= e.t + REWARD_WINDOW_S:
-                out[i] = str(e.value)
-                break
+        i = _pressed_for(e.t, actions)
+        if i is not None:
+            out[i] = str(e.value)
+    return out
+
+
+def prompted_actions(trial: TrialRecording, actions: Sequence[_Timed]) -> list[bool]:
+    """Per action of ``trial`` (time order): the wizard's ``prompt_level`` button was pressed
+    for it (:func:`_pressed_for`), so it is a prompt whatever its words."""
+    out = [False] * len(actions)
+    for e in trial.events:
+        if e.type == "prompt_level":
+            i = _pressed_for(e.t, actions)
+            if i is not None:
+                out[i] = True
     return out
 
 
