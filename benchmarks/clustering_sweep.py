@@ -154,6 +154,7 @@ def build(name: str, cache: Path) -> Path:
         action_behavior=np.array(behavior_of),
         phrase=np.array([a.phrase or "" for a in result.model.actions]),
         reward=np.array([r or "" for r in result.rewards or []]),
+        prompted=np.array(result.prompted or [], dtype=bool),
     )
     return path
 
@@ -177,6 +178,7 @@ def score(data: dict, overrides: dict, *, oracle_skills: bool) -> tuple[float, f
         "modality_terms": parts,
         "phrases": [p or None for p in data["phrase"].tolist()],
         "rewards": [r or None for r in data["reward"].tolist()] if "reward" in data else None,
+        "prompted": data["prompted"].tolist() if "prompted" in data else None,
     }
     if oracle_skills:
         truth = trial_skills(data)

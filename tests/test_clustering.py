@@ -530,6 +530,37 @@ def test_wording_roles_keep_a_reward_apart_from_a_prompt_worded_alike() -> None:
     assert adjusted_rand_score(kinds, clus.behavior_of_action_) == 1.0
 
 
+def test_the_prompt_button_makes_an_action_a_prompt_whatever_its_words() -> None:
+    # Wh-question, 8 trials: S^D "what says moo", in half of them the wizard presses the prompt
+    # button and says the question again with the answer modelled (a prompt worded like the
+    # S^D), then praise. By words alone the prompt is the S^D re-delivered.
+    rng = np.random.default_rng(6)
+    kinds, trial_of, phrases, pressed = [], [], [], []
+    for k in range(8):
+        acts = ["sd", "prompt", "praise"] if k % 2 else ["sd", "praise"]
+        kinds += acts
+        trial_of += [k] * len(acts)
+        phrases += [
+            {"sd": "what says moo", "prompt": "what says moo", "praise": "good job"}[a]
+            for a in acts
+        ]
+        pressed += [a == "prompt" for a in acts]
+    kind = np.array(kinds)
+    d = np.where(kind[:, None] == kind[None, :], 0.1, 1.0) + rng.uniform(0, 0.02, (len(kind),) * 2)
+    d = 0.5 * (d + d.T)
+    np.fill_diagonal(d, 0.0)
+
+    def fit(**kw: object) -> np.ndarray:
+        clus = TwoStageClustering(
+            skill_cut="n_clusters", n_skills=1, min_skill_trials=1, wording_roles=True
+        )
+        return clus.fit(d, trial_of, phrases=phrases, **kw).behavior_of_action_
+
+    assert adjusted_rand_score(kinds, fit(prompted=pressed)) == 1.0
+    blind = fit()
+    assert len(set(blind[kind != "praise"].tolist())) == 1  # S^D and prompt: one behavior
+
+
 def test_the_reward_button_names_each_consequence_behavior() -> None:
     # Manding, 8 trials: S^D, then the reward the child asked for; D_a cannot tell "here is
     # your song" from "here is your video" (one word apart), the wizard's reward button can.

@@ -68,6 +68,9 @@ Refinements the default preset switches on (see :class:`TwoStageClustering`):
   behaviors 0.912 -> 0.919 on main, 0.880 -> 0.887 on fresh, better or equal on all 19).
   Prompt types that differ strongly (a spoken and a modelled prompt) still split; the repair
   page splits the others.
+  With ``prompted`` (the wizard's prompt button, :func:`~backend.learning.recordings.prompted_actions`)
+  an action the button was pressed for is a prompt whatever its words (a wh-question asked
+  again with the answer modelled is worded like the S^D).
   With ``rewards`` (the wizard's reward button, :func:`~backend.learning.recordings.rewards_of_actions`)
   a skill's consequences given with the same reward are one behavior, another reward another.
 * ``skill_cut_tolerance``: the skill cut is the finest whose silhouette is within half a
@@ -740,6 +743,7 @@ class TwoStageClustering:
         modality_terms: tuple[np.ndarray, np.ndarray] | None = None,
         phrases: Sequence[str | None] | None = None,
         rewards: Sequence[str | None] | None = None,
+        prompted: Sequence[bool] | None = None,
     ) -> TwoStageClustering:
         """Cluster actions given their ``(n, n)`` D_a matrix and the trial index (0..K-1) of each.
 
@@ -749,6 +753,9 @@ class TwoStageClustering:
         ``rewards``: per action, the reward the wizard's reward button named for it (``None``:
         none; :func:`~backend.learning.recordings.rewards_of_actions`), for ``wording_roles``:
         a skill's consequences given with the same reward are one behavior.
+        ``prompted``: per action, the wizard's prompt button was pressed for it
+        (:func:`~backend.learning.recordings.prompted_actions`), for ``wording_roles``: such
+        an action is a prompt, never the S^D or a consequence, whatever its words.
         """
         d = np.asarray(distances, dtype=np.float64)
         reward_of_action = np.array(
@@ -917,6 +924,11 @@ class TwoStageClustering:
             # Shared praise is a consequence: a prompt worded alike across skills ("the
             # answer is sad", "the answer is cow") is not.
             shared &= end_worded
+        if self.wording_roles and prompted is not None:
+            pressed = np.asarray(prompted, dtype=bool) & ~opens  # a trial never opens with one
+            sd_worded &= ~pressed
+            end_worded &= ~pressed
+            shared &= ~pressed
         self.opening_worded_ = sd_worded
         self.closing_worded_ = end_worded
         # A trial opens with its S^D, never with a consequence: an S^D is not shared praise

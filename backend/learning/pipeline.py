@@ -77,6 +77,7 @@ from backend.learning.recordings import (
     Action,
     BehaviorModel,
     TrialRecording,
+    prompted_actions,
     rewards_of_actions,
 )
 from backend.learning.segmentation import (
@@ -319,7 +320,8 @@ class LearningResult:
     ``segment``, ``embed``, ``distances``, ``clustering`` and ``total`` (seconds).
     ``distances`` is D_a, ``distance_parts`` its gesture and verbal parts (they sum to it
     when ``combine="sum"``), ``trial_of_action`` the trial index of each action and
-    ``rewards`` the reward the wizard's button named for it: what
+    ``rewards`` the reward the wizard's button named for it, ``prompted`` whether the prompt
+    button was pressed for it: what
     :meth:`TwoStageClustering.fit` was given, so clustering can be re-run without D_a.
     """
 
@@ -332,6 +334,7 @@ class LearningResult:
     distance_parts: tuple[np.ndarray, np.ndarray] | None = None
     trial_of_action: np.ndarray | None = None
     rewards: list[str | None] | None = None
+    prompted: list[bool] | None = None
 
 
 def body_frame(
@@ -389,6 +392,7 @@ def learn_behavior_model(
     actions: list[Action] = []
     trial_of_action: list[int] = []
     rewards: list[str | None] = []
+    prompted: list[bool] = []
     shares: list[float] = []
     for k, trial in enumerate(trials):
         trace = trace_trial(trial, params=seg_params, calibration=calib.get(trial.session_id))
@@ -400,6 +404,7 @@ def learn_behavior_model(
         actions.extend(acts)
         trial_of_action.extend([k] * len(acts))
         rewards.extend(rewards_of_actions(trial, acts))
+        prompted.extend(prompted_actions(trial, acts))
         if k % 16 == 0 or k == len(trials) - 1:
             report("segment", (k + 1) / max(len(trials), 1))
     report("segment", 1.0)
@@ -453,6 +458,7 @@ def learn_behavior_model(
         modality_terms=parts if params.combine == "sum" else None,
         phrases=[a.phrase for a in actions],
         rewards=rewards,
+        prompted=prompted,
     )
     report("clustering", 1.0)
     timing["clustering"] = time.perf_counter() - t0
@@ -505,6 +511,7 @@ def learn_behavior_model(
         distance_parts=parts,
         trial_of_action=np.asarray(trial_of_action, dtype=np.int64),
         rewards=rewards,
+        prompted=prompted,
     )
 
 
