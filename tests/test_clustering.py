@@ -242,6 +242,7 @@ def assert_refits(res, preset: str) -> None:
     if m.params["learning"]["combine"] == "sum":
         assert np.allclose(res.distance_parts[0] + res.distance_parts[1], res.distances)
     assert len(res.trial_of_action) == len(m.actions) == len(res.rewards or [])
+    assert len(res.prompted or []) == len(m.actions)
     refit = LearningParams(preset=preset).clustering()
     refit.fit(
         res.distances,
@@ -249,6 +250,7 @@ def assert_refits(res, preset: str) -> None:
         modality_terms=res.distance_parts,
         phrases=[a.phrase for a in m.actions],
         rewards=res.rewards,
+        prompted=res.prompted,
     )
     refit_behaviors = np.where(refit.behavior_of_action_ >= 0, refit.behavior_of_action_, PRUNED)
     assert np.array_equal(refit_behaviors, m.behavior_of_action)
