@@ -411,6 +411,19 @@ def test_matcher_reads_a_trial_opener_as_an_sd_and_a_pressed_action_as_a_prompt(
         oracle, distance=oracle_distance, embedder=embedder, prompted=np.zeros(len(kind), bool)
     )
     assert query(prompt, none, prompted=True) == "prompt" and query(sd, none) == "sd"
+    # The reward button names the reward: one word apart in speech, told apart by the press.
+    kinds = kind.astype(str)
+    given = np.where(
+        np.char.startswith(kinds, "reward_"), np.char.replace(kinds, "reward_", ""), ""
+    )
+    first, other = sorted({str(g) for g in given if g})[:2]
+    one = int(np.flatnonzero(given == first)[0])
+    skill = int(oracle.skill_of_action[one])
+    rewarded = ExecutedActionMatcher(
+        oracle, distance=oracle_distance, embedder=embedder, rewards=[r or None for r in given]
+    )
+    assert query(one, rewarded) == f"reward_{first}"
+    assert query(one, rewarded, reward=other) == f"reward_{other}"
 
 
 def test_the_prompt_button_marks_the_action_it_was_pressed_for() -> None:

@@ -52,6 +52,7 @@ from backend.learning.recordings import (
     BehaviorModel,
     TrialRecording,
     prompted_actions,
+    rewards_of_actions,
     trial_recordings,
 )
 
@@ -358,7 +359,8 @@ def _replay(
         kind = meta.get("response")
         skill = skill_of_label.get(label)
         history: list[int] = []
-        pressed = prompted_actions(trial, true)  # the wizard's prompt button, per action
+        pressed = prompted_actions(trial, true)  # the wizard's buttons, per action
+        rewarded = rewards_of_actions(trial, true)
         for t in range(1, len(true) + 1):
             prev = true[t - 1]
             nxt_start = true[t].start_s if t < len(true) else trial.end_s
@@ -392,6 +394,7 @@ def _replay(
                         emb.get(executed.phrase) if executed.phrase else None,
                         opens_trial=t == 1,
                         prompted=pressed[t - 1],
+                        reward=rewarded[t - 1],
                     )
                 )
                 child = child_state_from_trial(trial, start_s=start, end_s=end, embeddings=emb)

@@ -76,6 +76,7 @@ from backend.learning.recordings import (
     BehaviorModel,
     TrialRecording,
     prompted_actions,
+    rewards_of_actions,
 )
 from backend.learning.segmentation import interpolate_lost
 
@@ -904,6 +905,7 @@ class ExecutedActionMatcher:
         embedder: Any,
         gesture_weight: float | None = None,
         prompted: np.ndarray | None = None,
+        rewards: Sequence[str | None] | None = None,
     ) -> None:
         self.model = model
         self.distance = distance
@@ -914,6 +916,11 @@ class ExecutedActionMatcher:
             np.zeros(len(model.actions), dtype=bool)
             if prompted is None
             else np.asarray(prompted, dtype=bool)
+        )
+        # Per learned action: the reward the wizard's reward button named for it ("": none).
+        self.rewards = np.array(
+            [r or "" for r in rewards] if rewards is not None else [""] * len(model.actions),
+            dtype=object,
         )
         self.frames: dict[str, BodyFrame] = model_body_frames(model)
         self._normalize = bool(self.frames)
@@ -993,6 +1000,7 @@ class ExecutedActionMatcher:
         session_id: str | None = None,
         opens_trial: bool = False,
         prompted: bool = False,
+        reward: str | None = None,
     ) -> tuple[int, float]:
         """(index into ``model.actions``, D_a) of the nearest learned action of ``skill``.
 
@@ -1005,7 +1013,9 @@ class ExecutedActionMatcher:
         have it read as a prompt from the trial's first step on. ``prompted``: the wizard's
         prompt button was pressed for it: only learned actions it was pressed for are
         candidates (when the skill has any), for the same reason ("watch and copy" is worded
-        like the S^D "copy me").
+        like the S^D "copy me"). ``reward``: the reward the wizard's reward button named for it:
+        only learned actions that gave the same reward are candidates (when the skill has any;
+        "here is your song" and "here is your video" are one word apart).
         """
         idx, table = self._skill_set(skill)
         j = np.asarray(joints, dtype=np.float64)
@@ -1034,6 +1044,7 @@ class ExecutedActionMatcher:
             # Like with like: a pressed action is one of the pressed ones, an unpressed one of
             # the unpressed (when the skill has both: a wizard who never presses is unaffected).
             pressed == prompted if pressed.any() and not pressed.all() else None,
+            self.rewards[idx] == reward if reward else None,
         ):
             if wanted is not None and wanted.any():
                 d = np.where(wanted, d, np.inf)
@@ -1048,9 +1059,10 @@ class ExecutedActionMatcher:
         *,
         opens_trial: bool = False,
         prompted: bool = False,
+        reward: str | None = None,
     ) -> int:
         """The behavior of the learned action nearest to an executed :class:`Action`
-        (``opens_trial``, ``prompted``: see :meth:`nearest`)."""
+        (``opens_trial``, ``prompted``, ``reward``: see :meth:`nearest`)."""
         i, _ = self.nearest(
             skill,
             action.joints,
@@ -1058,6 +1070,7 @@ class ExecutedActionMatcher:
             session_id=action.session_id,
             opens_trial=opens_trial,
             prompted=prompted,
+            reward=reward,
         )
         return int(self.model.behavior_of_action[i])
 
@@ -1771,12 +1784,16 @@ class KNNPolicy:
         self._embedder = embedder
         self._matcher: ExecutedActionMatcher | None = None
         by_key = {t.key: t for t in trials}
-        # Which learned actions the wizard's prompt button was pressed for (the executed-action
-        # matcher reads a pressed action only as one of those).
+        # Which learned actions the wizard's prompt button was pressed for, and which reward
+        # the reward button named (the executed-action matcher matches like with like).
         self._prompted = np.zeros(len(model.actions), dtype=bool)
+        self._rewards: list[str | None] = [None] * len(model.actions)
         for key, trial in by_key.items():
             idx = model.actions_of_trial(key)
-            self._prompted[idx] = prompted_actions(trial, [model.actions[i] for i in idx])
+            acts = [model.actions[i] for i in idx]
+            self._prompted[idx] = prompted_actions(trial, acts)
+            for i, r in zip(idx, rewards_of_actions(trial, acts), strict=True):
+                self._rewards[i] = r
         entries: list[TableEntry] = []
         pending: list[tuple[TrialRecording, int, tuple[int, ...], int, float, float]] = []
         for key, skill in sorted(model.trial_skill.items()):
@@ -2470,6 +2487,7 @@ class KNNPolicy:
                 embedder=self._embedder,
                 gesture_weight=self.params_.executed_gesture_weight,
                 prompted=self._prompted,
+                rewards=self._rewards,
             )
         return self._matcher
 

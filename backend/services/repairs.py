@@ -26,7 +26,12 @@ from sqlalchemy import func, select, update
 from sqlalchemy.orm import Session
 
 from backend.db.models import AuditEntry, ModelAction, ModelDraft, ModelVersion, utcnow
-from backend.learning.recordings import PRUNED, BehaviorModel, prompted_actions
+from backend.learning.recordings import (
+    PRUNED,
+    BehaviorModel,
+    prompted_actions,
+    rewards_of_actions,
+)
 from backend.services.audit import record_audit
 from backend.services.models import (
     _typical_phrase,
@@ -994,6 +999,7 @@ def _replay_clusters(
             continue
         history: list[int] = []
         pressed = prompted_actions(trial, [truth.actions[i] for i in idx])
+        rewarded = rewards_of_actions(trial, [truth.actions[i] for i in idx])
         for t in range(1, len(idx) + 1):
             prev = truth.actions[idx[t - 1]]
             nxt = truth.actions[idx[t]].start_s if t < len(idx) else trial.end_s
@@ -1003,7 +1009,12 @@ def _replay_clusters(
                 b = int(cond.behavior_of_action[idx[t - 1]])
                 if b == PRUNED or b not in known:
                     b = matcher.behavior_of(
-                        skill, prev, None, opens_trial=t == 1, prompted=pressed[t - 1]
+                        skill,
+                        prev,
+                        None,
+                        opens_trial=t == 1,
+                        prompted=pressed[t - 1],
+                        reward=rewarded[t - 1],
                     )
                 history.append(b)
                 start, end = state_window_s(
