@@ -406,6 +406,13 @@ def test_matcher_reads_a_trial_opener_as_an_sd_and_a_pressed_action_as_a_prompt(
     )
     assert query(sd, pressed, prompted=True) == "prompt"
     assert query(prompt, pressed, prompted=False) != "prompt"  # like with like
+    # Constraints that leave no candidate together: the earlier (the trial opener) holds.
+    a = oracle.actions[prompt]
+    e = embedder.embed([a.phrase])[0] if a.phrase else None
+    j, dist = pressed.nearest(
+        skill, a.joints, e, session_id=a.session_id, opens_trial=True, prompted=True
+    )
+    assert kind[j] == "sd" and np.isfinite(dist)
     # A wizard who never presses the button is matched as before.
     none = ExecutedActionMatcher(
         oracle, distance=oracle_distance, embedder=embedder, prompted=np.zeros(len(kind), bool)

@@ -1046,7 +1046,8 @@ class ExecutedActionMatcher:
             pressed == prompted if pressed.any() and not pressed.all() else None,
             self.rewards[idx] == reward if reward else None,
         ):
-            if wanted is not None and wanted.any():
+            # Each constraint applies only if it leaves a candidate the others left.
+            if wanted is not None and (wanted & np.isfinite(d)).any():
                 d = np.where(wanted, d, np.inf)
         k = int(np.argmin(d))
         return int(idx[k]), float(d[k])
