@@ -914,7 +914,7 @@ class TwoStageClustering:
                 opens,
                 skill_of_action,
                 respell=RESPELL_SIMILARITY,
-                other_skills_share=0.5,
+                other_skills_share=SIBLING_OPENING_SHARE,
             )
             # A consequence ends its trial every time; a prompt only when the trial is given up.
             end_worded = (
@@ -1070,6 +1070,11 @@ RESPELL_SIMILARITY = 0.8
 """Spelling alikeness (difflib's ratio) at which a wording heard once is taken for one heard
 often: "what the am feeling" / "what am i feeling" 0.83, while a prompt and its S^D share
 less ("the cow says moo" / "who says moo" 0.79)."""
+
+SIBLING_OPENING_SHARE = 0.5
+"""A wording its own skill never opened a trial with is an S^D when at least this share of its
+uses in all skills open trials (:func:`worded_like`'s ``other_skills_share``): a prompt never
+opens one, an S^D variant mostly does."""
 
 
 def split_by_opening(

@@ -917,6 +917,14 @@ class ExecutedActionMatcher:
             if prompted is None
             else np.asarray(prompted, dtype=bool)
         )
+        # Per learned action: it opened its trial (the first of its trial's actions).
+        first: dict[tuple[str, int], int] = {}
+        for i, a in enumerate(model.actions):
+            j = first.get(a.trial_key)
+            if j is None or a.start_s < model.actions[j].start_s:
+                first[a.trial_key] = i
+        self.opens = np.zeros(len(model.actions), dtype=bool)
+        self.opens[list(first.values())] = True
         # Per learned action: the reward the wizard's reward button named for it ("": none).
         self.rewards = np.array(
             [r or "" for r in rewards] if rewards is not None else [""] * len(model.actions),
@@ -926,7 +934,6 @@ class ExecutedActionMatcher:
         self._normalize = bool(self.frames)
         self._sets: dict[int, tuple[np.ndarray, ActionSet]] = {}
         self._scales: dict[int, tuple[float, float]] = {}
-        self._openers: dict[int, np.ndarray] = {}
 
     def add_sessions(self, trials: Sequence[TrialRecording]) -> None:
         """Learn the body frame of sessions the model was not learned from."""
@@ -956,18 +963,6 @@ class ExecutedActionMatcher:
             acts = [m.actions[i] for i in idx]
             self._sets[skill] = (idx, _pack_actions(acts, self))
         return self._sets[skill]
-
-    def _opening(self, skill: int) -> np.ndarray:
-        """Per learned action of ``skill`` (``_skill_set`` order): it opened its trial."""
-        if skill not in self._openers:
-            first: dict[tuple[str, int], tuple[float, int]] = {}
-            for i, a in enumerate(self.model.actions):
-                if a.trial_key not in first or a.start_s < first[a.trial_key][0]:
-                    first[a.trial_key] = (a.start_s, i)
-            opening = {i for _, i in first.values()}
-            idx, _ = self._skill_set(skill)
-            self._openers[skill] = np.array([int(i) in opening for i in idx], dtype=bool)
-        return self._openers[skill]
 
     def _term_scales(self, skill: int, table: ActionSet) -> tuple[float, float]:
         """Median gesture and phrase terms among the skill's own learned actions (the units in
@@ -1040,7 +1035,7 @@ class ExecutedActionMatcher:
             d = self._distances(skill, _with_width(self.distance.prepare([j], [e]), dim), table)
         pressed = self.prompted[idx]
         for wanted in (
-            self._opening(skill) if opens_trial else None,
+            self.opens[idx] if opens_trial else None,
             # Like with like: a pressed action is one of the pressed ones, an unpressed one of
             # the unpressed (when the skill has both: a wizard who never presses is unaffected).
             pressed == prompted if pressed.any() and not pressed.all() else None,
