@@ -113,21 +113,31 @@ def test_suggestion_lists_alternatives_of_the_skill_and_is_json(fitted_policy: K
     } <= set(doc["neighbors"][0])
 
 
-def test_an_unseen_history_still_yields_an_uncertain_suggestion(fitted_policy: KNNPolicy) -> None:
+def test_an_unseen_history_still_yields_a_suggestion(fitted_policy: KNNPolicy) -> None:
     skill = max(fitted_policy.skills_, key=lambda s: len(fitted_policy.table(s)))
     entries = fitted_policy.table(skill)
     seen = {e.history for e in entries}
     sd = entries[0].history[0]
     history = (sd,) * 7  # never demonstrated: the S^D seven times
     assert history not in seen
-    s = fitted_policy.suggest(PolicyState(skill=skill, history=history, child=entries[0].child))
-    assert s.history_match in ("softened", "none")
-    assert not s.certain
-    assert s.behavior in fitted_policy.behaviors_of_skill_[skill]
-    # The nearest neighbor decided it; the others may match the history less well but the
-    # child's response better (the default preset's response features), never fully.
-    assert s.neighbors[0].history_match == s.history_match
-    assert all(n.history_match != "full" for n in s.neighbors)
+    far = ChildState(
+        joints=entries[0].child.joints + 0.3, rate_hz=entries[0].child.rate_hz, phrases=()
+    )
+    for child in (entries[0].child, far):
+        s = fitted_policy.suggest(PolicyState(skill=skill, history=history, child=child))
+        assert s.history_match in ("softened", "none")
+        assert s.behavior in fitted_policy.behaviors_of_skill_[skill]
+        if fitted_policy.params_.certain_history == "full":
+            assert not s.certain  # the paper: a softened answer is never certain
+        else:  # the default: the state distance alone decides, whatever the match
+            assert s.certain == (s.distance <= fitted_policy.threshold_)
+        # The nearest neighbor decided it; the others may match the history less well but
+        # the child's response better (the response features), never fully.
+        assert s.neighbors[0].history_match == s.history_match
+        assert all(n.history_match != "full" for n in s.neighbors)
+    # The demonstrated state itself is direct evidence, even on a softened history.
+    near = fitted_policy.suggest(PolicyState(skill=skill, history=history, child=entries[0].child))
+    assert near.certain == (fitted_policy.params_.certain_history == "any")
 
 
 def test_calibration_separates_right_from_wrong(fitted_policy: KNNPolicy) -> None:

@@ -205,7 +205,8 @@ def test_online_layer_learns_lists_undoes_and_folds(client: TestClient, model_id
     # A history never seen (the S^D three times) still yields a suggestion, on a softened match.
     body["history"] = body["history"] * 3
     s = client.post(f"/api/v1/models/{model_id}/suggest", json=body).json()
-    assert s["history_match"] != "full" and s["certain"] is False
+    assert s["history_match"] != "full"
+    assert s["certain"] is (s["distance"] <= s["threshold"])  # the default: distance decides
     d = client.post(
         f"/api/v1/models/{model_id}/decisions", json={"suggestion_id": s["suggestion_id"]}
     ).json()

@@ -125,6 +125,7 @@ _PRESETS: dict[str, dict[str, Any]] = {
         "gesture_features": False,
         "executed_gesture_weight": None,
         "role_model": False,
+        "certain_history": "full",
     },
     "default": {
         "k": 1,
@@ -148,9 +149,12 @@ _PRESETS: dict[str, dict[str, Any]] = {
         "gesture_features": False,
         "executed_gesture_weight": 0.2,
         "role_model": True,
+        "certain_history": "any",
     },
 }
 PRESETS = tuple(_PRESETS)
+# The softest history level (see _history_level) a certain suggestion may rest on.
+_CERTAIN_LEVEL = {"full": 0, "count": 1, "any": 3}
 _NONE_IS_A_VALUE = ("history_penalty", "term_scale", "executed_gesture_weight")
 _PENALTIES = (0.1, 0.3, 1.0, 3.0)  # history_penalty="auto" candidates, in D_a units
 _WEIGHT_RATIOS = (1 / 30, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0)  # d / c candidates of per-skill attention
@@ -232,6 +236,16 @@ class PolicyParams:
     response_window_s:
         A state lasts at most this long after the previous action's end (the console's
         response window).
+    certain_history:
+        The softest history match a certain suggestion may rest on: ``"full"`` (the paper:
+        a softened answer is never certain), ``"count"`` (also the same last behavior given
+        as often, the DQN paper's prompt count) or ``"any"`` (the state distance alone
+        decides; the history match stays in the suggestion for the wizard to see). It applies
+        with a history penalty; with hard history levels (``history_penalty=None``) only a
+        full-history answer is certain, as in the paper. With a penalty the entries of every level already compete, so a near neighbor on a
+        softened history is as strong evidence as one on the full history: on held-out
+        simulated participants it separated right from wrong answers better than the
+        history level did (see DEVELOPERS.md).
     min_certain_fraction:
         Calibration keeps at least this share of calibration decisions certain.
     n_neighbors_shown:
@@ -270,6 +284,7 @@ class PolicyParams:
     response_features: bool | None = None
     gesture_features: bool | None = None
     role_model: bool | None = None
+    certain_history: str | None = None
     history_penalty: float | str | None = field(default="preset")
     term_scale: str | None = field(default="preset")
     executed_gesture_weight: float | str | None = field(default="preset")
@@ -303,6 +318,11 @@ class PolicyParams:
         if self.state_weighting not in ("unit_free", "paper"):
             raise ValueError(
                 f"state_weighting must be 'unit_free' or 'paper', got {self.state_weighting!r}"
+            )
+        if self.certain_history not in _CERTAIN_LEVEL:
+            raise ValueError(
+                f"certain_history must be one of {', '.join(_CERTAIN_LEVEL)}, "
+                f"got {self.certain_history!r}"
             )
         if self.response_window_s <= 0:
             raise ValueError(f"response_window_s must be positive, got {self.response_window_s!r}")
@@ -1916,8 +1936,8 @@ class KNNPolicy:
 
         Hard history (``penalty`` None): from the entries with the same full history. Soft
         history: from all entries, each distance plus ``penalty`` times its history level;
-        only answers decided by a full-history neighbor are returned (the others are never
-        certain, so they do not inform the threshold).
+        an answer decided on a history softer than ``certain_history`` allows is returned
+        with an infinite distance (it is never certain, so it does not move the threshold).
         """
         levels = self._level_matrix(table)
         other = np.array([[gi != gj for gj in groups] for gi in groups], dtype=bool)
@@ -2028,10 +2048,8 @@ class KNNPolicy:
         return wg * gpart + wv * vpart + rw * rpart + _ROLE_WEIGHT * opart
 
     def _certain_level(self) -> int:
-        """The softest history a certain suggestion may rest on: the full one (the paper), or,
-        with the pooled role model, the same last behavior given as often (the DQN paper's
-        prompt count: what the protocol's next step depends on)."""
-        return 1 if self._role_model is not None else 0
+        """The softest history level (see ``_history_level``) a certain suggestion may rest on."""
+        return _CERTAIN_LEVEL[self.params_.certain_history]
 
     def _role_group(self, e: TableEntry) -> Any:
         """The group an entry is left out with in the pooled role model (its participant)."""
