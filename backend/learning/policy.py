@@ -41,7 +41,10 @@ Two presets:
     decided by protocol role pooled across skills (``role_model``: after the S^D or a prompt,
     the child's response measured against what its own skill asks, against every skill's
     demonstrations, gives the odds of consequence, S^D again, prompt and ``End``; a skill's
-    table holds too few such decisions to learn them alone). Forearm-unit joints
+    table holds too few such decisions to learn them alone), and certainty decided by the
+    state distance alone on any history match (``certain_history="any"``: with the soft match a
+    near neighbor on a softened history is as good evidence as one on the full history; the
+    match stays in the suggestion). Forearm-unit joints
     (``scale_joints``: a window's forearm estimate is noisy), mirrored-arm matching
     (``mirror_invariant``), K > 1, local scaling (``local_scaling``) and gesture response
     features (``gesture_features``: the child's motion against the modelled gestures by
