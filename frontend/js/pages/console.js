@@ -603,7 +603,7 @@ function renderSuggestion(ui, session, state, { accept, choose }) {
     h("p", { class: "next-label muted" }, `Next for ${p.skill_name}:`),
     h("p", { class: "behavior", id: "cs-behavior" }, p.behavior_name),
     h("p", { class: "why" },
-      `distance ${d === null ? "–" : d.toFixed(3)} ${certain ? "<" : "≥"} threshold ${thr === null ? "–" : thr.toFixed(3)} · ${MATCH[p.history_match] || p.history_match}`),
+      `distance ${d === null ? "–" : d.toFixed(3)} ${d !== null && thr !== null && d <= thr ? "≤" : ">"} threshold ${thr === null ? "–" : thr.toFixed(3)} · ${MATCH[p.history_match] || p.history_match}`),
     h("div", { class: "dist", title: "the nearest state's distance against the certainty threshold" },
       h("span", { style: `width:${Math.min(100, (100 * (d ?? 0)) / Math.max(1e-9, 2 * (thr || 1)))}%` }),
       h("i", { style: "left:50%" })),
