@@ -245,10 +245,10 @@ class PolicyParams:
         as often, the DQN paper's prompt count) or ``"any"`` (the state distance alone
         decides; the history match stays in the suggestion for the wizard to see). It applies
         with a history penalty; with hard history levels (``history_penalty=None``) only a
-        full-history answer is certain, as in the paper. With a penalty the entries of every level already compete, so a near neighbor on a
-        softened history is as strong evidence as one on the full history: on held-out
-        simulated participants it separated right from wrong answers better than the
-        history level did (see DEVELOPERS.md).
+        full-history answer is certain, as in the paper. With a penalty the entries of every
+        level already compete, so a near neighbor on a softened history is as strong evidence
+        as one on the full history: on held-out simulated participants it separated right
+        from wrong answers better than the history level did (see DEVELOPERS.md).
     min_certain_fraction:
         Calibration keeps at least this share of calibration decisions certain.
     n_neighbors_shown:
