@@ -129,7 +129,7 @@ def suggestion_requests(settings: Settings, model_id: int) -> list[dict[str, Any
     and the child's joints and phrases from the previous action's start to the state window's
     end (what the live console sends)."""
     from backend.db.session import session_scope
-    from backend.learning.policy import state_window_s
+    from backend.learning.states import state_window_s
     from backend.services.models import get_version
     from backend.services.sessions import load_demonstrations
 

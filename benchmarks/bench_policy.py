@@ -38,16 +38,11 @@ from backend.learning.evaluation import (
     evaluate,
     format_tables_side_by_side,
 )
+from backend.learning.executed import action_from_span
 from backend.learning.metrics import true_actions
-from backend.learning.policy import (
-    KNNPolicy,
-    PolicyParams,
-    PolicyState,
-    action_from_span,
-    child_state_from_trial,
-    state_window_s,
-)
+from backend.learning.policy import KNNPolicy, PolicyParams
 from backend.learning.recordings import trial_recordings
+from backend.learning.states import PolicyState, child_state_from_trial, state_window_s
 
 PRESETS = ("paper", "default")
 KINDS = ("all", "gestural", "verbal")

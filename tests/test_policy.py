@@ -9,22 +9,17 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from backend.learning.metrics import majority_labels, true_action_labels
-from backend.learning.policy import (
-    END,
+from backend.learning.executed import (
     ActionRotation,
-    ChildState,
     ExecutedActionMatcher,
-    KNNPolicy,
-    PolicyInputError,
-    PolicyParams,
-    PolicyState,
-    TableEntry,
     action_from_span,
     behavior_of_executed_action,
     typical_actions,
 )
+from backend.learning.metrics import majority_labels, true_action_labels
+from backend.learning.policy import KNNPolicy, PolicyParams
 from backend.learning.recordings import Action, BehaviorModel
+from backend.learning.states import END, ChildState, PolicyInputError, PolicyState, TableEntry
 from tests.learning_fixtures import make_trial
 from tests.policy_fixtures import *  # noqa: F403
 
@@ -274,7 +269,7 @@ def test_behavior_roles_follow_the_trial_structure(oracle: BehaviorModel) -> Non
 
 
 def test_pooling_the_response_decision_beats_each_skill_alone() -> None:
-    from backend.learning.policy import _CONTEXT_WEIGHT, _ROLE_K, ROLES
+    from backend.learning.response import _CONTEXT_WEIGHT, _ROLE_K, ROLES
     from tests.policy_fixtures import _policy
 
     # Each skill holds a handful of response decisions (after its S^D or a prompt); all skills
@@ -467,7 +462,7 @@ def test_fitted_matcher_follows_the_preset(fitted_policy: KNNPolicy) -> None:
 
 
 def test_gesture_features_tell_the_modelled_gesture_from_rest() -> None:
-    from backend.learning.policy import _GestureBank, _subsequence_dtw
+    from backend.learning.response import _GestureBank, _subsequence_dtw
 
     rate = 20.0
     t = np.arange(0, 2.0, 1 / rate)
@@ -476,7 +471,7 @@ def test_gesture_features_tell_the_modelled_gesture_from_rest() -> None:
     lift = np.clip(t / 0.5, 0, 1)
     wave[:, 8] += 0.6 * lift
     wave[:, 6] += 0.15 * lift * np.sin(2 * np.pi * 2 * t)
-    from backend.learning.policy import _body_relative
+    from backend.learning.response import _body_relative
 
     template = _body_relative(wave, rate)
     active = np.flatnonzero(np.abs(template).max(axis=1) > 0.5)
@@ -497,7 +492,7 @@ def test_gesture_features_tell_the_modelled_gesture_from_rest() -> None:
 
 def test_still_for_measures_the_stillness_at_the_window_end() -> None:
     """A child who answered and stopped 1 s ago, one still gesturing, one who never moved."""
-    from backend.learning.policy import _QUIET_S, _body_relative, _still_share
+    from backend.learning.response import _QUIET_S, _body_relative, _still_share
 
     rate = 20.0
     rest = np.tile(np.array([0.2, 0.0, -0.5, 0.2, 0.0, -0.25] * 2), (100, 1))  # 5 s

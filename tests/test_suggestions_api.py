@@ -134,7 +134,7 @@ def test_suggest_returns_evidence_and_is_stored(client: TestClient, model_id: in
 def test_the_stored_suggestion_is_the_served_one_and_its_state_replays(
     client: TestClient, model_id: int, settings: Settings
 ) -> None:
-    from backend.learning.policy import ChildState
+    from backend.learning.states import ChildState
 
     body = _first_trial_state(client, model_id)
     body["child"]["frames"][5] = None  # tracking lost for a frame,
@@ -171,7 +171,7 @@ def test_json_columns_encode_as_before_except_the_pre_encoded_ones() -> None:
 def test_the_stored_state_is_the_states_own_dict_with_its_data() -> None:
     import json
 
-    from backend.learning.policy import ChildState
+    from backend.learning.states import ChildState
     from backend.services.policy import _encoded_state
 
     rng = np.random.default_rng(3)

@@ -9,7 +9,7 @@ from sqlalchemy.exc import DBAPIError
 
 from backend.demonstrations import BundleError, BundleTooLargeError
 from backend.learning.evaluation import EvaluationInputError
-from backend.learning.policy import PolicyInputError
+from backend.learning.states import PolicyInputError
 from backend.services.jobs import JobNotFoundError, TooManyJobsError
 from backend.services.live import LiveConflictError, LiveInputError, LiveSessionNotFoundError
 from backend.services.models import ActionNotFoundError, ModelNotFoundError, NothingToLearnError

@@ -32,28 +32,27 @@ import numpy as np
 
 from backend.demonstrations.bundle import Demonstration, bundle_to_dict
 from backend.learning.distance import ActionDistance
+from backend.learning.executed import action_from_span
 from backend.learning.metrics import (
     majority_labels,
     score_clustering,
     true_action_labels,
     true_actions,
 )
-from backend.learning.policy import (
-    END,
-    KNNPolicy,
-    PolicyInputError,
-    PolicyParams,
-    PolicyState,
-    action_from_span,
-    child_state_from_trial,
-    state_window_s,
-)
+from backend.learning.policy import KNNPolicy, PolicyParams
 from backend.learning.recordings import (
     BehaviorModel,
     TrialRecording,
     prompted_actions,
     rewards_of_actions,
     trial_recordings,
+)
+from backend.learning.states import (
+    END,
+    PolicyInputError,
+    PolicyState,
+    child_state_from_trial,
+    state_window_s,
 )
 
 END_LABEL = "End"

@@ -71,7 +71,7 @@ from backend.demonstrations.bundle import (
     Phrase,
     SessionInfo,
 )
-from backend.learning.policy import END, PolicyInputError
+from backend.learning.states import END, PolicyInputError
 from backend.live import protocol as wire
 from backend.services import policy as policy_service
 from backend.services.audit import record_audit

@@ -24,18 +24,17 @@ from backend.config import Settings
 from backend.db.models import Decision, ModelVersion, OnlineEntry, SuggestionRecord, utcnow
 from backend.db.session import JSONText, encode_json
 from backend.learning.distance import ActionDistance
-from backend.learning.policy import (
+from backend.learning.executed import ActionRotation
+from backend.learning.policy import KNNPolicy, PolicyParams
+from backend.learning.recordings import trial_recordings
+from backend.learning.states import (
     END,
-    ActionRotation,
     ChildState,
-    KNNPolicy,
     PolicyInputError,
-    PolicyParams,
     PolicyState,
     TableEntry,
     behavior_name,
 )
-from backend.learning.recordings import trial_recordings
 from backend.services.audit import record_audit
 from backend.services.embedding import shared_embedder
 from backend.services.models import ModelNotFoundError, behavior_model_of, get_version

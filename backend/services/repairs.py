@@ -977,7 +977,7 @@ def _replay_clusters(
 ) -> None:
     """The paper's measure on held-out trials: the policy of ``cond`` suggests each next
     behavior; it is right when (mapped to the repaired clusters) it is the repaired behavior."""
-    from backend.learning.policy import (
+    from backend.learning.states import (
         END,
         PolicyInputError,
         PolicyState,

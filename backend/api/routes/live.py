@@ -26,7 +26,7 @@ from pydantic import TypeAdapter, ValidationError
 from backend.api.deps import ActorDep, DbDep
 from backend.api.errors import ApiError, http_error
 from backend.api.schemas import ErrorOut
-from backend.learning.policy import PolicyInputError
+from backend.learning.states import PolicyInputError
 from backend.live import protocol as wire
 from backend.services import live as service
 from backend.services.live import LiveHub

@@ -80,7 +80,7 @@ class ChildStateIn(BaseModel):
         frames = [[None] * 12 if f is None else f for f in self.frames]
         for i, f in enumerate(frames):
             if len(f) != 12:
-                from backend.learning.policy import PolicyInputError
+                from backend.learning.states import PolicyInputError
 
                 raise PolicyInputError(f"child.frames[{i}]: expected 12 numbers, got {len(f)}")
         return {**self.model_dump(exclude={"frames"}), "frames": frames}
@@ -107,7 +107,7 @@ class DecisionRequest(BaseModel):
 
 
 def _behavior_id(b: int | str | None) -> int | None:
-    from backend.learning.policy import END
+    from backend.learning.states import END
 
     return END if b == "End" else b  # type: ignore[return-value]
 
