@@ -188,6 +188,30 @@ def ensure_bundled_dataset(settings: Settings, *, random_state: int = 0) -> int:
 # --------------------------------------------------------------------------- models
 
 
+def ensure_demo_model(settings: Settings) -> int | None:
+    """Learn a model from the stored sessions (default preset) and make it the console's,
+    unless a model is stored: the demo's console can suggest from its first trial."""
+    from backend.db.session import session_scope
+    from backend.services.models import activate_version, learn_model, list_versions
+
+    with session_scope(settings) as db:
+        if list_versions(db):
+            return None
+    _note("learning a model from the stored sessions (default preset) ...")
+    bars = _StageBars()
+    try:
+        learned = learn_model(settings, name="demo", actor=settings.local_user, progress=bars)
+    finally:
+        bars.close()
+    with session_scope(settings) as db:
+        activate_version(db, learned.id, actor=settings.local_user)
+    _note(
+        f"model {learned.id}: {learned.n_skills} skills, {learned.n_behaviors} behaviors "
+        f"in {learned.timing_s.get('total', 0):.1f} s (the console's active model)"
+    )
+    return learned.id
+
+
 class _StageBars:
     """One progress bar per learning stage on standard error."""
 
@@ -558,6 +582,7 @@ def cmd_demo(args: argparse.Namespace, settings: Settings) -> int:
     n = ensure_bundled_dataset(settings)
     if n:
         _note(f"imported {n} simulated sessions into {settings.resolved_database_url}")
+    ensure_demo_model(settings)
     if settings.start_bridge:
         _note(f"simulated NAO: 3D view at http://127.0.0.1:{settings.viser_port}/")
     print(f"Transparent LfD Console: http://{settings.host}:{settings.port}/", flush=True)
@@ -734,7 +759,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     for name, func, text in (
         ("serve", cmd_serve, "run the web service"),
-        ("demo", cmd_demo, "store the bundled simulated dataset (if empty) and run the service"),
+        (
+            "demo",
+            cmd_demo,
+            "store the bundled simulated dataset and learn a model (if none), run the service",
+        ),
     ):
         s = sub.add_parser(name, parents=[common], help=text)
         s.add_argument("--host", help="interface to listen on (default 127.0.0.1)")

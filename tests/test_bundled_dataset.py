@@ -118,6 +118,9 @@ def test_tlfd_demo_serves_the_bundled_dataset(tmp_path: Path) -> None:
         sessions = httpx.get(f"http://127.0.0.1:{port}/api/v1/sessions", headers=auth).json()
         assert sum(s["n_trials"] for s in sessions) == 144
         assert len({s["participant"] for s in sessions}) == 4
+        # ... and learned a model from them, the console's active one
+        models = httpx.get(f"http://127.0.0.1:{port}/api/v1/models", headers=auth).json()
+        assert [(m["status"], m["active"]) for m in models] == [("ready", True)]
         assert "Transparent LfD Console" in httpx.get(f"http://127.0.0.1:{port}/").text
         robot = {}
         for _ in range(50):  # the app connects to the bridge it started in the background

@@ -1,12 +1,12 @@
 """The Console page in headless Chromium (Playwright) against a real server on 127.0.0.1:
 a whole assisted session with the simulated participant, run from the keyboard (N, Enter, a
 number key, Esc, R), a dropped WebSocket and a page reload on the way; then the recorded
-session and the decisions over the API. Saves the screenshot docs/console.png (1280x800)."""
+session and the decisions over the API. (The README's picture of the console, with the robot
+connected, comes from tests/test_robot_view.py.)"""
 
 from __future__ import annotations
 
 import contextlib
-import os
 import tempfile
 import time
 from collections.abc import Iterator
@@ -24,11 +24,7 @@ from tests.servers import CHROMIUM, CHROMIUM_ARGS, free_port, require_chromium, 
 
 pytestmark = pytest.mark.browser
 
-# The README's picture is refreshed with TLFD_CONSOLE_SCREENSHOT=docs/console.png; a plain run
-# leaves the tracked file alone.
-SCREENSHOT = Path(
-    os.environ.get("TLFD_CONSOLE_SCREENSHOT", Path(tempfile.gettempdir()) / "tlfd-console.png")
-)
+SCREENSHOT = Path(tempfile.gettempdir()) / "tlfd-console.png"  # to look at after a failure
 
 
 @pytest.fixture(scope="module")
@@ -142,7 +138,7 @@ def test_console_session_keyboard_only(server: dict[str, Any]) -> None:
         page.wait_for_selector(".conn.open")
         _decided(page, 3)
 
-        # the screenshot for the README: a pending suggestion with its evidence
+        # a screenshot: a pending suggestion with its evidence
         _wait_pending(page)
         replay = page.locator("#cs-evidence .neighbor button").first
         with contextlib.suppress(

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 
+import numpy as np
 import pytest
 import viser
 from fastapi.testclient import TestClient
@@ -56,10 +57,23 @@ def test_view_not_running_is_503(sqlite_settings: Settings) -> None:
         assert r.status_code == 503 and "not running" in r.json()["detail"]
 
 
+def _orange_pixels(png: bytes) -> int:
+    """Pixels of the URDF's orange (the NAO's shoulders and hands) in a screenshot."""
+    import io
+
+    from PIL import Image
+
+    img = np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).astype(int)
+    r, g, b = img[..., 0], img[..., 1], img[..., 2]
+    return int(((r > 180) & (g > 90) & (g < 180) & (b < 90)).sum())
+
+
 @pytest.mark.browser
 @pytest.mark.slow
-def test_console_embeds_the_robot_view(tmp_path) -> None:  # type: ignore[no-untyped-def]
-    """`tlfd demo` (service + simulated NAO): the Console page's robot panel shows viser's scene."""
+def test_console_drives_the_simulated_robot_and_shows_it(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """`tlfd demo` (service + simulated NAO): an assisted session on the Console page with the
+    robot connected, a suggestion accepted and performed, and the robot panel showing viser's
+    scene. Saves the README's picture when TLFD_CONSOLE_SCREENSHOT names a path."""
     import os
     import signal
     import subprocess
@@ -83,6 +97,22 @@ def test_console_embeds_the_robot_view(tmp_path) -> None:  # type: ignore[no-unt
         env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
     )  # fmt: skip
     base = f"http://127.0.0.1:{port}"
+
+    def state(page):  # type: ignore[no-untyped-def]
+        return page.evaluate("window.tlfdConsole.state")
+
+    def wait_pending(page):  # type: ignore[no-untyped-def]
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:
+            st = state(page)
+            if st["pending"] is not None and st["phase"] == "deciding":
+                return st
+            if st["phase"] == "idle" and st["trial"] is None:
+                page.keyboard.press("n")
+                page.wait_for_function("window.tlfdConsole.state.trial !== null", timeout=10_000)
+            page.wait_for_timeout(100)
+        raise AssertionError(f"no suggestion in 30 s: {state(page)['phase']}")
+
     try:
         deadline = time.monotonic() + 90
         while time.monotonic() < deadline:
@@ -99,9 +129,45 @@ def test_console_embeds_the_robot_view(tmp_path) -> None:  # type: ignore[no-unt
             page.fill("#login-password", "view-password")
             page.keyboard.press("Enter")
             page.wait_for_url(f"{base}/console*")
+            # The demo learns its model after the service is up: wait for its skills.
+            deadline = time.monotonic() + 90
+            while page.locator("#cs-skills input").count() == 0:
+                assert time.monotonic() < deadline, "the demo's model never became ready"
+                page.wait_for_timeout(1000)
+                page.reload()
+                page.wait_for_selector("#cs-skills", timeout=10_000)
+            page.fill("#cs-participant", "P01")
+            page.check("#cs-sim")
+            page.fill("#cs-window", "2")
+            page.click("#cs-start")
+            page.wait_for_url("**/console?live=*", timeout=30_000)
+            page.wait_for_selector(".conn.open")
+            wait_pending(page)
+            page.wait_for_function("window.tlfdConsole.state.robot?.connected === true")
+            assert page.locator(".robot-badge").inner_text() == "robot ● on"
+            assert not page.locator("#cs-robot-banner").is_visible()
+            page.keyboard.press("Enter")  # accept: the robot performs the behavior
+            page.wait_for_function("window.tlfdConsole.state.decisions.length >= 1")
+            st = wait_pending(page)
+            assert st["last_action"] is not None and not st["last_action"].get("robot_error")
             page.locator(".robot-view summary").click()
             frame = page.frame_locator("iframe.robot-view-frame")
             frame.locator("canvas").first.wait_for(timeout=30_000)  # viser's three.js scene
+            frame.get_by_text("/nao", exact=True).wait_for(timeout=20_000)  # the scene tree
+            # The NAO is drawn in the panel (its orange shoulders and hands; software WebGL
+            # takes a few seconds after the scene tree).
+            panel = page.locator("iframe.robot-view-frame")
+            deadline = time.monotonic() + 40
+            while (n_orange := _orange_pixels(panel.screenshot())) < 50:
+                assert time.monotonic() < deadline, f"no robot drawn ({n_orange} orange pixels)"
+                page.wait_for_timeout(1000)
+            shot = os.environ.get("TLFD_CONSOLE_SCREENSHOT")
+            if shot:  # the README's picture: a pending suggestion, its evidence, the robot
+                view = next(f for f in page.frames if "/robot-view" in f.url)
+                # viser's notice that WebGL runs in software (headless Chromium) is not news
+                view.add_style_tag(content=".mantine-Notifications-root { display: none }")
+                page.wait_for_timeout(500)
+                page.screenshot(path=shot, full_page=True)
             browser.close()
     finally:
         os.kill(proc.pid, signal.SIGTERM)
