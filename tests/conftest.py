@@ -18,6 +18,9 @@ from backend.config import Settings
 from backend.db.migrate import upgrade_to_head
 from backend.demonstrations import FORMAT, JOINT_CHANNELS
 
+# The learning tests' fixtures, registered before any test module imports their helpers.
+pytest_plugins = ("tests.learning_fixtures",)
+
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 # Tests start many short-lived apps: fitting the active policy at each start-up only costs CPU.
 os.environ.setdefault("TLFD_WARM_POLICIES", "0")

@@ -30,8 +30,6 @@ from backend.learning.pipeline import PRESETS, LearningParams, learn_behavior_mo
 from backend.learning.recordings import PRUNED, Action, TrialRecording, trial_recordings
 from tests.learning_fixtures import bump, make_trial
 
-pytest_plugins = ("tests.learning_fixtures",)
-
 
 def test_behavior_set_distance_is_min_cost_assignment_over_the_smaller_set() -> None:
     db = np.array([[0.1, 0.9, 0.8], [0.7, 0.2, 0.6]])

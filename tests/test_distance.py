@@ -12,8 +12,6 @@ from dtaidistance import dtw_ndim
 
 from backend.learning.distance import ActionDistance, dtw_matrix, dtw_pairs
 
-pytest_plugins = ("tests.learning_fixtures",)
-
 
 def _random_segments(n: int, seed: int = 0) -> list[np.ndarray]:
     rng = np.random.default_rng(seed)

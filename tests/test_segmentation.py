@@ -18,8 +18,6 @@ from backend.learning.segmentation import (
 )
 from tests.learning_fixtures import REST, bump, make_trial
 
-pytest_plugins = ("tests.learning_fixtures",)
-
 PAPER = SegmentationParams(
     threshold_rule="otsu", use_posture=False, phrase_merge_gap_s=0.0, min_silent_action_s=0.0
 )
