@@ -12,6 +12,7 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 import httpx
 import pytest
@@ -81,3 +82,23 @@ def serve(
             proc.wait(timeout=10)
         except subprocess.TimeoutExpired:
             proc.kill()
+
+
+def console_state(page: Any) -> dict[str, Any]:
+    """The Console page's live state (``window.tlfdConsole.state``)."""
+    return page.evaluate("window.tlfdConsole.state")
+
+
+def wait_for_suggestion(page: Any, timeout_s: float = 25.0) -> dict[str, Any]:
+    """Wait for a suggestion on the Console page; start the next trial (N) whenever the last
+    one ended. Returns the page's state."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        st = console_state(page)
+        if st["pending"] is not None and st["phase"] == "deciding":
+            return st
+        if st["phase"] == "idle" and st["trial"] is None:
+            page.keyboard.press("n")
+            page.wait_for_function("window.tlfdConsole.state.trial !== null", timeout=10_000)
+        page.wait_for_timeout(100)
+    raise AssertionError(f"no suggestion in {timeout_s} s: {console_state(page)['phase']}")

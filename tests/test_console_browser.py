@@ -20,7 +20,15 @@ from backend.config import Settings
 from backend.demonstrations import parse_bundle
 from backend.live.sandbox import store_sandbox
 from tests.conftest import make_user
-from tests.servers import CHROMIUM, CHROMIUM_ARGS, free_port, require_chromium, serve
+from tests.servers import (
+    CHROMIUM,
+    CHROMIUM_ARGS,
+    console_state,
+    free_port,
+    require_chromium,
+    serve,
+    wait_for_suggestion,
+)
 
 pytestmark = pytest.mark.browser
 
@@ -41,24 +49,6 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]
         api = httpx.Client(base_url=base, headers={"Authorization": f"Bearer {token}"}, timeout=30)
         yield {"base": base, "api": api, "model": model_id}
         api.close()
-
-
-def _state(page: Any) -> dict[str, Any]:
-    return page.evaluate("window.tlfdConsole.state")
-
-
-def _wait_pending(page: Any, timeout_s: float = 25.0) -> dict[str, Any]:
-    """Wait for a suggestion; start the next trial (N) whenever the last one ended."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        st = _state(page)
-        if st["pending"] is not None and st["phase"] == "deciding":
-            return st
-        if st["phase"] == "idle" and st["trial"] is None:
-            page.keyboard.press("n")
-            page.wait_for_function("window.tlfdConsole.state.trial !== null", timeout=10_000)
-        page.wait_for_timeout(100)
-    raise AssertionError(f"no suggestion in {timeout_s} s: {_state(page)['phase']}")
 
 
 def _decided(page: Any, n: int) -> None:
@@ -102,7 +92,7 @@ def test_console_session_keyboard_only(server: dict[str, Any]) -> None:
         banner = page.locator("#cs-robot-banner")
 
         page.keyboard.press("n")
-        st = _wait_pending(page)
+        st = wait_for_suggestion(page)
         assert banner.is_visible() and "Robot not connected" in banner.inner_text()
         card = page.locator("#cs-suggestion")
         assert "CERTAIN" in page.locator("#cs-certainty").inner_text()
@@ -123,23 +113,23 @@ def test_console_session_keyboard_only(server: dict[str, Any]) -> None:
         _decided(page, 1)
 
         # override with a number key (alternative 1)
-        st = _wait_pending(page)
+        st = wait_for_suggestion(page)
         alt = st["pending"]["alternatives"][0]
         page.keyboard.press("1")
         _decided(page, 2)
-        last = _state(page)["decisions"][-1]
+        last = console_state(page)["decisions"][-1]
         assert last["accepted"] is False and last["how"] == "alternative"
         assert last["behavior"] == alt["behavior"]
 
         # a dropped WebSocket reconnects; the next accept is recorded once
-        st = _wait_pending(page)
+        st = wait_for_suggestion(page)
         page.evaluate("window.tlfdConsole.socket.drop()")
         page.keyboard.press("Enter")  # sent while reconnecting: goes out on reconnect
         page.wait_for_selector(".conn.open")
         _decided(page, 3)
 
         # a screenshot: a pending suggestion with its evidence
-        _wait_pending(page)
+        wait_for_suggestion(page)
         replay = page.locator("#cs-evidence .neighbor button").first
         with contextlib.suppress(
             PlaywrightTimeout
@@ -150,11 +140,11 @@ def test_console_session_keyboard_only(server: dict[str, Any]) -> None:
         page.screenshot(path=str(SCREENSHOT))
 
         # a reload resumes the live session, pending suggestion and all
-        pending_id = _state(page)["pending"]["suggestion_id"]
+        pending_id = console_state(page)["pending"]["suggestion_id"]
         page.reload()
         page.wait_for_selector(".conn.open")
         page.wait_for_function("window.tlfdConsole.state.decisions.length >= 3")
-        assert _state(page)["pending"]["suggestion_id"] == pending_id
+        assert console_state(page)["pending"]["suggestion_id"] == pending_id
 
         # emergency stop (Esc), then resume (R)
         page.keyboard.press("Escape")
@@ -214,14 +204,14 @@ def test_console_marks_a_provisional_suggestion(server: dict[str, Any]) -> None:
         api.post(f"/api/v1/live/{lid}/stream/participant", json=[{"type": "phrase", "text": "cow"}])
         page.wait_for_selector("#cs-suggestion.provisional", timeout=5000)
         assert "updating as the participant responds" in page.locator("#cs-finality").inner_text()
-        shown = _state(page)["pending"]["suggestion_id"]
+        shown = console_state(page)["pending"]["suggestion_id"]
         assert card.get_attribute("data-suggestion") == shown
         assert "final ~1 s after they stop" in page.locator("#cs-countdown").inner_text()
 
         page.reload()  # a reload shows the current suggestion, still provisional
         page.wait_for_selector(".conn.open")
         page.wait_for_selector("#cs-suggestion[data-suggestion]", timeout=5000)
-        if _state(page)["phase"] == "waiting":
+        if console_state(page)["phase"] == "waiting":
             assert "provisional" in card.get_attribute("class").split()
         assert card.get_attribute("data-suggestion") == shown
 
@@ -230,7 +220,7 @@ def test_console_marks_a_provisional_suggestion(server: dict[str, Any]) -> None:
         assert card.get_attribute("data-suggestion") == shown  # the same suggestion, now final
         page.keyboard.press("Enter")
         _decided(page, 1)
-        assert _state(page)["decisions"][-1]["suggestion_id"] == shown
+        assert console_state(page)["decisions"][-1]["suggestion_id"] == shown
         assert not errors, errors
         browser.close()
     api.post(

@@ -11,7 +11,7 @@ from fastapi.testclient import TestClient
 
 from backend.config import Settings
 from robot_bridge.process import BridgeProcess, start_bridge_process
-from tests.servers import CHROMIUM, CHROMIUM_ARGS, free_port
+from tests.servers import CHROMIUM, CHROMIUM_ARGS, free_port, wait_for_suggestion
 
 
 @pytest.fixture(scope="module")
@@ -98,21 +98,6 @@ def test_console_drives_the_simulated_robot_and_shows_it(tmp_path) -> None:  # t
     )  # fmt: skip
     base = f"http://127.0.0.1:{port}"
 
-    def state(page):  # type: ignore[no-untyped-def]
-        return page.evaluate("window.tlfdConsole.state")
-
-    def wait_pending(page):  # type: ignore[no-untyped-def]
-        deadline = time.monotonic() + 30
-        while time.monotonic() < deadline:
-            st = state(page)
-            if st["pending"] is not None and st["phase"] == "deciding":
-                return st
-            if st["phase"] == "idle" and st["trial"] is None:
-                page.keyboard.press("n")
-                page.wait_for_function("window.tlfdConsole.state.trial !== null", timeout=10_000)
-            page.wait_for_timeout(100)
-        raise AssertionError(f"no suggestion in 30 s: {state(page)['phase']}")
-
     try:
         deadline = time.monotonic() + 90
         while time.monotonic() < deadline:
@@ -142,13 +127,13 @@ def test_console_drives_the_simulated_robot_and_shows_it(tmp_path) -> None:  # t
             page.click("#cs-start")
             page.wait_for_url("**/console?live=*", timeout=30_000)
             page.wait_for_selector(".conn.open")
-            wait_pending(page)
+            wait_for_suggestion(page, 30.0)
             page.wait_for_function("window.tlfdConsole.state.robot?.connected === true")
             assert page.locator(".robot-badge").inner_text() == "robot ● on"
             assert not page.locator("#cs-robot-banner").is_visible()
             page.keyboard.press("Enter")  # accept: the robot performs the behavior
             page.wait_for_function("window.tlfdConsole.state.decisions.length >= 1")
-            st = wait_pending(page)
+            st = wait_for_suggestion(page, 30.0)
             assert st["last_action"] is not None and not st["last_action"].get("robot_error")
             page.locator(".robot-view summary").click()
             frame = page.frame_locator("iframe.robot-view-frame")
