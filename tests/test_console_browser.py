@@ -32,7 +32,7 @@ from tests.servers import (
 
 pytestmark = pytest.mark.browser
 
-SCREENSHOT = Path(tempfile.gettempdir()) / "tlfd-console.png"  # to look at after a failure
+SCREENSHOT = Path(tempfile.gettempdir()) / "tlfd-console.png"  # the console mid-session
 
 
 @pytest.fixture(scope="module")

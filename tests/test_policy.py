@@ -118,8 +118,10 @@ def test_an_unseen_history_still_yields_a_suggestion(fitted_policy: KNNPolicy) -
     far = ChildState(
         joints=entries[0].child.joints + 0.3, rate_hz=entries[0].child.rate_hz, phrases=()
     )
+    asked = []
     for child in (entries[0].child, far):
         s = fitted_policy.suggest(PolicyState(skill=skill, history=history, child=child))
+        asked.append(s)
         assert s.history_match in ("softened", "none")
         assert s.behavior in fitted_policy.behaviors_of_skill_[skill]
         if fitted_policy.params_.certain_history == "full":
@@ -131,8 +133,7 @@ def test_an_unseen_history_still_yields_a_suggestion(fitted_policy: KNNPolicy) -
         assert s.neighbors[0].history_match == s.history_match
         assert all(n.history_match != "full" for n in s.neighbors)
     # The demonstrated state itself is direct evidence, even on a softened history.
-    near = fitted_policy.suggest(PolicyState(skill=skill, history=history, child=entries[0].child))
-    assert near.certain == (fitted_policy.params_.certain_history == "any")
+    assert asked[0].certain == (fitted_policy.params_.certain_history == "any")
 
 
 def test_calibration_separates_right_from_wrong(fitted_policy: KNNPolicy) -> None:

@@ -114,13 +114,8 @@ def test_console_drives_the_simulated_robot_and_shows_it(tmp_path) -> None:  # t
             page.fill("#login-password", "view-password")
             page.keyboard.press("Enter")
             page.wait_for_url(f"{base}/console*")
-            # The demo learns its model after the service is up: wait for its skills.
-            deadline = time.monotonic() + 90
-            while page.locator("#cs-skills input").count() == 0:
-                assert time.monotonic() < deadline, "the demo's model never became ready"
-                page.wait_for_timeout(1000)
-                page.reload()
-                page.wait_for_selector("#cs-skills", timeout=10_000)
+            # The demo learned its model before serving: its skills are there to choose.
+            page.wait_for_selector("#cs-skills input", timeout=10_000)
             page.fill("#cs-participant", "P01")
             page.check("#cs-sim")
             page.fill("#cs-window", "2")

@@ -211,7 +211,8 @@ class ExecutedActionMatcher:
         prompted: bool = False,
         reward: str | None = None,
     ) -> tuple[int, float]:
-        """(index into ``model.actions``, D_a) of the nearest learned action of ``skill``.
+        """(index into ``model.actions``, distance) of the nearest learned action of ``skill``:
+        D_a with the paper's matcher (``gesture_weight`` None), else the phrase-first distance.
 
         ``joints`` ``(n, 12)`` in metres as recorded (lost frames may be NaN); ``session_id``
         names the session whose body frame applies (needed when the model uses one).

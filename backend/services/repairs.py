@@ -998,8 +998,9 @@ def _replay_clusters(
         if not idx:
             continue
         history: list[int] = []
-        pressed = prompted_actions(trial, [truth.actions[i] for i in idx])
-        rewarded = rewards_of_actions(trial, [truth.actions[i] for i in idx])
+        acts = [truth.actions[i] for i in idx]
+        pressed = prompted_actions(trial, acts)
+        rewarded = rewards_of_actions(trial, acts)
         for t in range(1, len(idx) + 1):
             prev = truth.actions[idx[t - 1]]
             nxt = truth.actions[idx[t]].start_s if t < len(idx) else trial.end_s
