@@ -28,7 +28,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from backend.learning.clustering import choose_cut, linkage_tree, shared_neighbor_distances
-from backend.learning.distance import ActionDistance, dtw_matrix, warm_up
+from backend.learning.distance import ActionDistance, dtw_matrix, mirror_arms, warm_up
 from backend.learning.embedding import PhraseEmbedder
 from backend.learning.metrics import score_clustering
 from backend.learning.pipeline import LearningParams, learn_behavior_model
@@ -117,16 +117,32 @@ def msr() -> None:
     labels = [g["label"] for g in doc["gestures"]]
     from sklearn.metrics import adjusted_rand_score
 
-    for name, kw in [
+    # The recordings' one-arm gestures are all right-handed; a left-handed person makes them
+    # mirrored. Half the gestures mirrored (a fixed draw) tests D_a's one-arm mirroring.
+    rng = np.random.default_rng(0)
+    other_arm = [mirror_arms(j) if rng.random() < 0.5 else j for j in joints]
+    for name, kw, data in [
         (
             "paper (DTW / min length)",
-            {"weighting": "constant", "term_scale": "median", "dtw_normalization": "min"},
+            {
+                "weighting": "constant",
+                "term_scale": "median",
+                "dtw_normalization": "min",
+                "mirror_one_arm": False,
+            },
+            joints,
         ),
-        ("default (DTW / (n+m))", {"weighting": "constant"}),
+        ("default (DTW / (n+m))", {"weighting": "constant"}, joints),
+        (
+            "half other arm, unmirrored",
+            {"weighting": "constant", "mirror_one_arm": False},
+            other_arm,
+        ),
+        ("half other arm, default", {"weighting": "constant"}, other_arm),
     ]:
-        metric = ActionDistance(**kw).fit([(j, None) for j in joints])
+        metric = ActionDistance(**kw).fit([(j, None) for j in data])
         t0 = time.perf_counter()
-        d = metric.pairwise([(j, None) for j in joints])
+        d = metric.pairwise([(j, None) for j in data])
         el = time.perf_counter() - t0
         nearest = np.where(np.eye(len(d), dtype=bool), np.inf, d).argmin(axis=1)
         nn = np.mean([labels[i] == labels[j] for i, j in enumerate(nearest)])

@@ -24,7 +24,7 @@ from backend.learning.clustering import (
     split_by_opening,
     worded_like,
 )
-from backend.learning.distance import ActionDistance
+from backend.learning.distance import ActionDistance, mirror_arms
 from backend.learning.metrics import score_clustering
 from backend.learning.pipeline import PRESETS, LearningParams, learn_behavior_model
 from backend.learning.recordings import PRUNED, Action, TrialRecording, trial_recordings
@@ -223,6 +223,34 @@ def test_gesture_distance_clusters_real_msr_gestures(msr_gestures) -> None:
     print(f"MSR: 1-NN label agreement {nn_agreement:.3f}, ARI at 13 clusters {ari13:.3f}")
     assert nn_agreement >= 0.95  # measured 0.967
     assert ari13 >= 0.50  # measured 0.592
+
+
+def test_real_msr_gestures_cluster_whichever_arm_made_them(msr_gestures) -> None:
+    """The recordings' one-arm gestures are right-handed; half of them mirrored (made by
+    left-handed people) must cluster nearly as well, where the literal D_a falls apart."""
+    rng = np.random.default_rng(0)
+    joints = [
+        mirror_arms(np.asarray(g["frames"])) if rng.random() < 0.5 else np.asarray(g["frames"])
+        for g in msr_gestures
+    ]
+    labels = [g["label"] for g in msr_gestures]
+    scores = {}
+    for mirror in (True, False):
+        metric = ActionDistance(weighting="constant", mirror_one_arm=mirror)
+        d = metric.fit([(j, None) for j in joints]).pairwise([(j, None) for j in joints])
+        nearest = np.where(np.eye(len(d), dtype=bool), np.inf, d).argmin(axis=1)
+        snn = shared_neighbor_distances(d)
+        lab13 = choose_cut(snn, linkage_tree(snn), rule="n_clusters", n_clusters=13)
+        scores[mirror] = (
+            np.mean([labels[i] == labels[j] for i, j in enumerate(nearest)]),
+            adjusted_rand_score(labels, lab13),
+        )
+    print(
+        f"MSR, half mirrored: 1-NN, ARI at 13 with mirroring {scores[True]}, without {scores[False]}"
+    )
+    assert scores[True][0] >= 0.95  # measured 0.959
+    assert scores[True][1] >= 0.50  # measured 0.554
+    assert scores[False][1] < 0.40  # measured 0.325: which arm would otherwise decide
 
 
 @pytest.fixture(scope="module")

@@ -10,7 +10,13 @@ import pytest
 import tslearn.metrics
 from dtaidistance import dtw_ndim
 
-from backend.learning.distance import ActionDistance, dtw_matrix, dtw_pairs
+from backend.learning.distance import (
+    ActionDistance,
+    dtw_matrix,
+    dtw_pairs,
+    mirror_arms,
+    one_arm_as_right,
+)
 
 
 def _random_segments(n: int, seed: int = 0) -> list[np.ndarray]:
@@ -110,6 +116,28 @@ def test_to_dict_round_trip(embedder) -> None:
     metric = ActionDistance(gesture_weight=2.0).fit(acts)
     again = ActionDistance.from_dict(metric.to_dict())
     np.testing.assert_allclose(again.pairwise(acts), metric.pairwise(acts))
+
+
+def test_a_one_arm_gesture_is_as_near_its_other_arm_twin_as_itself(msr_gestures) -> None:
+    by_label = {g["label"]: np.asarray(g["frames"], dtype=np.float64) for g in msr_gestures}
+    wave, waves, clap = by_label["high_arm_wave"], by_label["two_hand_wave"], by_label["hand_clap"]
+    left_wave = mirror_arms(wave)  # the same wave made with the left arm
+    actions = [(wave, None), (left_wave, None), (waves, None), (clap, None)]
+    mirrored = ActionDistance(weighting="constant").fit(actions).pairwise(actions)
+    literal = ActionDistance(weighting="constant", mirror_one_arm=False).fit(actions)
+    assert mirrored[0, 1] == pytest.approx(0.0, abs=1e-12)
+    assert literal.pairwise(actions)[0, 1] > 0.5 * literal.pairwise(actions)[0, 2]
+    # Two-arm gestures, and one-arm ones already on the right, are left as they are.
+    for joints in (wave, waves, clap):
+        assert one_arm_as_right(joints) is joints
+    np.testing.assert_allclose(one_arm_as_right(left_wave), wave)
+
+
+def test_a_metric_stored_before_mirroring_keeps_comparing_arms_as_they_are() -> None:
+    stored = ActionDistance().to_dict()
+    del stored["params"]["mirror_one_arm"]
+    assert ActionDistance.from_dict(stored).mirror_one_arm is False
+    assert ActionDistance.from_dict(ActionDistance().to_dict()).mirror_one_arm is True
 
 
 def test_one_to_many_is_fast_enough_for_the_live_policy(embedder) -> None:

@@ -32,6 +32,10 @@ bounded and unit-free; the heavy-tailed DTW no longer swamps the phrase term) or
 DTW normalisation (``dtw_normalization``): ``"min"`` (eq. 3) or ``"sum"`` (default,
 ``n + m``, Sakoe & Chiba's symmetric normalisation).
 
+One-arm actions (``mirror_one_arm``, default on; off in the ``paper`` preset): an action in
+which one arm moves at least twice as much as the other is compared as if made with the right
+arm (:func:`one_arm_as_right`), so which hand waved does not decide what was done.
+
 An action without a phrase is compared verbally to one with a phrase at
 ``missing_phrase_distance`` (1 = the zero vector of the literal reading, sqrt(2) = an
 unrelated phrase); two actions without phrases have no verbal term (V = 0). An action without
@@ -173,6 +177,37 @@ def warm_up() -> None:
 # --------------------------------------------------------------------------- actions
 
 
+def mirror_arms(frames: np.ndarray) -> np.ndarray:
+    """Swap the arms and flip x: the same gesture made with the other hand (the body frame's
+    x points to the demonstrator's left from between the shoulders, or is relative to a
+    symmetric rest posture)."""
+    m = np.concatenate([frames[:, 6:12], frames[:, 0:6]], axis=1)
+    m[:, 0::3] *= -1.0
+    return m
+
+
+ONE_ARM_RATIO = 2.0
+"""An action is one-armed when one arm moves at least this many times as much as the other."""
+
+
+def one_arm_as_right(joints: np.ndarray) -> np.ndarray:
+    """A one-arm action as if made with the right arm; anything else unchanged.
+
+    People wave or point with either hand, and which one carries no meaning in this protocol,
+    so a left-arm wave should be as near a right-arm wave as two right-arm waves are. An arm's
+    movement is the RMS distance of its hand and elbow from
+    their mean positions over the action (tracker noise barely moves it).
+    """
+    if joints.ndim != 2 or joints.shape[1] != 12 or len(joints) < 2:
+        return joints
+    spread = joints - joints.mean(axis=0)
+    left = float(np.sqrt(np.mean(spread[:, 0:6] ** 2)))
+    right = float(np.sqrt(np.mean(spread[:, 6:12] ** 2)))
+    if left <= ONE_ARM_RATIO * right:
+        return joints
+    return np.ascontiguousarray(mirror_arms(joints))
+
+
 def mean_activity(joints: np.ndarray, *, rate_hz: float) -> float:
     """avg(g) of eq. 4 over a segment: the mean of the gestural activity g (joint units per second)."""
     if len(joints) < 2:
@@ -232,6 +267,8 @@ class ActionDistance:
         Pairs sampled to estimate the scales in :meth:`fit`.
     random_state:
         Seed of that sample.
+    mirror_one_arm:
+        Compare one-arm actions as if made with the right arm (:func:`one_arm_as_right`).
 
     Fitted attributes
     -----------------
@@ -256,8 +293,10 @@ class ActionDistance:
         max_fit_pairs: int = 20000,
         random_state: int | None = 0,
         combine: str = "sum",
+        mirror_one_arm: bool = True,
     ) -> None:
         self.combine = combine
+        self.mirror_one_arm = mirror_one_arm
         self.gesture_weight = gesture_weight
         self.verbal_weight = verbal_weight
         self.weighting = weighting
@@ -297,7 +336,7 @@ class ActionDistance:
                 )
             if not np.isfinite(a).all():
                 raise ValueError("joint segments must be finite (interpolate lost frames first)")
-            segs.append(a)
+            segs.append(one_arm_as_right(a) if self.mirror_one_arm else a)
         lengths = np.array([len(s) for s in segs], dtype=np.int64)
         dim = next((e.shape[0] for e in embeddings if e is not None), 1)
         emb = np.zeros((len(embeddings), dim))
@@ -502,6 +541,7 @@ class ActionDistance:
             "max_fit_pairs": self.max_fit_pairs,
             "random_state": self.random_state,
             "combine": self.combine,
+            "mirror_one_arm": self.mirror_one_arm,
         }
 
     def to_dict(self) -> dict:
@@ -519,7 +559,8 @@ class ActionDistance:
     @classmethod
     def from_dict(cls, data: dict) -> ActionDistance:
         """Rebuild a (fitted) metric from :meth:`to_dict`."""
-        out = cls(**data["params"])
+        # Metrics stored before one-arm mirroring existed compared joints as they were.
+        out = cls(**{"mirror_one_arm": False, **data["params"]})
         if "gesture_scale_" in data:
             out.gesture_scale_ = float(data["gesture_scale_"])
             out.verbal_scale_ = float(data["verbal_scale_"])

@@ -63,6 +63,7 @@ in :mod:`backend.learning.response`.
 
 from __future__ import annotations
 
+import copy
 import math
 import uuid
 from collections.abc import Iterable, Sequence
@@ -72,7 +73,7 @@ from typing import Any
 
 import numpy as np
 
-from backend.learning.distance import ActionDistance, ActionSet
+from backend.learning.distance import ActionDistance, ActionSet, mirror_arms
 from backend.learning.executed import ExecutedActionMatcher
 from backend.learning.recordings import (
     PRUNED,
@@ -102,7 +103,6 @@ from backend.learning.states import (
     child_state_from_trial,
     fill_gaps,
     forearm_m,
-    mirror_arms,
     one_thread,
     resample,
     round_or_none,
@@ -472,6 +472,8 @@ class _StateMetric:
                 "weighting": params.state_weighting,
                 "gesture_weight": params.gesture_weight,
                 "verbal_weight": params.verbal_weight,
+                # The child's other arm is the policy's own choice (mirror_invariant).
+                "mirror_one_arm": False,
             }
             if params.missing_phrase_distance is not None:
                 cfg["missing_phrase_distance"] = params.missing_phrase_distance
@@ -480,7 +482,8 @@ class _StateMetric:
             self.metric = ActionDistance(**cfg)
             self.metric.fit(self.prepare(states))
         else:
-            self.metric = distance
+            self.metric = copy.copy(distance)  # fitted scales shared, arms as the child moved
+            self.metric.mirror_one_arm = False
 
     def _joints(self, child: ChildState, *, mirrored: bool = False) -> np.ndarray:
         j = fill_gaps(child.joints)

@@ -19,6 +19,7 @@ import numba
 import numpy as np
 from scipy.ndimage import median_filter
 
+from backend.learning.distance import mirror_arms
 from backend.learning.recordings import PRUNED, BehaviorModel
 from backend.learning.states import (
     END,
@@ -28,7 +29,6 @@ from backend.learning.states import (
     TableEntry,
     fill_gaps,
     forearm_m,
-    mirror_arms,
     resample,
 )
 

@@ -297,13 +297,6 @@ def forearm_m(frames: np.ndarray) -> float:
     return med if med > 1e-3 else 1.0
 
 
-def mirror_arms(frames: np.ndarray) -> np.ndarray:
-    """Swap the arms and flip x: the same gesture made with the other hand."""
-    m = np.concatenate([frames[:, 6:12], frames[:, 0:6]], axis=1).copy()
-    m[:, 0::3] *= -1.0
-    return m
-
-
 # --------------------------------------------------------------------------- state windows
 
 
