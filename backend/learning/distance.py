@@ -195,8 +195,8 @@ def one_arm_as_right(joints: np.ndarray) -> np.ndarray:
 
     People wave or point with either hand, and which one carries no meaning in this protocol,
     so a left-arm wave should be as near a right-arm wave as two right-arm waves are. An arm's
-    movement is the RMS distance of its hand and elbow from
-    their mean positions over the action (tracker noise barely moves it).
+    movement is the RMS distance of its hand and elbow from their mean positions over the
+    action (tracker noise barely moves it).
     """
     if joints.ndim != 2 or joints.shape[1] != 12 or len(joints) < 2:
         return joints

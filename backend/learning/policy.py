@@ -519,7 +519,9 @@ class _StateMetric:
 
     def metric_for_packing(self) -> ActionDistance:
         # prepare() only needs rate_hz (for the activity G); before the refit the class is enough.
-        return getattr(self, "metric", None) or ActionDistance(rate_hz=self.rate_hz or 20.0)
+        return getattr(self, "metric", None) or ActionDistance(
+            rate_hz=self.rate_hz or 20.0, mirror_one_arm=False
+        )
 
     def query(self, child: ChildState) -> tuple[ActionSet, ActionSet | None]:
         q = self.prepare([child])
