@@ -310,7 +310,8 @@ one right after it, and prompts only once the window has passed in stillness."""
 _ROLE_FEATURES = {
     "motion": ("spoke", "moved", "rewarded_gesture_in_child", "child_gesture_in_rewarded",
                "modelled_gesture_in_child", "still_for"),
-    "verbal": ("spoke", "rewarded_answer_match", "wrong_answer_match", "behavior_phrase_match"),
+    "verbal": ("spoke", "rewarded_answer_match", "wrong_answer_match", "behavior_phrase_match",
+               "answer_margin"),
 }  # fmt: skip
 
 
@@ -356,8 +357,11 @@ class RoleModel:
       and how long the hands have been still (a wrong gesture is corrected right after it, a
       missing answer only once the response window has passed);
     * answered in words: did the child speak, how near in meaning to the skill's rewarded answers,
-      to its wrong answers (answered by the S^D again), and to the skill's prompt and consequence
-      phrases (the prompt says the answer, praise repeats it).
+      to its wrong answers (answered by the S^D again), to the skill's prompt and consequence
+      phrases (the prompt says the answer, praise repeats it), and by how much the words are
+      nearer the rewarded answers than the wrong ones (the margin: how alike one skill's
+      answers are worded differs from skill to skill, so a similarity of 0.4 is a wrong answer
+      in one and a right one in another, while the margin compares within the skill's words).
 
     The context is the history's protocol role (the last behavior's role, how often it was
     repeated, how many prompts were given: the DQN paper's p_t; whether as many prompts were
@@ -488,7 +492,7 @@ class RoleModel:
                 (_gesture_similarity(t, rel) for t in self._modelled.get(skill, [])), default=0.0
             )
             return np.array([spoke, moved, to_cor, from_cor, to_model, _still_share(rel)])
-        f = np.zeros(4)
+        f = np.zeros(5)
         f[0] = spoke
         if child.phrases:
             q = np.stack([v for _, v in child.phrases])
@@ -504,6 +508,7 @@ class RoleModel:
             bank = self.phrase_banks.get(skill)
             if bank is not None and len(bank[0]) and bank[0].shape[1] == q.shape[1]:
                 f[3] = float(max(0.0, (q @ bank[0].T).max()))
+            f[4] = f[1] - f[2]  # the margin: nearer the rewarded or the wrong answers
         return f
 
     def features_of(self, skill: int, entry: TableEntry, *, exclude: Any = None) -> np.ndarray:
