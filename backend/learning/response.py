@@ -299,7 +299,10 @@ _ROLE_K = 7  # pooled neighbors that vote on the role
 
 ROLE_WEIGHT = 3.0  # D_a units: as much as the largest history penalty, so the role decides
 
-_CONTEXT_WEIGHT = 2.0  # a pooled example after another role (or count) is this much farther
+# A pooled example after another role (or prompt count) is this much farther: the protocol
+# context all but stratifies the vote, as what a right answer looks like (and how often one
+# comes) changes with the prompts already given.
+_CONTEXT_WEIGHT = 4.0
 
 _QUIET_S = 3.0
 """Seconds without movement after which a child has not answered (the short end of DTT's
