@@ -318,6 +318,15 @@ def test_response_step_shows_the_pooled_evidence() -> None:
     assert all(
         {"entry_id", "session_id", "role", "distance"} <= set(x) for x in response["examples"]
     )
+    # A spoken answer is read by how near it is to the skill's rewarded and wrong answers, and
+    # by which of the two it is nearer (the margin means the same in every skill).
+    verbal = next(s for s in policy.skills_ if rm.kinds[s] == "verbal")
+    spoken = next(e for e in policy.table(verbal) if len(e.history) == 1 and e.child.phrases)
+    f = policy.suggest(_state_of(spoken)).to_dict()["response"]["features"]
+    assert f["spoke"] == 1.0
+    assert f["answer_margin"] == pytest.approx(
+        f["rewarded_answer_match"] - f["wrong_answer_match"], abs=2e-3
+    )
     assert all("role" in n["joint_summary"] for n in doc["neighbors"])
     # After a consequence the demonstrations (of every skill) say the trial ends.
     after_praise = next(
