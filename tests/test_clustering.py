@@ -210,19 +210,25 @@ def test_two_stage_clustering_recovers_planted_skills_and_behaviors() -> None:
     assert plain.skill_distances_.shape == (18, 18)
 
 
-def test_gesture_distance_clusters_real_msr_gestures(msr_gestures) -> None:
-    joints = [g["frames"] for g in msr_gestures]
-    labels = [g["label"] for g in msr_gestures]
-    metric = ActionDistance(weighting="constant").fit([(j, None) for j in joints])
-    d = metric.pairwise([(j, None) for j in joints])
+def _msr_scores(
+    joints: list, labels: list[str], *, mirror_one_arm: bool = True
+) -> tuple[float, float]:
+    """1-NN label agreement and ARI at 13 clusters (SNN + average) of D_a's gesture part."""
+    metric = ActionDistance(weighting="constant", mirror_one_arm=mirror_one_arm)
+    d = metric.fit([(j, None) for j in joints]).pairwise([(j, None) for j in joints])
     nearest = np.where(np.eye(len(d), dtype=bool), np.inf, d).argmin(axis=1)
-    nn_agreement = np.mean([labels[i] == labels[j] for i, j in enumerate(nearest)])
     snn = shared_neighbor_distances(d)
     lab13 = choose_cut(snn, linkage_tree(snn), rule="n_clusters", n_clusters=13)
-    ari13 = adjusted_rand_score(labels, lab13)
+    nn = float(np.mean([labels[i] == labels[j] for i, j in enumerate(nearest)]))
+    return nn, adjusted_rand_score(labels, lab13)
+
+
+def test_gesture_distance_clusters_real_msr_gestures(msr_gestures) -> None:
+    joints = [g["frames"] for g in msr_gestures]
+    nn_agreement, ari13 = _msr_scores(joints, [g["label"] for g in msr_gestures])
     print(f"MSR: 1-NN label agreement {nn_agreement:.3f}, ARI at 13 clusters {ari13:.3f}")
-    assert nn_agreement >= 0.95  # measured 0.967
-    assert ari13 >= 0.50  # measured 0.592
+    assert nn_agreement >= 0.95  # measured 0.964
+    assert ari13 >= 0.50  # measured 0.590
 
 
 def test_real_msr_gestures_cluster_whichever_arm_made_them(msr_gestures) -> None:
@@ -234,17 +240,7 @@ def test_real_msr_gestures_cluster_whichever_arm_made_them(msr_gestures) -> None
         for g in msr_gestures
     ]
     labels = [g["label"] for g in msr_gestures]
-    scores = {}
-    for mirror in (True, False):
-        metric = ActionDistance(weighting="constant", mirror_one_arm=mirror)
-        d = metric.fit([(j, None) for j in joints]).pairwise([(j, None) for j in joints])
-        nearest = np.where(np.eye(len(d), dtype=bool), np.inf, d).argmin(axis=1)
-        snn = shared_neighbor_distances(d)
-        lab13 = choose_cut(snn, linkage_tree(snn), rule="n_clusters", n_clusters=13)
-        scores[mirror] = (
-            np.mean([labels[i] == labels[j] for i, j in enumerate(nearest)]),
-            adjusted_rand_score(labels, lab13),
-        )
+    scores = {m: _msr_scores(joints, labels, mirror_one_arm=m) for m in (True, False)}
     print(
         f"MSR, half mirrored: 1-NN, ARI at 13 with mirroring {scores[True]}, without {scores[False]}"
     )

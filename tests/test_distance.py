@@ -125,8 +125,9 @@ def test_a_one_arm_gesture_is_as_near_its_other_arm_twin_as_itself(msr_gestures)
     actions = [(wave, None), (left_wave, None), (waves, None), (clap, None)]
     mirrored = ActionDistance(weighting="constant").fit(actions).pairwise(actions)
     literal = ActionDistance(weighting="constant", mirror_one_arm=False).fit(actions)
+    literal_d = literal.pairwise(actions)
     assert mirrored[0, 1] == pytest.approx(0.0, abs=1e-12)
-    assert literal.pairwise(actions)[0, 1] > 0.5 * literal.pairwise(actions)[0, 2]
+    assert literal_d[0, 1] > 0.5 * literal_d[0, 2]
     # Two-arm gestures, and one-arm ones already on the right, are left as they are.
     for joints in (wave, waves, clap):
         assert one_arm_as_right(joints) is joints
