@@ -343,6 +343,40 @@ def test_a_known_number_of_skills_is_the_cut(small_dataset, embedder) -> None:
     assert len(res.model.skills()) == 4
 
 
+def test_an_sd_and_its_prompt_said_back_to_back_stay_two_actions(embedder) -> None:
+    # Four trials say the S^D and the prompt apart; one says them 0.2 s apart (as error
+    # correction does); one has the S^D split by the recogniser (0.1 s pause).
+    apart = [
+        (1.0, 2.0, "who flies a plane"),
+        (5.0, 6.2, "a pilot flies a plane"),
+        (9.0, 9.6, "great job"),
+    ]
+    back_to_back = [
+        (1.0, 2.0, "who flies a plane"),
+        (2.2, 3.4, "a pilot flies a plane"),
+        (9.0, 9.6, "great job"),
+    ]
+    split = [(1.0, 1.8, "who flies"), (1.9, 2.6, "a plane"), (5.0, 6.2, "a pilot flies a plane")]
+    trials = [
+        make_trial(duration_s=11.0, phrases=phrases, trial_index=i, seed=i)
+        for i, phrases in enumerate([apart] * 4 + [back_to_back, split])
+    ]
+
+    def phrases_of(params: LearningParams) -> list[list[str | None]]:
+        model = learn_behavior_model(trials, params=params, embedder=embedder).model
+        return [[a.phrase for a in model.actions if a.trial_index == i] for i in (4, 5)]
+
+    assert phrases_of(LearningParams()) == [
+        ["who flies a plane", "a pilot flies a plane", "great job"],
+        ["who flies a plane", "a pilot flies a plane"],
+    ]
+    # The gap rule alone joins the S^D and its prompt into one action.
+    assert phrases_of(LearningParams(phrase_join="gap"))[0] == [
+        "who flies a plane a pilot flies a plane",
+        "great job",
+    ]
+
+
 def test_bad_input_completes_with_warnings_and_no_nan(embedder) -> None:
     ok = [
         make_trial(

@@ -113,6 +113,46 @@ def test_two_phrases_in_one_motion_are_split_and_fragments_are_merged() -> None:
     assert len(segment_trial(split, params=PAPER)) == 2
 
 
+def test_fragments_join_only_where_the_joined_text_is_as_typical_as_its_parts() -> None:
+    # Typicality as the pipeline measures it: best similarity to an utterance said alone.
+    typical = {
+        "who flies a plane": 1.0,
+        "a pilot flies a plane": 1.0,
+        "who flies a plane a pilot flies a plane": 0.8,
+        "who flies": 0.7,
+        "a plane": 0.6,
+        "a": 0.3,
+        "who flies a plane a": 0.9,
+        "pilot flies a plane": 0.9,
+    }
+
+    def joined(*spans: tuple[float, float, str]) -> list[str]:
+        phrases = [Phrase(s, e, t) for s, e, t in spans]
+        return [
+            p.text for p in merge_phrases(phrases, max_gap_s=0.25, typicality=typical.__getitem__)
+        ]
+
+    # An S^D then its prompt 0.2 s later: two complete utterances stay two phrases.
+    assert joined((1.0, 2.0, "who flies a plane"), (2.2, 3.4, "a pilot flies a plane")) == [
+        "who flies a plane",
+        "a pilot flies a plane",
+    ]
+    # A recogniser split: the sentence it came from is more typical than either half.
+    assert joined((1.0, 1.8, "who flies"), (1.9, 2.6, "a plane")) == ["who flies a plane"]
+    # A run of three: the best join first ("a" + its sentence), then the S^D stays apart.
+    assert joined(
+        (1.0, 2.0, "who flies a plane"), (2.2, 2.4, "a"), (2.5, 3.4, "pilot flies a plane")
+    ) == ["who flies a plane", "a pilot flies a plane"]
+    # Without a corpus to compare with, the gap alone joins (one phrase per run).
+    assert [
+        p.text
+        for p in merge_phrases(
+            [Phrase(1.0, 2.0, "who flies a plane"), Phrase(2.2, 3.4, "a pilot flies a plane")],
+            max_gap_s=0.25,
+        )
+    ] == ["who flies a plane a pilot flies a plane"]
+
+
 def test_short_silent_motion_is_not_an_action_but_explicit_threshold_is_honoured() -> None:
     trial = make_trial(
         duration_s=12.0,

@@ -20,7 +20,10 @@ Two presets (:data:`PRESETS`); any field of :class:`LearningParams` overrides it
       session's rest posture than a threshold fitted like the speed one), thresholds are
       calibrated per session (log-Otsu of speed, floored at ``noise_factor`` times the
       tracker-noise speed estimated from the smoothing residual), recogniser fragments
-      less than 0.25 s apart are one phrase, silent motion under 1 s is a fidget;
+      less than 0.25 s apart are one phrase where the joined text is at least as typical of
+      the phrases said in isolation as its parts (``phrase_join="typical"``: an S^D and its
+      prompt said back to back stay two actions; on 21 simulated datasets skill accuracy
+      0.953 -> 0.958), silent motion under 1 s is a fidget;
     * D_a: eq. 4 made unit-free (G = the share of the action's frames spent gesturing, so a
       held pose keeps its weight and millimetres give the same model as metres), the DTW
       term as its rank among all pairs (its tail no longer swamps the phrase term) and
@@ -71,6 +74,7 @@ from typing import Any
 
 import numpy as np
 
+from backend.demonstrations.bundle import Phrase
 from backend.learning.clustering import TwoStageClustering
 from backend.learning.distance import ActionDistance
 from backend.learning.embedding import PhraseEmbedder
@@ -87,7 +91,11 @@ from backend.learning.segmentation import (
     actions_from_trace,
     calibrate_sessions,
     gesture_share,
+    joined_phrase,
+    merge_phrases,
+    phrase_runs,
     trace_trial,
+    usable_phrases,
 )
 
 PRESETS: dict[str, dict[str, Any]] = {
@@ -104,6 +112,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "use_posture": True,
         "posture_threshold": None,
         "phrase_merge_gap_s": 0.25,
+        "phrase_join": "typical",
         "min_silent_action_s": 1.0,
         # action distance
         "weighting": "unit_free",
@@ -150,6 +159,7 @@ PRESETS["paper"] = {
     "threshold_rule": "otsu",
     "use_posture": False,
     "phrase_merge_gap_s": 0.0,
+    "phrase_join": "gap",
     "min_silent_action_s": 0.0,
     "weighting": "paper",
     "term_scale": "median",
@@ -202,6 +212,7 @@ class LearningParams:
     use_posture: bool | None = None
     posture_threshold: float | None = None
     phrase_merge_gap_s: float | None = None
+    phrase_join: str | None = None
     min_silent_action_s: float | None = None
     weighting: str | None = None
     term_scale: str | None = None
@@ -372,6 +383,39 @@ def body_frame(
     return out
 
 
+def utterance_typicality(
+    phrases_of: Sequence[Sequence[Phrase]], *, max_gap_s: float, embedder: PhraseEmbedder
+) -> Callable[[str], float] | None:
+    """``typicality(text)``: the best cosine similarity of ``text`` to a phrase said in isolation.
+
+    A phrase with no other phrase within ``max_gap_s`` of it is a complete utterance; a
+    recogniser fragment never is (its other half is that close). Demonstrations repeat their
+    utterances, so a complete one has a near twin among the isolated phrases and a fragment
+    does not. ``None`` when nothing is that close or nothing is isolated (joins fall back to
+    the gap alone). Every candidate join is embedded in one batch up front.
+    """
+    runs = [r for ph in phrases_of for r in phrase_runs(ph, max_gap_s=max_gap_s)]
+    isolated = sorted({r[0].text for r in runs if len(r) == 1})
+    candidates = sorted(
+        {
+            joined_phrase(r[i:j]).text
+            for r in runs
+            if len(r) > 1
+            for i in range(len(r))
+            for j in range(i + 1, len(r) + 1)
+        }
+    )
+    if not isolated or not candidates:
+        return None
+    reference = embedder.embed(isolated)
+    embedder.embed(candidates)
+
+    def typicality(text: str) -> float:
+        return float((reference @ embedder.embed([text])[0]).max())
+
+    return typicality
+
+
 def learn_behavior_model(
     trials: Sequence[TrialRecording],
     *,
@@ -395,13 +439,30 @@ def learn_behavior_model(
     t0 = time.perf_counter()
     seg_params = params.segmentation()
     calib = calibrate_sessions(trials, params=seg_params)
+    phrases_of = [usable_phrases(trial, warnings) for trial in trials]
+    if seg_params.phrase_merge_gap_s > 0:
+        if seg_params.phrase_join not in ("gap", "typical"):
+            raise ValueError(f"unknown phrase_join {seg_params.phrase_join!r}; known: gap, typical")
+        typicality = (
+            utterance_typicality(
+                phrases_of, max_gap_s=seg_params.phrase_merge_gap_s, embedder=embedder
+            )
+            if seg_params.phrase_join == "typical"
+            else None
+        )
+        phrases_of = [
+            merge_phrases(ph, max_gap_s=seg_params.phrase_merge_gap_s, typicality=typicality)
+            for ph in phrases_of
+        ]
     actions: list[Action] = []
     trial_of_action: list[int] = []
     rewards: list[str | None] = []
     prompted: list[bool] = []
     shares: list[float] = []
     for k, trial in enumerate(trials):
-        trace = trace_trial(trial, params=seg_params, calibration=calib.get(trial.session_id))
+        trace = trace_trial(
+            trial, params=seg_params, calibration=calib.get(trial.session_id), phrases=phrases_of[k]
+        )
         acts = actions_from_trace(trial, trace)
         shares.extend(gesture_share(trace, a.start_s, a.end_s) for a in acts)
         warnings.extend(trace.warnings)

@@ -22,7 +22,7 @@ The ``paper`` preset uses the Otsu cut of ``g`` itself.
 from __future__ import annotations
 
 import itertools
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -49,8 +49,11 @@ class SegmentationParams:
     # Held poses: also count frames whose posture is far from the session's rest posture.
     use_posture: bool = True
     posture_threshold: float | None = None
-    # Recogniser fragments closer than this are one continuous phrase (intra-utterance pause).
+    # Recogniser fragments closer than this may be one continuous phrase (intra-utterance pause).
     phrase_merge_gap_s: float = 0.25
+    # "gap": every such run is one phrase; "typical": only where the joined text is at least as
+    # typical of the corpus's utterances as its parts (see merge_phrases; the pipeline's rule).
+    phrase_join: str = "typical"
     # Motion with no phrase shorter than this is a stray movement (fidget), not an action.
     min_silent_action_s: float = 1.0
 
@@ -222,7 +225,8 @@ def _mask_runs(mask: np.ndarray) -> list[tuple[int, int]]:
     return out
 
 
-def _usable_phrases(trial: TrialRecording, warnings: list[str]) -> list:
+def usable_phrases(trial: TrialRecording, warnings: list[str]) -> list[Phrase]:
+    """The trial's robot phrases in time order, empty ones dropped with a warning naming them."""
     phrases = []
     for p in sorted(trial.robot_phrases, key=lambda p: p.start):
         if not p.text.strip():
@@ -234,20 +238,61 @@ def _usable_phrases(trial: TrialRecording, warnings: list[str]) -> list:
     return phrases
 
 
-def merge_phrases(phrases: Sequence[Phrase], *, max_gap_s: float) -> list[Phrase]:
-    """Join recogniser fragments separated by less than ``max_gap_s`` into one continuous phrase."""
-    out: list[Phrase] = []
+def phrase_runs(phrases: Sequence[Phrase], *, max_gap_s: float) -> list[list[Phrase]]:
+    """Maximal runs of phrases, each starting less than ``max_gap_s`` after the previous ends."""
+    runs: list[list[Phrase]] = []
     for p in sorted(phrases, key=lambda p: p.start):
-        if out and p.start - out[-1].end < max_gap_s:
-            q = out[-1]
-            conf = (
-                None
-                if q.confidence is None or p.confidence is None
-                else min(q.confidence, p.confidence)
-            )
-            out[-1] = Phrase(q.start, max(q.end, p.end), f"{q.text} {p.text}", conf)
+        if runs and p.start - max(q.end for q in runs[-1]) < max_gap_s:
+            runs[-1].append(p)
         else:
-            out.append(p)
+            runs.append([p])
+    return runs
+
+
+def joined_phrase(parts: Sequence[Phrase]) -> Phrase:
+    """One continuous phrase from consecutive fragments: their span, texts and lowest confidence."""
+    confs = [p.confidence for p in parts]
+    conf = None if any(c is None for c in confs) else min(c for c in confs if c is not None)
+    return Phrase(parts[0].start, max(p.end for p in parts), " ".join(p.text for p in parts), conf)
+
+
+# Typicality ties (an exact repeat on both sides of the comparison) join, as the gap rule does.
+_TYPICALITY_TIE = 1e-6
+
+
+def merge_phrases(
+    phrases: Sequence[Phrase],
+    *,
+    max_gap_s: float,
+    typicality: Callable[[str], float] | None = None,
+) -> list[Phrase]:
+    """Join recogniser fragments separated by less than ``max_gap_s`` into one continuous phrase.
+
+    Without ``typicality`` every such run is one phrase: a pause that short is mid-utterance.
+    With it (``typicality(text)``: how like the corpus's complete utterances a text is, e.g.
+    the best cosine similarity to the phrases said in isolation), a run is joined best-first,
+    one adjacent pair at a time, only while the joined text is at least as typical as its less
+    typical part. Two complete utterances said back to back (an S^D, then its prompt) are each
+    typical and their concatenation is not; a fragment ("put your hand") is not, and the
+    sentence it was cut from is.
+    """
+    out: list[Phrase] = []
+    for run in phrase_runs(phrases, max_gap_s=max_gap_s):
+        if typicality is None:
+            out.append(joined_phrase(run) if len(run) > 1 else run[0])
+            continue
+        units = [[p] for p in run]
+        while len(units) > 1:
+            gains = [
+                typicality(joined_phrase(u + v).text)
+                - min(typicality(joined_phrase(u).text), typicality(joined_phrase(v).text))
+                for u, v in itertools.pairwise(units)
+            ]
+            k = int(np.argmax(gains))
+            if gains[k] < -_TYPICALITY_TIE:
+                break
+            units[k : k + 2] = [units[k] + units[k + 1]]
+        out.extend(joined_phrase(u) if len(u) > 1 else u[0] for u in units)
     return out
 
 
@@ -256,11 +301,15 @@ def trace_trial(
     *,
     params: SegmentationParams | None = None,
     calibration: SessionCalibration | None = None,
+    phrases: Sequence[Phrase] | None = None,
 ) -> SegmentationTrace:
     """Run the segmentation of one trial and return every intermediate signal.
 
     ``calibration`` holds the session's fitted thresholds and rest posture (the pipeline
-    passes them); without it they are fitted on this trial alone.
+    passes them); without it they are fitted on this trial alone. ``phrases`` are the trial's
+    robot phrases already cleaned and joined (the pipeline joins fragments against the whole
+    corpus, see :func:`merge_phrases`); without them this trial's phrases are cleaned here and
+    fragments joined by the gap alone.
     """
     params = params or SegmentationParams()
     name = f"trial {trial.session_id}#{trial.trial_index}"
@@ -300,9 +349,10 @@ def trace_trial(
         if i1 - i0 < min_len:
             motion[i0:i1] = False
 
-    phrases = _usable_phrases(trial, warnings)
-    if params.phrase_merge_gap_s > 0:
-        phrases = merge_phrases(phrases, max_gap_s=params.phrase_merge_gap_s)
+    if phrases is None:
+        phrases = usable_phrases(trial, warnings)
+        if params.phrase_merge_gap_s > 0:
+            phrases = merge_phrases(phrases, max_gap_s=params.phrase_merge_gap_s)
     voice = np.zeros(n, dtype=bool)
     for p in phrases:
         i0 = int(np.ceil((p.start - trial.robot_t0_s) * rate - 1e-9))
