@@ -349,6 +349,49 @@ def test_response_step_shows_the_pooled_evidence() -> None:
     assert PolicyParams().role_model and not PolicyParams(preset="paper").role_model
 
 
+def test_a_skill_never_shown_an_error_correction_still_suggests_its_sd_again() -> None:
+    import copy
+
+    from tests.policy_fixtures import _policy
+
+    # The pooled role vote learnt from every skill that a wrong answer is followed by the S^D
+    # again. A skill whose demonstrations never showed that (nobody answered it wrongly)
+    # still suggests its own S^D when the vote asks for it, as if after the nearest state.
+    policy = copy.deepcopy(_policy("default"))
+    rm = policy._role_model
+    corrected = [
+        e
+        for s in policy.skills_
+        for e in policy.table(s)
+        if e.behavior == rm.openers[s] and e.source == "demonstration"
+    ]
+    assert corrected, "the fixture's children answer some skill wrongly"
+    asked = next(
+        e
+        for e in corrected
+        if (x := policy.suggest(_state_of(e))).behavior == e.behavior
+        and x.response is not None
+        and x.response["role"] == "opener"
+    )
+    table = policy._tables[asked.skill]
+    keep = [i for i, e in enumerate(table.entries) if e.behavior != asked.behavior]
+    table.entries = [table.entries[i] for i in keep]
+    table.states = table.states.subset(keep)
+    table.spread = table.spread[keep]
+    table.response = table.response[keep]
+    s = policy.suggest(_state_of(asked))
+    assert s.response is not None and s.response["role"] == "opener"
+    assert s.behavior == asked.behavior and not s.certain
+    # The behavior the table alone would have given is the first alternative, with its
+    # neighbor; the S^D has no entry to show, and is not listed again.
+    first = s.alternatives[0]
+    assert first.rank == 1 and first.neighbor is not None
+    assert first.neighbor.behavior == first.behavior != asked.behavior
+    assert s.neighbors[0].behavior == first.behavior
+    assert asked.behavior not in [a.behavior for a in s.alternatives]
+    assert [a.rank for a in s.alternatives] == list(range(1, len(s.alternatives) + 1))
+
+
 # --------------------------------------------------------------------------- executed actions
 
 

@@ -1109,7 +1109,7 @@ class KNNPolicy:
             rpart = ResponseFeatures.distance(
                 self._response(state.skill, state.child)[None, :], table.response
             )
-        opart, response = self._role_evidence(table, state)
+        opart, response, probs = self._role_evidence(table, state)
         # An entry holding this very state (a demonstration asked again, a state the wizard
         # taught) is direct evidence: other skills' statistics do not overrule it.
         opart[(gpart + vpart + rpart) <= 1e-12] = 0.0
@@ -1118,6 +1118,7 @@ class KNNPolicy:
         penalty = self.history_penalty_.get(state.skill)
         if penalty is not None:
             out = self._suggest_soft(table, state, dist_all, levels, penalty)
+            self._error_correction_unseen_in_skill(table, state, out, dist_all, opart[0], probs)
             out.response = response
             return out
         match, idx = levels[0]
@@ -1149,16 +1150,17 @@ class KNNPolicy:
 
     def _role_evidence(
         self, table: _SkillTable, state: PolicyState
-    ) -> tuple[np.ndarray, dict[str, Any] | None]:
-        """The pooled role model's part of the distance to every entry, and what it saw: the
-        child's response features, the role probabilities and the pooled examples that voted."""
+    ) -> tuple[np.ndarray, dict[str, Any] | None, np.ndarray | None]:
+        """The pooled role model's part of the distance to every entry, what it saw (the
+        child's response features, the role probabilities and the pooled examples that voted)
+        and the role probabilities (in ``ROLES`` order)."""
         rm = self._role_model
         zero = np.zeros((1, len(table.entries)))
         if rm is None:
-            return zero, None
+            return zero, None, None
         context = rm.context_role(state.skill, state.history)
         if context is None:
-            return zero, None
+            return zero, None, None
         f = rm.features(state.skill, state.child)
         probs, voters = rm.probabilities(state.skill, f, rm.context(state.skill, state.history))
         kind = rm.kinds[state.skill]
@@ -1181,7 +1183,54 @@ class KNNPolicy:
                 for o, d in voters
             ],
         }
-        return rm.role_part(state.skill, probs, table.entries)[None, :], evidence
+        return rm.role_part(state.skill, probs, table.entries)[None, :], evidence, probs
+
+    def _error_correction_unseen_in_skill(
+        self,
+        table: _SkillTable,
+        state: PolicyState,
+        out: Suggestion,
+        dist_all: np.ndarray,
+        opart: np.ndarray,
+        probs: np.ndarray | None,
+    ) -> None:
+        """Suggest the skill's S^D again where the pooled role vote asks for it and the
+        skill's own demonstrations never showed it (nobody answered this skill wrongly).
+
+        Error correction is the protocol's, not the skill's: the pooled vote learnt from the
+        other skills that a wrong answer is followed by the S^D again, but a skill whose
+        table has no such entry could only suggest praise or a prompt. The S^D competes as
+        if it had followed the nearest demonstrated state (the state part of the best entry,
+        its history penalty, and the S^D's own role part); it wins only where that beats
+        every entry, and such a suggestion is never certain (no demonstration of it here).
+        """
+        rm = self._role_model
+        if rm is None or probs is None or self.params_.k != 1:
+            return
+        opener = rm.openers.get(state.skill)
+        if opener is None or any(e.behavior == opener for e in table.entries):
+            return
+        penalty = self.history_penalty_.get(state.skill) or 0.0
+        level = np.array([_history_level(state.history, e.history) for e in table.entries])
+        state_only = dist_all - ROLE_WEIGHT * opart / table.spread
+        best = int(np.argmin(state_only + penalty * level))
+        # In the best entry's units (distances are scaled by each entry's spread).
+        role = ROLE_WEIGHT * (1.0 - float(probs[ROLES.index("opener")])) / float(table.spread[best])
+        if state_only[best] + penalty * level[best] + role >= float(
+            np.min(dist_all + penalty * level)
+        ):
+            return
+        out.alternatives = [a for a in out.alternatives if a.behavior != opener]
+        shown = out.neighbors[0] if out.neighbors else None
+        out.alternatives.insert(
+            0, Alternative(out.behavior, 1, out.distance, out.history_match, shown)
+        )
+        for rank, alt in enumerate(out.alternatives, start=1):
+            alt.rank = rank
+        out.behavior = opener
+        out.distance = float(state_only[best] + role)
+        out.history_match = _LEVEL_NAMES[int(level[best])]
+        out.certain = bool(level[best] <= self._certain_level() and out.distance <= self.threshold_)
 
     def _suggest_soft(
         self,

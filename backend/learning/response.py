@@ -390,12 +390,13 @@ class RoleModel:
         self.kinds = kinds
         self.phrase_banks = phrase_banks
         self.roles: dict[int, dict[int, str]] = {}
+        self.openers: dict[int, int | None] = {s: _opener(model, s) for s in tables}
         self._correct: dict[int, list[tuple[Any, np.ndarray, np.ndarray | None]]] = {}
         self._wrong_phrases: dict[int, list[tuple[Any, np.ndarray]]] = {}
         self._correct_phrases: dict[int, list[tuple[Any, np.ndarray]]] = {}
         self._modelled: dict[int, list[np.ndarray]] = {}
         for s, entries in tables.items():
-            self.roles[s] = behavior_roles(entries, _opener(model, s))
+            self.roles[s] = behavior_roles(entries, self.openers[s])
             cor, cor_p, wrong_p = [], [], []
             for e in entries:
                 if self.context_role(s, e.history) not in ("opener", "prompt"):
