@@ -280,7 +280,9 @@ class PolicyParams:
         :class:`RoleModel`) gives the probability of consequence, S^D again, prompt and
         ``End``; every entry's distance grows by ``ROLE_WEIGHT`` times one minus the
         probability of its behavior's role, so the skill's own entries of the likely role
-        decide which behavior (which praise, which reward).
+        decide which behavior (which praise, which reward). A skill whose demonstrations
+        never showed an error correction still gets its S^D again when the vote asks for it
+        (it competes as if it had followed the nearest demonstrated state).
     """
 
     preset: str = "default"
