@@ -439,10 +439,10 @@ def learn_behavior_model(
     t0 = time.perf_counter()
     seg_params = params.segmentation()
     calib = calibrate_sessions(trials, params=seg_params)
+    if seg_params.phrase_join not in ("gap", "typical"):
+        raise ValueError(f"unknown phrase_join {seg_params.phrase_join!r}; known: gap, typical")
     phrases_of = [usable_phrases(trial, warnings) for trial in trials]
     if seg_params.phrase_merge_gap_s > 0:
-        if seg_params.phrase_join not in ("gap", "typical"):
-            raise ValueError(f"unknown phrase_join {seg_params.phrase_join!r}; known: gap, typical")
         typicality = (
             utterance_typicality(
                 phrases_of, max_gap_s=seg_params.phrase_merge_gap_s, embedder=embedder

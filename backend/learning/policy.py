@@ -1204,7 +1204,8 @@ class KNNPolicy:
         table has no such entry could only suggest praise or a prompt. The S^D competes as
         if it had followed the nearest demonstrated state (the state part of the best entry,
         its history penalty, and the S^D's own role part); it wins only where that beats
-        every entry, and such a suggestion is never certain (no demonstration of it here).
+        every entry. Its certainty follows the threshold like any suggestion's (being built
+        on another behavior's state, it is seldom near enough to be certain).
         """
         rm = self._role_model
         if rm is None or probs is None or self.params_.k != 1:
