@@ -374,11 +374,7 @@ def test_a_skill_never_shown_an_error_correction_still_suggests_its_sd_again() -
         and x.response["role"] == "opener"
     )
     table = policy._tables[asked.skill]
-    keep = [i for i, e in enumerate(table.entries) if e.behavior != asked.behavior]
-    table.entries = [table.entries[i] for i in keep]
-    table.states = table.states.subset(keep)
-    table.spread = table.spread[keep]
-    table.response = table.response[keep]
+    table.keep([i for i, e in enumerate(table.entries) if e.behavior != asked.behavior])
     s = policy.suggest(_state_of(asked))
     assert s.response is not None and s.response["role"] == "opener"
     assert s.behavior == asked.behavior and not s.certain

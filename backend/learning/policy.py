@@ -558,6 +558,14 @@ class _SkillTable:
     spread: np.ndarray = field(default_factory=lambda: np.ones(0))
     response: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
 
+    def keep(self, indices: Sequence[int]) -> None:
+        """Keep only the entries at ``indices`` (in that order), with their packed rows."""
+        idx = np.asarray(indices, dtype=np.int64)
+        self.entries = [self.entries[i] for i in idx]
+        self.states = self.states.subset(idx)
+        self.spread = self.spread[idx]
+        self.response = self.response[idx]
+
 
 def _now() -> str:
     return datetime.now(UTC).isoformat(timespec="seconds").replace("+00:00", "Z")
@@ -1365,11 +1373,7 @@ class KNNPolicy:
             raise PolicyInputError(f"no online entry {entry_id!r}")
         entry = self._online.pop(entry_id)
         table = self._tables[entry.skill]
-        keep = [i for i, e in enumerate(table.entries) if e.entry_id != entry_id]
-        table.entries = [table.entries[i] for i in keep]
-        table.states = table.states.subset(keep)
-        table.spread = table.spread[keep]
-        table.response = table.response[keep]
+        table.keep([i for i, e in enumerate(table.entries) if e.entry_id != entry_id])
         return entry
 
     def executed_action_matcher(self) -> ExecutedActionMatcher:
