@@ -110,6 +110,32 @@ def test_small_clusters_join_their_nearest() -> None:
     assert (absorb_small_clusters(labels[:36], d[:36, :36], min_share=0.5) == labels[:36]).all()
 
 
+def test_a_trial_moves_only_where_both_views_put_it_in_another_skill() -> None:
+    from backend.learning.clustering import settle_trials
+
+    rng = np.random.default_rng(5)
+    pts = np.concatenate([rng.normal(c, 0.3, size=(10, 2)) for c in ((0, 0), (5, 0), (0, 5))])
+    d = np.linalg.norm(pts[:, None] - pts[None], axis=2)
+    truth = np.repeat([0, 1, 2], 10)
+    labels = truth.copy()
+    labels[[3, 14]] = [1, 2]  # two trials the tree put in the wrong skill
+    # Both views agree: both trials go back.
+    assert (settle_trials(labels, d, d) == truth).all()
+    # The graph holds trial 3 in its wrong skill (it lies among skill 1 there): it stays.
+    graph = d.copy()
+    graph[3, truth == 1] = graph[truth == 1, 3] = 0.1
+    out = settle_trials(labels, d, graph)
+    assert (
+        out[3] == 1
+        and out[14] == 1
+        and (np.delete(out, [3, 14]) == np.delete(truth, [3, 14])).all()
+    )
+    # A trial alone in its cluster stays (the small-cluster rule judges those).
+    alone = truth.copy()
+    alone[0] = 3
+    assert settle_trials(alone, d, d)[0] == 3
+
+
 def test_silhouette_cut_splits_only_above_its_bar() -> None:
     from backend.learning.clustering import silhouette_cut
 

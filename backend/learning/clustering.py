@@ -87,6 +87,11 @@ Refinements the default preset switches on (see :class:`TwoStageClustering`):
   (:func:`split_separated_merges`). On the 19 datasets of ``clustering_sweep.py``, merges
   of two skills had a median ratio of 0.10, merges of one skill's halves a 5th percentile
   of 0.19; the rule found 6 of 6 skills where the silhouette alone chose 4.
+* ``settle_trials``: a dendrogram never undoes a merge, so a trial joined early to the wrong
+  subtree stays there; after the cut, a trial moves to the skill both D_B and the skill
+  graph put it nearest on average, where that is not its own (:func:`settle_trials`). On the
+  21 datasets of ``clustering_sweep.py``: 13 trials moved to their skill, 3 away from it;
+  skills 0.958 -> 0.961, behaviors 0.934 -> 0.936.
 * ``discriminative``: inverse-trial-frequency weights ``log(K / n_b)`` (off by default: with
   praise worded a dozen ways each wording is as rare as an S^D).
 
@@ -493,6 +498,9 @@ class TwoStageClustering:
         After the silhouette cut, cut finer while the merge undone joined two clusters whose
         cross affinity in the skill graph is below this share of their within affinity
         (:func:`split_separated_merges`; ``0``: off; needs a ``skill_graph``).
+    settle_trials:
+        After the cut, a trial moves to another skill where both D_B and the skill graph put
+        it nearer that skill than its own (:func:`settle_trials`; needs a ``skill_graph``).
     prompt_min_silhouette:
         With ``wording_roles``, the mean silhouette a cut of a skill's prompts (its actions
         worded neither like its S^D nor like its consequences) must exceed to split them.
@@ -552,6 +560,7 @@ class TwoStageClustering:
         skill_cut_tolerance: float = 0.0,
         min_skill_share: float = 0.0,
         skill_split_ratio: float = 0.0,
+        settle_trials: bool = False,
         prompt_min_silhouette: float = MIN_SILHOUETTE,
     ) -> None:
         if skill_graph not in ("none", "snn", "action_knn"):
@@ -567,6 +576,7 @@ class TwoStageClustering:
         self.skill_cut_tolerance = skill_cut_tolerance
         self.min_skill_share = min_skill_share
         self.skill_split_ratio = skill_split_ratio
+        self.settle_trials = settle_trials
         self.prompt_min_silhouette = prompt_min_silhouette
         self.opening_split = opening_split
         self.behavior_cap = behavior_cap
@@ -885,6 +895,8 @@ class TwoStageClustering:
                 lab = labels_at(tree, len(live), n_clusters=k)
             if self.skill_cut == "silhouette" and self.min_skill_share > 0:
                 lab = absorb_small_clusters(lab, sub, min_share=self.min_skill_share)
+            if self.settle_trials and graph:
+                lab = settle_trials(lab, orig, sub)
             skill[live] = lab
         skill = _prune_and_relabel(skill, self.min_skill_trials)
         self.trial_skill_ = skill
@@ -1235,6 +1247,37 @@ def absorb_small_clusters(
     d = 0.5 * (distances + distances.T)
     means = np.stack([d[:, lab == c].mean(axis=1) for c in kept], axis=1)
     out = np.where(small[lab], kept[means.argmin(axis=1)], lab)
+    return np.unique(out, return_inverse=True)[1].astype(np.int64)
+
+
+def settle_trials(
+    labels: np.ndarray, distances: np.ndarray, graph_distances: np.ndarray
+) -> np.ndarray:
+    """Move each trial the tree placed badly to the skill both views put it nearest.
+
+    A dendrogram never undoes a merge, so a trial joined early to the wrong subtree stays
+    there. Here every item's mean distance to each cluster (its own without itself) is read
+    in both ``distances`` (D_B) and ``graph_distances`` (the neighbour graph the tree was
+    built on); an item moves, all at once, only where both views put the same other cluster
+    nearest. Singletons stay (the small-cluster rule judges those). Labels ``0..k-1``.
+    """
+    lab = np.asarray(labels, dtype=np.int64)
+    k = int(lab.max(initial=-1)) + 1
+    if k < 2:
+        return lab
+    onehot = np.zeros((len(lab), k))
+    onehot[np.arange(len(lab)), lab] = 1.0
+    sizes = onehot.sum(axis=0)
+    nearest = []
+    for d in (distances, graph_distances):
+        d = 0.5 * (d + d.T)
+        sums = d @ onehot  # the diagonal is 0, so an item adds nothing to its own cluster
+        counts = sizes[None, :] - onehot
+        means = np.where(counts > 0, sums / np.maximum(counts, 1), np.inf)
+        nearest.append(means.argmin(axis=1))
+    own_size = sizes[lab]
+    move = (nearest[0] == nearest[1]) & (nearest[0] != lab) & (own_size > 1)
+    out = np.where(move, nearest[0], lab)
     return np.unique(out, return_inverse=True)[1].astype(np.int64)
 
 

@@ -40,7 +40,8 @@ Two presets (:data:`PRESETS`); any field of :class:`LearningParams` overrides it
       styles, so its trials can be far apart on average while each action's nearest
       neighbours are still of its skill; on seven simulated datasets skill accuracy 0.874 ->
       0.914 over the shared-neighbour graph of D_B) and cut at the highest silhouette on
-      D_B; behaviors on D_a; each at
+      D_B, then a trial both D_B and that graph put nearer another skill moves there
+      (``settle_trials``); behaviors on D_a; each at
       the highest mean silhouette (none below 0.25); actions whose nearest neighbours lie
       mostly in other skills, spread over at least half of them (praise), form one behavior
       per skill instead of being split by wording (never a trial's opening action); per
@@ -151,6 +152,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "skill_cut_tolerance": 0.5,
         "min_skill_share": 0.5,
         "skill_split_ratio": 0.15,
+        "settle_trials": True,
         "prompt_min_silhouette": 0.7,
     },
 }
@@ -185,6 +187,7 @@ PRESETS["paper"] = {
     "skill_cut_tolerance": 0.0,
     "min_skill_share": 0.0,
     "skill_split_ratio": 0.0,
+    "settle_trials": False,
     "prompt_min_silhouette": 0.25,
 }
 
@@ -249,6 +252,7 @@ class LearningParams:
     skill_cut_tolerance: float | None = None
     min_skill_share: float | None = None
     skill_split_ratio: float | None = None
+    settle_trials: bool | None = None
     prompt_min_silhouette: float | None = None
     random_state: int = 0
     extra: dict[str, Any] = field(default_factory=dict)
@@ -323,6 +327,7 @@ class LearningParams:
             skill_cut_tolerance=self.skill_cut_tolerance,
             min_skill_share=self.min_skill_share,
             skill_split_ratio=self.skill_split_ratio,
+            settle_trials=bool(self.settle_trials),
             prompt_min_silhouette=self.prompt_min_silhouette,
         )
 
