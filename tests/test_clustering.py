@@ -172,10 +172,16 @@ def test_split_separated_merges_splits_clusters_the_graph_holds_apart() -> None:
     np.fill_diagonal(db, 0.0)
     tree = linkage_tree(db)
     assert len(set(labels_at(tree, 40, n_clusters=3).tolist())) == 3  # A+B, C, D
-    k = split_separated_merges(tree, aff, 3, max_ratio=0.15)
+    k = split_separated_merges(tree, [aff], 3, max_ratio=0.15)
     assert k == 4  # A | B split; C's halves are not
     assert adjusted_rand_score(group, labels_at(tree, 40, n_clusters=k)) == 1.0
-    assert split_separated_merges(tree, aff, 3, max_ratio=0.0) == 3  # off
+    assert split_separated_merges(tree, [aff], 3, max_ratio=0.0) == 3  # off
+    # Words shared by A and B hide their one cue in the whole graph; the gesture's own graph
+    # still holds them apart, and a merge is undone when either view holds it apart.
+    worded = aff.copy()
+    worded[np.ix_(group == 0, group == 1)] = worded[np.ix_(group == 1, group == 0)] = 0.5
+    assert split_separated_merges(tree, [worded], 3, max_ratio=0.15) == 3
+    assert split_separated_merges(tree, [worded, aff], 3, max_ratio=0.15) == 4
 
 
 def test_multiscale_snn_and_split_by_opening() -> None:

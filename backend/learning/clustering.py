@@ -87,6 +87,13 @@ Refinements the default preset switches on (see :class:`TwoStageClustering`):
   (:func:`split_separated_merges`). On the 19 datasets of ``clustering_sweep.py``, merges
   of two skills had a median ratio of 0.10, merges of one skill's halves a 5th percentile
   of 0.19; the rule found 6 of 6 skills where the silhouette alone chose 4.
+* ``gesture_split``: the imitation skills share their words ("do this", "copy me") and differ
+  only by the gesture, and in the whole D_a's graph the words' noise hides it (with nine
+  trials a skill, the wave and touch-head skills merged in 16 of 24 training folds of
+  ``bench_policy.py``); the same rule read on the gesture part's own neighbour graph holds
+  them apart (cross affinity 0.01-0.05 of within, where the whole graph gave 0.18). A merge
+  is undone when either graph holds it apart. Those 24 folds: skills 0.934 -> 0.964,
+  behaviors 0.908 -> 0.936; the 21 sweep datasets 0.961 -> 0.965 / 0.936 -> 0.940, none lower.
 * ``settle_trials``: a dendrogram never undoes a merge, so a trial joined early to the wrong
   subtree stays there; after the cut, a trial moves to the skill both D_B and the skill
   graph put it nearest on average, where that is not its own (:func:`settle_trials`). On the
@@ -498,6 +505,9 @@ class TwoStageClustering:
         After the silhouette cut, cut finer while the merge undone joined two clusters whose
         cross affinity in the skill graph is below this share of their within affinity
         (:func:`split_separated_merges`; ``0``: off; needs a ``skill_graph``).
+    gesture_split:
+        ``skill_split_ratio`` also undoes a merge that the action-neighbour graph of D_a's
+        gesture part alone holds apart (needs ``modality_terms`` in :meth:`fit`).
     settle_trials:
         After the cut, a trial moves to another skill where both D_B and the skill graph put
         it nearer that skill than its own (:func:`settle_trials`; needs a ``skill_graph``).
@@ -561,6 +571,7 @@ class TwoStageClustering:
         min_skill_share: float = 0.0,
         skill_split_ratio: float = 0.0,
         settle_trials: bool = False,
+        gesture_split: bool = False,
         prompt_min_silhouette: float = MIN_SILHOUETTE,
     ) -> None:
         if skill_graph not in ("none", "snn", "action_knn"):
@@ -577,6 +588,7 @@ class TwoStageClustering:
         self.min_skill_share = min_skill_share
         self.skill_split_ratio = skill_split_ratio
         self.settle_trials = settle_trials
+        self.gesture_split = gesture_split
         self.prompt_min_silhouette = prompt_min_silhouette
         self.opening_split = opening_split
         self.behavior_cap = behavior_cap
@@ -862,14 +874,13 @@ class TwoStageClustering:
         elif len(live) > 1:
             orig = dB[np.ix_(live, live)]
             graph = self.skill_graph != "none"
+            knn_weights = np.where(opens, self.opening_weight or 1.0, 1.0)
             if self.skill_graph == "snn":
                 sub = skill_graph_distances(orig, n_neighbors=self.skill_neighbors)
             elif self.skill_graph == "action_knn":
-                sub = action_neighbor_trial_distances(
-                    d,
-                    trial_of_action,
-                    weights=np.where(opens, self.opening_weight or 1.0, 1.0),
-                )[np.ix_(live, live)]
+                sub = action_neighbor_trial_distances(d, trial_of_action, weights=knn_weights)[
+                    np.ix_(live, live)
+                ]
             else:
                 sub = orig
             tree = linkage_tree(sub, method=self.linkage)
@@ -886,9 +897,18 @@ class TwoStageClustering:
                 tolerance_se=self.skill_cut_tolerance,
             )
             if self.skill_cut == "silhouette" and self.skill_split_ratio > 0 and graph:
+                # Both graphs' distances are 1 - a normalised affinity.
+                views = [1.0 - sub]
+                if self.gesture_split and modality_terms is not None:
+                    views.append(
+                        1.0
+                        - action_neighbor_trial_distances(
+                            modality_terms[0], trial_of_action, weights=knn_weights
+                        )[np.ix_(live, live)]
+                    )
                 k = split_separated_merges(
                     tree,
-                    1.0 - sub,  # both graphs' distances are 1 - a normalised affinity
+                    views,
                     int(lab.max(initial=-1)) + 1,
                     max_ratio=self.skill_split_ratio,
                 )
@@ -1184,7 +1204,7 @@ def reweigh_by_opening(
 
 def split_separated_merges(
     tree: np.ndarray,
-    affinity: np.ndarray,
+    affinities: Sequence[np.ndarray],
     n_clusters: int,
     *,
     max_ratio: float,
@@ -1193,18 +1213,25 @@ def split_separated_merges(
     """A finer cut than ``n_clusters`` while the merges undone join clearly separate clusters.
 
     Going from ``k`` to ``k + 1`` clusters undoes one merge of ``tree``. That merge joined two
-    clusters apart in the neighbour graph when their mean cross ``affinity`` is below
-    ``max_ratio`` times the smaller of their two mean within-cluster affinities (a skill's
-    trials are each other's neighbours; two skills told apart by one cue, a gesture or a
-    displayed emotion, have almost none in common, yet sit close in D_B, where the silhouette
-    is judged, because all their other behaviors match). Merges with a side smaller than
-    ``min_size`` are passed over (the small-cluster rule judges those). Returns the count.
+    clusters apart in a neighbour graph when their mean cross affinity is below ``max_ratio``
+    times the smaller of their two mean within-cluster affinities (a skill's trials are each
+    other's neighbours; two skills told apart by one cue, a gesture or a displayed emotion,
+    have almost none in common, yet sit close in D_B, where the silhouette is judged, because
+    all their other behaviors match). ``affinities``: one ``(n, n)`` matrix per view of the
+    trials (e.g. the whole D_a's graph and its gesture part's); a merge is apart when any view
+    holds it apart. Merges with a side smaller than ``min_size`` are passed over (the
+    small-cluster rule judges those). Returns the count.
     """
-    n = len(affinity)
+    if not affinities:
+        return n_clusters
+    n = len(affinities[0])
     if n < 3 or len(tree) != n - 1:
         return n_clusters
-    a = np.asarray(affinity, dtype=np.float64).copy()
-    np.fill_diagonal(a, 0.0)
+    views = []
+    for a in affinities:
+        a = np.asarray(a, dtype=np.float64).copy()
+        np.fill_diagonal(a, 0.0)
+        views.append(a)
     # Members of both sides of every merge (tree order); ratios only where the walk needs them.
     members: dict[int, np.ndarray] = {i: np.array([i]) for i in range(n)}
     sides: list[tuple[np.ndarray, np.ndarray]] = []
@@ -1217,9 +1244,12 @@ def split_separated_merges(
         ma, mb = sides[j]
         if min(len(ma), len(mb)) < max(2, min_size):
             return None
-        within = min(a[np.ix_(m, m)].sum() / (len(m) * (len(m) - 1)) for m in (ma, mb))
-        cross = float(a[np.ix_(ma, mb)].mean())
-        return cross / within if within > 0 else math.inf
+        out = math.inf
+        for a in views:
+            within = min(a[np.ix_(m, m)].sum() / (len(m) * (len(m) - 1)) for m in (ma, mb))
+            cross = float(a[np.ix_(ma, mb)].mean())
+            out = min(out, cross / within if within > 0 else math.inf)
+        return out
 
     k = best = n_clusters
     # The cut at k clusters undoes the last k - 1 merges; the next finer one undoes merge n - k - 1.

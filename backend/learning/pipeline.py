@@ -40,8 +40,11 @@ Two presets (:data:`PRESETS`); any field of :class:`LearningParams` overrides it
       styles, so its trials can be far apart on average while each action's nearest
       neighbours are still of its skill; on seven simulated datasets skill accuracy 0.874 ->
       0.914 over the shared-neighbour graph of D_B) and cut at the highest silhouette on
-      D_B, then a trial both D_B and that graph put nearer another skill moves there
-      (``settle_trials``); behaviors on D_a; each at
+      D_B, cut finer where a merge joined trials that graph, or the one of D_a's gesture
+      part alone, holds apart (``gesture_split``: the imitation skills share their words and
+      differ only by gesture; skills 0.934 -> 0.964 over 24 training folds of
+      ``bench_policy.py``), then a trial both D_B and that graph put nearer another skill
+      moves there (``settle_trials``); behaviors on D_a; each at
       the highest mean silhouette (none below 0.25); actions whose nearest neighbours lie
       mostly in other skills, spread over at least half of them (praise), form one behavior
       per skill instead of being split by wording (never a trial's opening action); per
@@ -152,6 +155,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "skill_cut_tolerance": 0.5,
         "min_skill_share": 0.5,
         "skill_split_ratio": 0.15,
+        "gesture_split": True,
         "settle_trials": True,
         "prompt_min_silhouette": 0.7,
     },
@@ -187,6 +191,7 @@ PRESETS["paper"] = {
     "skill_cut_tolerance": 0.0,
     "min_skill_share": 0.0,
     "skill_split_ratio": 0.0,
+    "gesture_split": False,
     "settle_trials": False,
     "prompt_min_silhouette": 0.25,
 }
@@ -253,6 +258,7 @@ class LearningParams:
     min_skill_share: float | None = None
     skill_split_ratio: float | None = None
     settle_trials: bool | None = None
+    gesture_split: bool | None = None
     prompt_min_silhouette: float | None = None
     random_state: int = 0
     extra: dict[str, Any] = field(default_factory=dict)
@@ -328,6 +334,7 @@ class LearningParams:
             min_skill_share=self.min_skill_share,
             skill_split_ratio=self.skill_split_ratio,
             settle_trials=bool(self.settle_trials),
+            gesture_split=bool(self.gesture_split),
             prompt_min_silhouette=self.prompt_min_silhouette,
         )
 
