@@ -592,6 +592,27 @@ def test_wording_roles_keep_an_error_correction_sd_apart_from_a_prompt_worded_al
     assert adjusted_rand_score(kinds, without.behavior_of_action_) < 1.0
 
 
+def test_a_trial_of_one_action_does_not_make_its_wording_an_sd() -> None:
+    # One skill, 8 trials of S^D, prompt, praise, and one "trial" holding only a praise (the
+    # recogniser dropped its S^D): that praise opens its trial, yet "good job" stays a
+    # consequence wherever it comes.
+    rng = np.random.default_rng(4)
+    words = {"sd": "who says moo", "prompt": "the cow says moo", "praise": "good job"}
+    kinds = [a for _ in range(8) for a in ("sd", "prompt", "praise")] + ["praise"]
+    trial_of = [k for k in range(8) for _ in range(3)] + [8]
+    phrases = [words[a] for a in kinds]
+    kinds_arr = np.array(kinds)
+    code = np.unique(kinds_arr, return_inverse=True)[1]
+    d = np.where(code[:, None] == code[None, :], 0.1, 1.0) + rng.uniform(0, 0.02, (len(kinds),) * 2)
+    d = 0.5 * (d + d.T)
+    np.fill_diagonal(d, 0.0)
+    fitted = TwoStageClustering(
+        skill_cut="n_clusters", n_skills=1, min_skill_trials=1, wording_roles=True
+    ).fit(d, trial_of, phrases=phrases)
+    assert fitted.opening_worded_.tolist() == (kinds_arr == "sd").tolist()
+    assert fitted.closing_worded_[kinds_arr == "praise"].all()
+
+
 def test_wording_roles_keep_a_reward_apart_from_a_prompt_worded_alike() -> None:
     # Manding, 8 trials: S^D, then in half the trials a prompt ("say i want the song"), then
     # the reward ("here is your song"), which ends the trial. Reward and prompt are as close

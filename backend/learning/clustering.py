@@ -60,7 +60,10 @@ Refinements the default preset switches on (see :class:`TwoStageClustering`):
   spelled almost like (:data:`RESPELL_SIMILARITY`): speech-to-text turns "what am i feeling"
   into "what the am feeling" once, and that S^D re-delivered mid-trial was taken for a prompt.
   A wording its skill never opened a trial with is judged by all skills' uses (an S^D variant
-  a skill used only to re-deliver its S^D opens trials of its siblings).
+  a skill used only to re-deliver its S^D opens trials of its siblings). A trial of one
+  action shows no order, so it marks no wording as an opening (a praise alone in a "trial"
+  whose S^D the recogniser dropped made every praise so worded in its skill an S^D; 45
+  datasets and folds: behaviors better on 9, worse on none).
   ``prompt_min_silhouette=0.7`` (the default preset): what is left, a skill's prompts, splits
   only on strong structure (Kaufman & Rousseeuw's 0.71-1.0) instead of any (above 0.25): a
   wizard rewords and escalates prompts ("say sad", "i am sad", with or without the display),
@@ -941,9 +944,11 @@ class TwoStageClustering:
         sd_worded = opens.copy()
         end_worded = np.zeros(n, dtype=bool)
         if self.wording_roles and phrases is not None:
+            # A trial of one action shows no order: its wording says nothing about roles (a
+            # praise alone in a "trial" whose S^D the recogniser dropped is not an S^D).
             sd_worded = worded_like(
                 phrases,
-                opens,
+                opens & ~closes,
                 skill_of_action,
                 respell=RESPELL_SIMILARITY,
                 other_skills_share=SIBLING_OPENING_SHARE,
