@@ -134,6 +134,11 @@ def test_a_trial_moves_only_where_both_views_put_it_in_another_skill() -> None:
     alone = truth.copy()
     alone[0] = 3
     assert settle_trials(alone, d, d)[0] == 3
+    # A cluster all of whose trials would leave keeps them: the count is the cut's.
+    pair = truth.copy()
+    pair[[0, 1]] = 3
+    out = settle_trials(pair, d, d)
+    assert out[0] == out[1] == 3 and len(set(out.tolist())) == 4
 
 
 def test_silhouette_cut_splits_only_above_its_bar() -> None:

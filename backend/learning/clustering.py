@@ -1294,7 +1294,8 @@ def settle_trials(
     there. Here every item's mean distance to each cluster (its own without itself) is read
     in both ``distances`` (D_B) and ``graph_distances`` (the neighbour graph the tree was
     built on); an item moves, all at once, only where both views put the same other cluster
-    nearest. Singletons stay (the small-cluster rule judges those). Labels ``0..k-1``.
+    nearest. Singletons stay (the small-cluster rule judges those), and a cluster all of whose
+    items would leave keeps them, so the count of clusters is unchanged. Labels ``0..k-1``.
     """
     lab = np.asarray(labels, dtype=np.int64)
     k = int(lab.max(initial=-1)) + 1
@@ -1312,8 +1313,10 @@ def settle_trials(
         nearest.append(means.argmin(axis=1))
     own_size = sizes[lab]
     move = (nearest[0] == nearest[1]) & (nearest[0] != lab) & (own_size > 1)
-    out = np.where(move, nearest[0], lab)
-    return np.unique(out, return_inverse=True)[1].astype(np.int64)
+    # Moves never empty a cluster: the count stays the cut's (or the therapist's).
+    emptied = np.bincount(lab[move], minlength=k) == sizes
+    move &= ~emptied[lab]
+    return np.where(move, nearest[0], lab)
 
 
 def _prune_and_relabel(labels: np.ndarray, min_size: int) -> np.ndarray:
