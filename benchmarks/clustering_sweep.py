@@ -12,6 +12,7 @@ prints the spec's skill and behavior accuracy per dataset (the same scores as
     python benchmarks/clustering_sweep.py --set skill_cut=n_clusters n_skills=12
     python benchmarks/clustering_sweep.py --oracle-skills              # stage 3 alone
     python benchmarks/clustering_sweep.py --datasets 0,alt --rebuild
+    python benchmarks/clustering_sweep.py --datasets folds            # bench_policy's training sets
 
 ``--oracle-skills`` gives stage 3 the annotated skill of every trial, so behavior accuracy
 measures the within-skill clustering alone. Only clustering parameters may be overridden:
@@ -95,10 +96,16 @@ VARIED: dict[str, tuple[int, SimulationConfig | None]] = {
 (so more trials each; a check that the cut criteria are not fitted to the count 12), joints
 at 30 / 15 Hz instead of 20, and a worse tracker and speech recogniser."""
 DATASETS |= FRESH | VARIED
+FOLDS: dict[str, tuple[int, str]] = {
+    f"f{seed}{held}": (seed, held) for seed in range(6) for held in ("P01", "P02", "P03", "P04")
+}
+"""The training sets of ``bench_policy.py``'s Table I (its ``simulate(random_state=seed)``
+without participant ``held``): 108 trials, nine a skill, where a skill cut errs more."""
 GROUPS = {
     "main": [n for n in DATASETS if n not in FRESH and n not in VARIED],
     "fresh": list(FRESH),
     "varied": list(VARIED),
+    "folds": list(FOLDS),
 }
 
 CLUSTERING_FIELDS = frozenset(inspect.signature(TwoStageClustering).parameters) & frozenset(
@@ -128,8 +135,14 @@ def parse_overrides(items: Sequence[str]) -> dict:
 
 def build(name: str, cache: Path) -> Path:
     """Learn dataset ``name`` once with the default preset and store what clustering needs."""
-    seed, config = DATASETS[name]
-    demos = simulate_dataset(random_state=seed, config=config)
+    if name in FOLDS:
+        from bench_policy import simulate
+
+        seed, held = FOLDS[name]
+        demos = [d for d in simulate(random_state=seed) if d.session.participant != held]
+    else:
+        seed, config = DATASETS[name]
+        demos = simulate_dataset(random_state=seed, config=config)
     trials = [t for d in demos for t in trial_recordings(d)]
     result = learn_behavior_model(trials, params=LearningParams())
     assert result.distance_parts is not None and result.trial_of_action is not None
@@ -209,7 +222,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument(
         "--datasets",
         default="main",
-        help="comma-separated names, or a group: main (the 9 of bench_learning), fresh, varied, all",
+        help="comma-separated names, or a group: main (the 9 of bench_learning), fresh, varied, "
+        "all (those 21), folds (bench_policy's 24 training sets)",
     )
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", dest="overrides")
     ap.add_argument("--oracle-skills", action="store_true", help="annotated skills for stage 3")
@@ -219,9 +233,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     overrides = parse_overrides(args.overrides)
     groups = GROUPS | {"all": list(DATASETS)}
     names = [m for n in args.datasets.split(",") if n for m in groups.get(n, [n])]
-    unknown = [n for n in names if n not in DATASETS]
+    unknown = [n for n in names if n not in DATASETS and n not in FOLDS]
     if unknown:
-        raise SystemExit(f"unknown datasets {unknown}; known: {', '.join(DATASETS)}")
+        raise SystemExit(
+            f"unknown datasets {unknown}; known: {', '.join(DATASETS)}, f0P01 .. f5P04"
+        )
     args.cache.mkdir(parents=True, exist_ok=True)
     rows = []
     print(f"overrides {overrides or '{}'}{' (oracle skills)' if args.oracle_skills else ''}")
