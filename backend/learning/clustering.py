@@ -92,10 +92,10 @@ Refinements the default preset switches on (see :class:`TwoStageClustering`):
   of 0.19; the rule found 6 of 6 skills where the silhouette alone chose 4.
 * ``gesture_split``: the imitation skills share their words ("do this", "copy me") and differ
   only by the gesture, and in the whole D_a's graph the words' noise hides it (with nine
-  trials a skill, the wave and touch-head skills merged in 16 of 24 training folds of
+  trials a skill, the wave and touch-head skills merged in 11 of 24 training folds of
   ``bench_policy.py``); the same rule read on the gesture part's own neighbour graph holds
-  them apart (cross affinity 0.01-0.05 of within, where the whole graph gave 0.18). A merge
-  is undone when either graph holds it apart. Those 24 folds: skills 0.934 -> 0.964,
+  them apart (seed 0 without P01: cross affinity 0.02 of within, where the whole graph gave
+  0.18). A merge is undone when either graph holds it apart; 2 of the 11 folds still merge. Those 24 folds: skills 0.934 -> 0.964,
   behaviors 0.908 -> 0.936; the 21 sweep datasets 0.961 -> 0.965 / 0.936 -> 0.940, none lower.
 * ``settle_trials``: a dendrogram never undoes a merge, so a trial joined early to the wrong
   subtree stays there; after the cut, a trial moves to the skill both D_B and the skill
