@@ -372,6 +372,16 @@ def test_params_round_trip_and_override() -> None:
     assert LearningParams().skill_cut == PRESETS["default"]["skill_cut"]
     with pytest.raises(ValueError, match="n_skills"):
         LearningParams(n_skills=0)
+    # A value of the wrong kind is refused by name: "False" would otherwise switch it on.
+    with pytest.raises(ValueError, match="settle_trials must be true or false, got 'False'"):
+        LearningParams.from_dict({"settle_trials": "False"})
+    with pytest.raises(ValueError, match="n_skills must be an integer, got '12'"):
+        LearningParams(n_skills="12")
+    with pytest.raises(ValueError, match="skill_threshold must be a number"):
+        LearningParams(skill_threshold="0.5")
+    # Numbers of any kind where a number fits; a word where the knob takes one.
+    assert LearningParams(skill_threshold=1, n_skills=np.int64(12)).n_skills == 12
+    assert LearningParams(skill_neighbors="multiscale").skill_neighbors == "multiscale"
 
 
 def test_a_known_number_of_skills_is_the_cut(small_dataset, embedder) -> None:

@@ -285,6 +285,19 @@ def test_repair_operations_undo_redo_save_and_audit(
     assert trail[0]["at"] >= trail[-1]["at"]
 
 
+def test_learning_with_a_bad_parameter_is_refused_by_name(client: Any) -> None:
+    before = _ok(client.get(M))
+    for params, words in (
+        ({"settle_trials": "False"}, "settle_trials must be true or false, got 'False'"),
+        ({"n_skills": "12"}, "n_skills must be an integer"),
+        ({"cut": 3}, "unknown learning parameters: cut"),
+    ):
+        res = client.post(M, json={"params": params})
+        assert res.status_code == 422, res.text
+        assert words in str(res.json()["detail"]), res.text
+    assert _ok(client.get(M)) == before  # no job ran, no model was stored
+
+
 def test_bad_input_is_refused_and_changes_nothing(client: Any, model_id: int) -> None:
     before = _ok(client.get(f"{M}/{model_id}"))
     # no draft yet
