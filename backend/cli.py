@@ -682,7 +682,7 @@ def build_parser() -> argparse.ArgumentParser:
         action="append",
         default=[],
         metavar="NAME=VALUE",
-        help="override a learning parameter",
+        help="override a learning parameter; VALUE is JSON (n_skills=12, settle_trials=false)",
     )
     s.add_argument("--name", default="", help="a name for the model")
     s.set_defaults(func=cmd_learn)
