@@ -44,6 +44,11 @@ def test_presets_resolve_and_round_trip() -> None:
         PolicyParams(preset="best")
     with pytest.raises(ValueError, match="k must be a positive integer"):
         PolicyParams(k=0)
+    # A value of the wrong kind is refused by name ("False" would read as on).
+    with pytest.raises(ValueError, match="role_model must be true or false, got 'False'"):
+        PolicyParams.from_dict({"role_model": "False"})
+    with pytest.raises(ValueError, match="policy parameter k must be an integer, got '3'"):
+        PolicyParams.from_dict({"k": "3"})
 
 
 # --------------------------------------------------------------------------- tables

@@ -71,12 +71,10 @@ Two presets (:data:`PRESETS`); any field of :class:`LearningParams` overrides it
 from __future__ import annotations
 
 import math
-import numbers
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field, fields
-from types import UnionType
-from typing import Any, Union, get_args, get_origin, get_type_hints
+from typing import Any
 
 import numpy as np
 
@@ -84,6 +82,7 @@ from backend.demonstrations.bundle import Phrase
 from backend.learning.clustering import TwoStageClustering
 from backend.learning.distance import ActionDistance
 from backend.learning.embedding import PhraseEmbedder
+from backend.learning.params import check_field_types
 from backend.learning.recordings import (
     PRUNED,
     Action,
@@ -199,15 +198,6 @@ PRESETS["paper"] = {
 }
 
 
-_KIND_NAMES: dict[type, str] = {
-    bool: "true or false",
-    int: "an integer",
-    float: "a number",
-    str: "a string",
-    dict: "an object",
-}
-
-
 @dataclass
 class LearningParams:
     """Every knob of learning. Fields left ``None`` take the value of ``preset``.
@@ -275,7 +265,7 @@ class LearningParams:
     extra: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        self._check_types()
+        check_field_types(self, what="learning parameter")
         if self.preset not in PRESETS:
             raise ValueError(f"unknown preset {self.preset!r}; known: {', '.join(PRESETS)}")
         if self.n_skills is not None and self.skill_cut is None:
@@ -287,31 +277,6 @@ class LearningParams:
         for key, value in PRESETS[self.preset].items():
             if getattr(self, key) is None:
                 setattr(self, key, value)
-
-    def _check_types(self) -> None:
-        """Refuse a value of the wrong kind by name: ``"False"`` for a switch would otherwise
-        read as on, and ``"0.5"`` for a number fail deep inside learning."""
-        hints = get_type_hints(type(self))
-        for f in fields(self):
-            value = getattr(self, f.name)
-            hint = hints[f.name]
-            members = get_args(hint) if get_origin(hint) in (Union, UnionType) else (hint,)
-            allowed = tuple(get_origin(t) or t for t in members)
-            if value is None:
-                ok = type(None) in allowed
-            elif isinstance(value, (bool, np.bool_)):
-                ok = bool in allowed
-            elif isinstance(value, numbers.Integral):
-                ok = int in allowed or float in allowed
-            elif isinstance(value, numbers.Real):
-                ok = float in allowed
-            else:
-                ok = isinstance(value, tuple(t for t in allowed if t not in (int, float, bool)))
-            if not ok:
-                kinds = [_KIND_NAMES.get(t, t.__name__) for t in allowed if t is not type(None)]
-                raise ValueError(
-                    f"learning parameter {f.name} must be {' or '.join(kinds)}, got {value!r}"
-                )
 
     def to_dict(self) -> dict[str, Any]:
         """All resolved values, JSON-ready."""

@@ -75,6 +75,7 @@ import numpy as np
 
 from backend.learning.distance import ActionDistance, ActionSet, mirror_arms
 from backend.learning.executed import ExecutedActionMatcher
+from backend.learning.params import check_field_types
 from backend.learning.recordings import (
     PRUNED,
     BehaviorModel,
@@ -314,6 +315,7 @@ class PolicyParams:
     n_neighbors_shown: int = 3
 
     def __post_init__(self) -> None:
+        check_field_types(self, what="policy parameter")
         if self.preset not in _PRESETS:
             raise ValueError(f"unknown policy preset {self.preset!r}; known: {', '.join(PRESETS)}")
         for name in _NONE_IS_A_VALUE:

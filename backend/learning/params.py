@@ -1,0 +1,46 @@
+"""Checks shared by the parameter dataclasses (:class:`~backend.learning.pipeline.LearningParams`,
+:class:`~backend.learning.policy.PolicyParams`): they arrive as JSON from the CLI and REST."""
+
+from __future__ import annotations
+
+import numbers
+from dataclasses import fields
+from types import UnionType
+from typing import Any, Union, get_args, get_origin, get_type_hints
+
+import numpy as np
+
+_KIND_NAMES: dict[type, str] = {
+    bool: "true or false",
+    int: "an integer",
+    float: "a number",
+    str: "a string",
+    dict: "an object",
+}
+
+
+def check_field_types(params: Any, *, what: str) -> None:
+    """Refuse a field value of the wrong kind, by name (``what``: e.g. "learning parameter").
+
+    ``"False"`` for a switch would otherwise read as on, and ``"0.5"`` for a number fail deep
+    inside learning. Integers pass where a number is asked for; booleans never pass as numbers.
+    """
+    hints = get_type_hints(type(params))
+    for f in fields(params):
+        value = getattr(params, f.name)
+        hint = hints[f.name]
+        members = get_args(hint) if get_origin(hint) in (Union, UnionType) else (hint,)
+        allowed = tuple(get_origin(t) or t for t in members)
+        if value is None:
+            ok = type(None) in allowed
+        elif isinstance(value, (bool, np.bool_)):
+            ok = bool in allowed
+        elif isinstance(value, numbers.Integral):
+            ok = int in allowed or float in allowed
+        elif isinstance(value, numbers.Real):
+            ok = float in allowed
+        else:
+            ok = isinstance(value, tuple(t for t in allowed if t not in (int, float, bool)))
+        if not ok:
+            kinds = [_KIND_NAMES.get(t, t.__name__) for t in allowed if t is not type(None)]
+            raise ValueError(f"{what} {f.name} must be {' or '.join(kinds)}, got {value!r}")
