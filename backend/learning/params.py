@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numbers
 from dataclasses import fields
+from functools import cache
 from types import UnionType
 from typing import Any, Union, get_args, get_origin, get_type_hints
 
@@ -19,18 +20,27 @@ _KIND_NAMES: dict[type, str] = {
 }
 
 
+@cache
+def _field_kinds(cls: type) -> dict[str, tuple[type, ...]]:
+    """Per field of dataclass ``cls``, the types its annotation allows (resolved once: it is
+    slow, and parameters are built per request)."""
+    hints = get_type_hints(cls)
+    out = {}
+    for f in fields(cls):
+        hint = hints[f.name]
+        members = get_args(hint) if get_origin(hint) in (Union, UnionType) else (hint,)
+        out[f.name] = tuple(get_origin(t) or t for t in members)
+    return out
+
+
 def check_field_types(params: Any, *, what: str) -> None:
     """Refuse a field value of the wrong kind, by name (``what``: e.g. "learning parameter").
 
     ``"False"`` for a switch would otherwise read as on, and ``"0.5"`` for a number fail deep
     inside learning. Integers pass where a number is asked for; booleans never pass as numbers.
     """
-    hints = get_type_hints(type(params))
-    for f in fields(params):
-        value = getattr(params, f.name)
-        hint = hints[f.name]
-        members = get_args(hint) if get_origin(hint) in (Union, UnionType) else (hint,)
-        allowed = tuple(get_origin(t) or t for t in members)
+    for name, allowed in _field_kinds(type(params)).items():
+        value = getattr(params, name)
         if value is None:
             ok = type(None) in allowed
         elif isinstance(value, (bool, np.bool_)):
@@ -43,4 +53,4 @@ def check_field_types(params: Any, *, what: str) -> None:
             ok = isinstance(value, tuple(t for t in allowed if t not in (int, float, bool)))
         if not ok:
             kinds = [_KIND_NAMES.get(t, t.__name__) for t in allowed if t is not type(None)]
-            raise ValueError(f"{what} {f.name} must be {' or '.join(kinds)}, got {value!r}")
+            raise ValueError(f"{what} {name} must be {' or '.join(kinds)}, got {value!r}")
