@@ -95,8 +95,9 @@ Refinements the default preset switches on (see :class:`TwoStageClustering`):
   trials a skill, the wave and touch-head skills merged in 11 of 24 training folds of
   ``bench_policy.py``); the same rule read on the gesture part's own neighbour graph holds
   them apart (seed 0 without P01: cross affinity 0.02 of within, where the whole graph gave
-  0.18). A merge is undone when either graph holds it apart; 2 of the 11 folds still merge. Those 24 folds: skills 0.934 -> 0.964,
-  behaviors 0.908 -> 0.936; the 21 sweep datasets 0.961 -> 0.965 / 0.936 -> 0.940, none lower.
+  0.18). A merge is undone when either graph holds it apart; 2 of the 11 folds still merge.
+  Those 24 folds: skills 0.934 -> 0.964, behaviors 0.908 -> 0.936; the 21 sweep datasets
+  0.961 -> 0.965 / 0.936 -> 0.940, none lower.
 * ``settle_trials``: a dendrogram never undoes a merge, so a trial joined early to the wrong
   subtree stays there; after the cut, a trial moves to the skill both D_B and the skill
   graph put it nearest on average, where that is not its own (:func:`settle_trials`). On the
@@ -1311,9 +1312,9 @@ def settle_trials(
         counts = sizes[None, :] - onehot
         means = np.where(counts > 0, sums / np.maximum(counts, 1), np.inf)
         nearest.append(means.argmin(axis=1))
-    own_size = sizes[lab]
-    move = (nearest[0] == nearest[1]) & (nearest[0] != lab) & (own_size > 1)
-    # Moves never empty a cluster: the count stays the cut's (or the therapist's).
+    move = (nearest[0] == nearest[1]) & (nearest[0] != lab)
+    # Moves never empty a cluster (a singleton stays): the count stays the cut's (or the
+    # therapist's).
     emptied = np.bincount(lab[move], minlength=k) == sizes
     move &= ~emptied[lab]
     return np.where(move, nearest[0], lab)

@@ -335,8 +335,8 @@ class LearningParams:
             skill_cut_tolerance=self.skill_cut_tolerance,
             min_skill_share=self.min_skill_share,
             skill_split_ratio=self.skill_split_ratio,
-            settle_trials=bool(self.settle_trials),
-            gesture_split=bool(self.gesture_split),
+            settle_trials=self.settle_trials,
+            gesture_split=self.gesture_split,
             prompt_min_silhouette=self.prompt_min_silhouette,
         )
 
