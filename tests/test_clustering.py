@@ -18,6 +18,7 @@ from backend.learning.clustering import (
     choose_cut,
     labels_at,
     linkage_tree,
+    redelivered_openings,
     reweigh_by_opening,
     shared_neighbor_distances,
     skill_graph_distances,
@@ -685,6 +686,55 @@ def test_the_prompt_button_makes_an_action_a_prompt_whatever_its_words() -> None
     assert adjusted_rand_score(kinds, fit(prompted=pressed)) == 1.0
     blind = fit()
     assert len(set(blind[kind != "praise"].tolist())) == 1  # S^D and prompt: one behavior
+
+
+def test_redelivered_openings_asks_the_nearest_labelled_action_of_the_skill() -> None:
+    # Skill 0: S^Ds 0-1, pressed prompts 2-3, candidates 4 (near an S^D) and 5 (near a
+    # prompt). Skill 1 has one pressed prompt only: its candidate 8 is left alone.
+    d = np.full((9, 9), 1.0)
+    for a, b, v in [(4, 0, 0.2), (4, 2, 0.5), (5, 1, 0.6), (5, 3, 0.3), (8, 6, 0.1), (8, 7, 0.9)]:
+        d[a, b] = d[b, a] = v
+    np.fill_diagonal(d, 0.0)
+    skills = np.array([0, 0, 0, 0, 0, 0, 1, 1, 1])
+    openings = np.array([1, 1, 0, 0, 0, 0, 1, 0, 0], dtype=bool)
+    prompts = np.array([0, 0, 1, 1, 0, 0, 0, 1, 0], dtype=bool)
+    candidates = np.array([0, 0, 0, 0, 1, 1, 0, 0, 1], dtype=bool)
+    out = redelivered_openings(d, skills, openings=openings, prompts=prompts, candidates=candidates)
+    assert np.flatnonzero(out).tolist() == [4]
+
+
+def test_an_unpressed_reworded_sd_mid_trial_joins_the_sd_where_prompts_are_pressed() -> None:
+    # One skill, 8 trials: S^D "what says moo", a pressed prompt "say moo", praise; in half
+    # of them an error correction first re-delivers the S^D in words heard only then. No
+    # wording rule can place a once-heard wording; the pressed prompts and the S^Ds can.
+    rng = np.random.default_rng(8)
+    reworded = iter(["which animal says moo", "who goes moo", "tell me what says moo", "moo?"])
+    words = {"sd": "what says moo", "prompt": "say moo", "praise": "good job"}
+    kinds, trial_of, phrases, pressed, again = [], [], [], [], []
+    for k in range(8):
+        acts = ["sd"] + (["sd"] if k % 2 else []) + ["prompt", "praise"]
+        for j, a in enumerate(acts):
+            kinds.append(a)
+            trial_of.append(k)
+            again.append(a == "sd" and j > 0)
+            phrases.append(next(reworded) if again[-1] else words[a])
+            pressed.append(a == "prompt")
+    kind = np.array(kinds)
+    d = np.where(kind[:, None] == kind[None, :], 0.2, 1.0) + rng.uniform(0, 0.05, (len(kind),) * 2)
+    d = 0.5 * (d + d.T)
+    np.fill_diagonal(d, 0.0)
+
+    def fit(**kw: object) -> TwoStageClustering:
+        clus = TwoStageClustering(
+            skill_cut="n_clusters", n_skills=1, min_skill_trials=1, wording_roles=True
+        )
+        return clus.fit(d, trial_of, phrases=phrases, **kw)
+
+    pressed_fit = fit(prompted=pressed)
+    assert pressed_fit.opening_worded_.tolist() == (kind == "sd").tolist()
+    assert adjusted_rand_score(kinds, pressed_fit.behavior_of_action_) == 1.0
+    # Without the button the re-deliveries are left with the prompts.
+    assert not fit().opening_worded_[np.array(again)].any()
 
 
 def test_the_reward_button_names_each_consequence_behavior() -> None:

@@ -73,7 +73,12 @@ Refinements the default preset switches on (see :class:`TwoStageClustering`):
   page splits the others.
   With ``prompted`` (the wizard's prompt button, :func:`~backend.learning.recordings.prompted_actions`)
   an action the button was pressed for is a prompt whatever its words (a wh-question asked
-  again with the answer modelled is worded like the S^D).
+  again with the answer modelled is worded like the S^D); and where a skill's prompts are so
+  marked, an unpressed mid-trial action worded like neither its S^D nor its consequences is
+  the S^D re-delivered when its nearest labelled action in D_a is an S^D, not a pressed
+  prompt (:func:`redelivered_openings`; a re-delivery is often worded as only it is, and a
+  once-heard wording says nothing by itself; 45 datasets and folds: behaviors 0.941 -> 0.949
+  on the sweep, 0.938 -> 0.949 on the folds, one dataset 0.002 lower).
   With ``rewards`` (the wizard's reward button, :func:`~backend.learning.recordings.rewards_of_actions`)
   a skill's consequences given with the same reward are one behavior, another reward another.
 * ``skill_cut_tolerance``: the skill cut is the finest whose silhouette is within half a
@@ -967,6 +972,18 @@ class TwoStageClustering:
             sd_worded &= ~pressed
             end_worded &= ~pressed
             shared &= ~pressed
+            if phrases is not None:
+                # The button marks the prompts, so an unpressed mid-trial action worded like
+                # neither the S^D nor a consequence is what error correction also says
+                # there: the S^D again, reworded. Its neighbours tell which.
+                spoken = np.array([bool(p) for p in phrases], dtype=bool)
+                sd_worded |= redelivered_openings(
+                    d,
+                    skill_of_action,
+                    openings=sd_worded,
+                    prompts=pressed,
+                    candidates=spoken & ~opens & ~sd_worded & ~end_worded & ~pressed,
+                )
         self.opening_worded_ = sd_worded
         self.closing_worded_ = end_worded
         # A trial opens with its S^D, never with a consequence: an S^D is not shared praise
@@ -1101,6 +1118,34 @@ def worded_like(
             out[i] = g[1] > 0 and g[1] >= other_skills_share * g[0]
             continue
         out[i] = judged(key)  # a worded action is judged by its wording's uses
+    return out
+
+
+def redelivered_openings(
+    distances: np.ndarray,
+    skill_of_action: np.ndarray,
+    *,
+    openings: np.ndarray,
+    prompts: np.ndarray,
+    candidates: np.ndarray,
+) -> np.ndarray:
+    """Per action: a candidate whose nearest S^D-worded action of its skill (``openings``) is
+    nearer in D_a than its nearest pressed prompt (``prompts``) of the skill.
+
+    DTT's error correction re-delivers the S^D mid-trial, often in a wording heard only
+    then, and a wording heard once says nothing about its role. Where the wizard's prompt
+    button marks the skill's prompts, both roles have labelled examples in the skill: the
+    nearest one (a member, not a mean: prompts are reworded and escalate) decides. A skill
+    with fewer than two examples of either role marks nothing.
+    """
+    out = np.zeros(len(distances), dtype=bool)
+    for s in np.unique(skill_of_action[skill_of_action >= 0]):
+        own = skill_of_action == s
+        sd, pr = np.flatnonzero(own & openings), np.flatnonzero(own & prompts)
+        ask = np.flatnonzero(own & candidates)
+        if len(sd) < 2 or len(pr) < 2 or len(ask) == 0:
+            continue
+        out[ask] = distances[np.ix_(ask, sd)].min(axis=1) < distances[np.ix_(ask, pr)].min(axis=1)
     return out
 
 
