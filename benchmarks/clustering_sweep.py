@@ -168,6 +168,7 @@ def build(name: str, cache: Path) -> Path:
         phrase=np.array([a.phrase or "" for a in result.model.actions]),
         reward=np.array([r or "" for r in result.rewards or []]),
         prompted=np.array(result.prompted or [], dtype=bool),
+        wizard=np.array([t.wizard for t in trials]),
     )
     return path
 
@@ -192,6 +193,7 @@ def score(data: dict, overrides: dict, *, oracle_skills: bool) -> tuple[float, f
         "phrases": [p or None for p in data["phrase"].tolist()],
         "rewards": [r or None for r in data["reward"].tolist()] if "reward" in data else None,
         "prompted": data["prompted"].tolist() if "prompted" in data else None,
+        "wizards": data["wizard"].tolist() if "wizard" in data else None,
     }
     if oracle_skills:
         truth = trial_skills(data)

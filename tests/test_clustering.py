@@ -142,6 +142,35 @@ def test_a_trial_moves_only_where_both_views_put_it_in_another_skill() -> None:
     assert out[0] == out[1] == 3 and len(set(out.tolist())) == 4
 
 
+def test_a_skill_cut_in_two_by_its_two_wizards_is_joined() -> None:
+    from backend.learning.clustering import join_wizard_halves
+
+    # Four skills taught by wizards W1 and W2 (6 trials each). Skill 3 came out as two
+    # clusters, one per wizard (3: W1's, 4: W2's), lying nearer each other than any other.
+    rng = np.random.default_rng(6)
+    centres = [(0, 0), (9, 0), (0, 9), (9, 9), (10.5, 9)]
+    pts = np.concatenate(
+        [rng.normal(c, 0.3, size=(n, 2)) for c, n in zip(centres, [12, 12, 12, 6, 6], strict=True)]
+    )
+    d = np.linalg.norm(pts[:, None] - pts[None], axis=2)
+    labels = np.repeat([0, 1, 2, 3, 4], [12, 12, 12, 6, 6])
+    wizards = np.array((["W1", "W2"] * 6) * 3 + ["W1"] * 6 + ["W2"] * 6)
+    out = join_wizard_halves(labels, [d], wizards)
+    assert (out == np.minimum(labels, 3)).all()
+    # One wizard's two clusters stay apart: the same wizard's style cannot explain a split.
+    same = wizards.copy()
+    same[-6:] = "W1"
+    assert (join_wizard_halves(labels, [d], same) == labels).all()
+    # Where every cluster is one wizard's, each wizard taught skills of their own: no joins.
+    own = np.where(labels < 2, "W1", "W2")
+    own[labels == 3] = "W1"
+    assert (join_wizard_halves(labels, [d], own) == labels).all()
+    # One wizard everywhere: nothing to join.
+    assert (join_wizard_halves(labels, [d], ["W1"] * len(labels)) == labels).all()
+    with pytest.raises(ValueError, match="wizards holds 2 entries, one per trial"):
+        TwoStageClustering().fit(np.zeros((3, 3)), [0, 1, 2], wizards=["W1", "W2"])
+
+
 def test_silhouette_cut_splits_only_above_its_bar() -> None:
     from backend.learning.clustering import silhouette_cut
 

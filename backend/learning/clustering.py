@@ -108,6 +108,13 @@ Refinements the default preset switches on (see :class:`TwoStageClustering`):
   graph put it nearest on average, where that is not its own (:func:`settle_trials`). On the
   21 datasets of ``clustering_sweep.py``: 13 trials moved to their skill, 3 away from it;
   skills 0.958 -> 0.961, behaviors 0.934 -> 0.936.
+* ``join_wizard_halves``: where several wizards taught the same skills, each in their own
+  wording and gestures, a skill can come out as one cluster per wizard; after the cut, two
+  clusters each of one wizard's trials (different wizards) that are each other's nearest in
+  the skill graph or D_B are joined (:func:`join_wizard_halves`; it stays off where every
+  cluster is one wizard's). Two-wizard m9 15 -> 12 skills (0.841 -> 0.963); on 8 new
+  multi-wizard datasets no setting was chosen on, skills 0.907 -> 0.926 (two better, none
+  worse); single-wizard data is unchanged.
 * ``discriminative``: inverse-trial-frequency weights ``log(K / n_b)`` (off by default: with
   praise worded a dozen ways each wording is as rare as an S^D).
 
@@ -520,6 +527,10 @@ class TwoStageClustering:
     settle_trials:
         After the cut, a trial moves to another skill where both D_B and the skill graph put
         it nearer that skill than its own (:func:`settle_trials`; needs a ``skill_graph``).
+    join_wizard_halves:
+        After the cut, two clusters each of one wizard's trials (not the same wizard's) that
+        are each other's nearest in D_B or the skill graph are one skill
+        (:func:`join_wizard_halves`; needs ``wizards`` in :meth:`fit`).
     prompt_min_silhouette:
         With ``wording_roles``, the mean silhouette a cut of a skill's prompts (its actions
         worded neither like its S^D nor like its consequences) must exceed to split them.
@@ -580,6 +591,7 @@ class TwoStageClustering:
         min_skill_share: float = 0.0,
         skill_split_ratio: float = 0.0,
         settle_trials: bool = False,
+        join_wizard_halves: bool = False,
         gesture_split: bool = False,
         prompt_min_silhouette: float = MIN_SILHOUETTE,
     ) -> None:
@@ -597,6 +609,7 @@ class TwoStageClustering:
         self.min_skill_share = min_skill_share
         self.skill_split_ratio = skill_split_ratio
         self.settle_trials = settle_trials
+        self.join_wizard_halves = join_wizard_halves
         self.gesture_split = gesture_split
         self.prompt_min_silhouette = prompt_min_silhouette
         self.opening_split = opening_split
@@ -775,6 +788,7 @@ class TwoStageClustering:
         phrases: Sequence[str | None] | None = None,
         rewards: Sequence[str | None] | None = None,
         prompted: Sequence[bool] | None = None,
+        wizards: Sequence[str] | None = None,
     ) -> TwoStageClustering:
         """Cluster actions given their ``(n, n)`` D_a matrix and the trial index (0..K-1) of each.
 
@@ -787,14 +801,17 @@ class TwoStageClustering:
         ``prompted``: per action, the wizard's prompt button was pressed for it
         (:func:`~backend.learning.recordings.prompted_actions`), for ``wording_roles``: such
         an action is a prompt, never the S^D or a consequence, whatever its words.
+        ``wizards``: per trial, the wizard who demonstrated it, for ``join_wizard_halves``.
         """
         d = np.asarray(distances, dtype=np.float64)
+        k_trials = int(np.max(trial_of_action, initial=-1)) + 1
+        if wizards is not None and len(wizards) < k_trials:
+            raise ValueError(f"wizards holds {len(wizards)} entries, one per trial ({k_trials})")
         reward_of_action = np.array(
             [r or "" for r in rewards] if rewards is not None else [""] * len(d), dtype=object
         )
         trial_of_action = np.asarray(trial_of_action, dtype=np.int64)
         n = len(d)
-        k_trials = int(trial_of_action.max(initial=-1)) + 1
         trials = [np.flatnonzero(trial_of_action == k) for k in range(k_trials)]
         # DTT: a trial opens with its S^D and ends with its consequence; the levels below use both.
         opens = np.zeros(n, dtype=bool)
@@ -924,6 +941,10 @@ class TwoStageClustering:
                 lab = labels_at(tree, len(live), n_clusters=k)
             if self.skill_cut == "silhouette" and self.min_skill_share > 0:
                 lab = absorb_small_clusters(lab, sub, min_share=self.min_skill_share)
+            if self.join_wizard_halves and wizards is not None:
+                lab = join_wizard_halves(
+                    lab, [sub, orig], np.asarray(wizards, dtype=str)[:k_trials][live]
+                )
             if self.settle_trials and graph:
                 lab = settle_trials(lab, orig, sub)
             skill[live] = lab
@@ -1328,6 +1349,56 @@ def absorb_small_clusters(
     d = 0.5 * (distances + distances.T)
     means = np.stack([d[:, lab == c].mean(axis=1) for c in kept], axis=1)
     out = np.where(small[lab], kept[means.argmin(axis=1)], lab)
+    return np.unique(out, return_inverse=True)[1].astype(np.int64)
+
+
+def join_wizard_halves(
+    labels: np.ndarray,
+    views: Sequence[np.ndarray],
+    wizard_of_item: Sequence[str],
+    *,
+    min_share: float = 0.8,
+) -> np.ndarray:
+    """Join the two halves of a skill that two wizards taught, each in their own style.
+
+    Every wizard teaches a protocol's skills, and a wizard's wording and gestures are their
+    own, so one skill can come out as one cluster per wizard. Two clusters are joined when
+    each draws at least ``min_share`` of its items from one wizard, not the same one, and
+    they are each other's nearest cluster (mean distance) in one of ``views`` (e.g. the skill
+    graph and D_B; the first view's pairs go first, and a cluster joins one other at
+    most). The rule only runs where the wizards share skills: at most half of the items lie
+    in clusters of one wizard (where all do, each wizard taught skills of their own).
+    Labels ``0..k-1``.
+    """
+    lab = np.asarray(labels, dtype=np.int64)
+    wiz = np.asarray(wizard_of_item, dtype=str)
+    k = int(lab.max(initial=-1)) + 1
+    if k < 3 or len(set(wiz.tolist())) < 2:
+        return lab
+    owner: list[str | None] = []
+    for c in range(k):
+        names, counts = np.unique(wiz[lab == c], return_counts=True)
+        top = int(np.argmax(counts))
+        owner.append(str(names[top]) if counts[top] >= min_share * counts.sum() else None)
+    if np.array([o is not None for o in owner])[lab].mean() > 0.5:
+        return lab
+    out = lab.copy()
+    joined: set[int] = set()
+    for view in views:
+        d = 0.5 * (view + view.T)
+        between = np.array(
+            [[d[np.ix_(lab == a, lab == b)].mean() for b in range(k)] for a in range(k)]
+        )
+        np.fill_diagonal(between, np.inf)
+        nearest = between.argmin(axis=1)
+        for a in range(k):
+            b = int(nearest[a])
+            pair = {a, b}
+            if a > b or nearest[b] != a or pair & joined:
+                continue
+            if owner[a] is not None and owner[b] is not None and owner[a] != owner[b]:
+                out[lab == b] = a
+                joined |= pair
     return np.unique(out, return_inverse=True)[1].astype(np.int64)
 
 

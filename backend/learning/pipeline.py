@@ -44,7 +44,9 @@ Two presets (:data:`PRESETS`); any field of :class:`LearningParams` overrides it
       part alone, holds apart (``gesture_split``: the imitation skills share their words and
       differ only by gesture; skills 0.934 -> 0.964 over 24 training folds of
       ``bench_policy.py``), then a trial both D_B and that graph put nearer another skill
-      moves there (``settle_trials``); behaviors on D_a; each at
+      moves there (``settle_trials``), and two clusters of two wizards' trials that are each
+      other's nearest are one skill taught in two styles (``join_wizard_halves``);
+      behaviors on D_a; each at
       the highest mean silhouette (none below 0.25); actions whose nearest neighbours lie
       mostly in other skills, spread over at least half of them (praise), form one behavior
       per skill instead of being split by wording (never a trial's opening action); per
@@ -158,6 +160,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "skill_split_ratio": 0.15,
         "gesture_split": True,
         "settle_trials": True,
+        "join_wizard_halves": True,
         "prompt_min_silhouette": 0.7,
     },
 }
@@ -194,6 +197,7 @@ PRESETS["paper"] = {
     "skill_split_ratio": 0.0,
     "gesture_split": False,
     "settle_trials": False,
+    "join_wizard_halves": False,
     "prompt_min_silhouette": 0.25,
 }
 
@@ -259,6 +263,7 @@ class LearningParams:
     min_skill_share: float | None = None
     skill_split_ratio: float | None = None
     settle_trials: bool | None = None
+    join_wizard_halves: bool | None = None
     gesture_split: bool | None = None
     prompt_min_silhouette: float | None = None
     random_state: int = 0
@@ -336,6 +341,7 @@ class LearningParams:
             min_skill_share=self.min_skill_share,
             skill_split_ratio=self.skill_split_ratio,
             settle_trials=self.settle_trials,
+            join_wizard_halves=self.join_wizard_halves,
             gesture_split=self.gesture_split,
             prompt_min_silhouette=self.prompt_min_silhouette,
         )
@@ -540,6 +546,7 @@ def learn_behavior_model(
         phrases=[a.phrase for a in actions],
         rewards=rewards,
         prompted=prompted,
+        wizards=[t.wizard for t in trials],
     )
     report("clustering", 1.0)
     timing["clustering"] = time.perf_counter() - t0

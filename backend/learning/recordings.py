@@ -40,6 +40,7 @@ class TrialRecording:
     robot_phrases: tuple[Phrase, ...] = ()
     child_phrases: tuple[Phrase, ...] = ()
     events: tuple[Event, ...] = ()
+    wizard: str = ""  # who demonstrated it ("": not recorded)
 
     @property
     def key(self) -> tuple[str, int]:
@@ -84,6 +85,7 @@ def trial_recordings(demo: Demonstration) -> list[TrialRecording]:
                 robot_phrases=tuple(p for p in demo.robot_phrases if inside(p.start)),
                 child_phrases=tuple(p for p in demo.child_phrases if inside(p.start)),
                 events=tuple(e for e in demo.events if inside(e.t)),
+                wizard=demo.session.wizard,
             )
         )
     return out
