@@ -347,6 +347,10 @@ def assert_refits(res, preset: str) -> None:
 
 def test_learn_default_and_paper_presets_on_simulated_sessions(small_dataset, embedder) -> None:
     trials = [t for d in small_dataset for t in trial_recordings(d)]
+    # Each trial knows its wizard (join_wizard_halves reads it).
+    assert [t.wizard for t in trials] == [
+        d.session.wizard for d in small_dataset for _ in trial_recordings(d)
+    ] and all(t.wizard for t in trials)
     seen: list[tuple[str, float]] = []
     out = {}
     for preset in ("paper", "default"):
