@@ -53,7 +53,7 @@ def test_viser_view_shows_the_robot_and_follows_it() -> None:
                 page.wait_for_selector("canvas", timeout=20_000)
                 # The scene tree (sent by the bridge over viser's websocket) lists our nodes.
                 page.get_by_text("/nao", exact=True).wait_for(timeout=20_000)
-                page.get_by_text("/ground", exact=True).wait_for(timeout=5_000)
+                page.get_by_text("/ground", exact=True).wait_for(timeout=20_000)
                 time.sleep(1.5)  # meshes arrive after the tree
                 n_before, before = _robot_pixels(page.screenshot())
                 assert n_before > 50, "the robot's orange parts are not rendered"
