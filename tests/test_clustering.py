@@ -722,18 +722,24 @@ def test_the_prompt_button_makes_an_action_a_prompt_whatever_its_words() -> None
 
 
 def test_redelivered_openings_asks_the_nearest_labelled_action_of_the_skill() -> None:
-    # Skill 0: S^Ds 0-1, pressed prompts 2-3, candidates 4 (near an S^D) and 5 (near a
-    # prompt). Skill 1 has one pressed prompt only: its candidate 8 is left alone.
-    d = np.full((9, 9), 1.0)
-    for a, b, v in [(4, 0, 0.2), (4, 2, 0.5), (5, 1, 0.6), (5, 3, 0.3), (8, 6, 0.1), (8, 7, 0.9)]:
+    # Skill 0: S^Ds 0-1, pressed prompts 2-3, candidates 4 and 6 (near an S^D) and 5 (near a
+    # prompt). Skill 1 (7-9) has one pressed prompt only: its candidate 9 is left alone.
+    near = [(4, 0, 0.2), (4, 2, 0.5), (6, 1, 0.3), (5, 1, 0.6), (5, 3, 0.3), (9, 7, 0.1)]
+    d = np.full((10, 10), 1.0)
+    for a, b, v in near:
         d[a, b] = d[b, a] = v
     np.fill_diagonal(d, 0.0)
-    skills = np.array([0, 0, 0, 0, 0, 0, 1, 1, 1])
-    openings = np.array([1, 1, 0, 0, 0, 0, 1, 0, 0], dtype=bool)
-    prompts = np.array([0, 0, 1, 1, 0, 0, 0, 1, 0], dtype=bool)
-    candidates = np.array([0, 0, 0, 0, 1, 1, 0, 0, 1], dtype=bool)
-    out = redelivered_openings(d, skills, openings=openings, prompts=prompts, candidates=candidates)
-    assert np.flatnonzero(out).tolist() == [4]
+    skills = np.array([0, 0, 0, 0, 0, 0, 0, 1, 1, 1])
+    openings = np.isin(np.arange(10), [0, 1, 7])
+    prompts = np.isin(np.arange(10), [2, 3, 8])
+    candidates = np.isin(np.arange(10), [4, 5, 6, 9])
+    kw = dict(openings=openings, prompts=prompts, candidates=candidates)
+    assert np.flatnonzero(redelivered_openings(d, skills, **kw)).tolist() == [4, 6]
+    # Where most candidates lie nearest a pressed prompt, the button does not mark the
+    # prompts (pressed for some only): nothing is marked.
+    d[6, 1] = d[1, 6] = d[6, 2] = d[2, 6] = 1.0
+    d[6, 3] = d[3, 6] = 0.2
+    assert not redelivered_openings(d, skills, **kw).any()
 
 
 def test_an_unpressed_reworded_sd_mid_trial_joins_the_sd_where_prompts_are_pressed() -> None:

@@ -77,8 +77,10 @@ Refinements the default preset switches on (see :class:`TwoStageClustering`):
   marked, an unpressed mid-trial action worded like neither its S^D nor its consequences is
   the S^D re-delivered when its nearest labelled action in D_a is an S^D, not a pressed
   prompt (:func:`redelivered_openings`; a re-delivery is often worded as only it is, and a
-  once-heard wording says nothing by itself; 45 datasets and folds: behaviors 0.941 -> 0.949
-  on the sweep, 0.938 -> 0.949 on the folds, one dataset 0.002 lower).
+  once-heard wording says nothing by itself). Where no more than half the candidates are so
+  judged, the button is taken to mark only some prompts and nothing changes (with half the
+  presses dropped at random the unguarded rule cost 0.945 -> 0.923). 45 datasets and folds:
+  behaviors 0.947 -> 0.953 on the sweep, 0.938 -> 0.947 on the folds, none lower.
   With ``rewards`` (the wizard's reward button, :func:`~backend.learning.recordings.rewards_of_actions`)
   a skill's consequences given with the same reward are one behavior, another reward another.
 * ``skill_cut_tolerance``: the skill cut is the finest whose silhouette is within half a
@@ -1158,8 +1160,14 @@ def redelivered_openings(
     button marks the skill's prompts, both roles have labelled examples in the skill: the
     nearest one (a member, not a mean: prompts are reworded and escalate) decides. A skill
     with fewer than two examples of either role marks nothing.
+
+    That holds only where the button marks the prompts. Where the wizard presses it for
+    some prompts only, the unpressed ones are prompts too and mostly lie nearest a pressed
+    one: when no more than half of all the candidates judged lie nearer an S^D, nothing is
+    marked.
     """
     out = np.zeros(len(distances), dtype=bool)
+    judged = 0
     for s in np.unique(skill_of_action[skill_of_action >= 0]):
         own = skill_of_action == s
         sd, pr = np.flatnonzero(own & openings), np.flatnonzero(own & prompts)
@@ -1167,7 +1175,8 @@ def redelivered_openings(
         if len(sd) < 2 or len(pr) < 2 or len(ask) == 0:
             continue
         out[ask] = distances[np.ix_(ask, sd)].min(axis=1) < distances[np.ix_(ask, pr)].min(axis=1)
-    return out
+        judged += len(ask)
+    return out if out.sum() > 0.5 * judged else np.zeros(len(distances), dtype=bool)
 
 
 RESPELL_SIMILARITY = 0.8
