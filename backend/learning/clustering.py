@@ -806,13 +806,13 @@ class TwoStageClustering:
         ``wizards``: per trial, the wizard who demonstrated it, for ``join_wizard_halves``.
         """
         d = np.asarray(distances, dtype=np.float64)
-        k_trials = int(np.max(trial_of_action, initial=-1)) + 1
+        trial_of_action = np.asarray(trial_of_action, dtype=np.int64)
+        k_trials = int(trial_of_action.max(initial=-1)) + 1
         if wizards is not None and len(wizards) < k_trials:
             raise ValueError(f"wizards holds {len(wizards)} entries, one per trial ({k_trials})")
         reward_of_action = np.array(
             [r or "" for r in rewards] if rewards is not None else [""] * len(d), dtype=object
         )
-        trial_of_action = np.asarray(trial_of_action, dtype=np.int64)
         n = len(d)
         trials = [np.flatnonzero(trial_of_action == k) for k in range(k_trials)]
         # DTT: a trial opens with its S^D and ends with its consequence; the levels below use both.
