@@ -12,6 +12,7 @@ Both presets are scored on the same learned model per fold.
     python benchmarks/bench_policy.py --quick         # 2 folds, short curve
     python benchmarks/bench_policy.py --data DIR      # bundles from DIR instead of simulating
     python benchmarks/bench_policy.py --seed 5        # another simulated dataset
+    python benchmarks/bench_policy.py --wizards 2     # two wizards, each in their own style
 """
 
 from __future__ import annotations
@@ -85,7 +86,9 @@ def summary(pooled: dict) -> str:
     )
 
 
-def simulate(wording: str = "standard", random_state: int = 0) -> list[Demonstration]:
+def simulate(
+    wording: str = "standard", random_state: int = 0, n_wizards: int = 1
+) -> list[Demonstration]:
     from backend.simulation import SimulationConfig, simulate_dataset
 
     return simulate_dataset(
@@ -93,7 +96,7 @@ def simulate(wording: str = "standard", random_state: int = 0) -> list[Demonstra
         n_sessions=4,
         n_trials=9,
         random_state=random_state,
-        config=SimulationConfig(wording=wording),
+        config=SimulationConfig(wording=wording, n_wizards=n_wizards),
     )
 
 
@@ -286,6 +289,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         default=0,
         help="simulator seed of the dataset (the unseen-wording test sessions use seed + 1)",
     )
+    ap.add_argument(
+        "--wizards",
+        type=int,
+        default=1,
+        help="wizards teaching the simulated participants (each in their own wording and "
+        "gestures; the training folds then mix them)",
+    )
     args = ap.parse_args(argv)
 
     t_all = time.perf_counter()
@@ -295,8 +305,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         demos = [read_bundle(p) for p in sorted(args.data.glob("*.json*"))]
         alt = None
     else:
-        demos = simulate("standard", args.seed)
-        alt = simulate("alternative", args.seed + 1)
+        demos = simulate("standard", args.seed, args.wizards)
+        alt = simulate("alternative", args.seed + 1, args.wizards)
     parts = sorted({d.session.participant for d in demos})
     folds = parts[-2:] if args.quick else parts
     figures: dict[str, Any] = {"folds": folds, "n_sessions": len(demos)}

@@ -13,6 +13,7 @@ prints the spec's skill and behavior accuracy per dataset (the same scores as
     python benchmarks/clustering_sweep.py --oracle-skills              # stage 3 alone
     python benchmarks/clustering_sweep.py --datasets 0,alt --rebuild
     python benchmarks/clustering_sweep.py --datasets folds            # bench_policy's training sets
+    python benchmarks/clustering_sweep.py --datasets wizards          # several wizards
 
 ``--oracle-skills`` gives stage 3 the annotated skill of every trial, so behavior accuracy
 measures the within-skill clustering alone. Only clustering parameters may be overridden:
@@ -95,6 +96,28 @@ VARIED: dict[str, tuple[int, SimulationConfig | None]] = {
 """Other protocols and rigs than every other dataset has: 4, 6 or 8 skills instead of 12
 (so more trials each; a check that the cut criteria are not fitted to the count 12), joints
 at 30 / 15 Hz instead of 20, and a worse tracker and speech recogniser."""
+WIZARDS: dict[str, tuple[int, SimulationConfig | None]] = {
+    **{f"w{s}": (s, SimulationConfig(wording="mixed", n_wizards=2)) for s in range(30, 36)},
+    "w3a": (36, SimulationConfig(wording="mixed", n_wizards=3)),
+    "w3b": (37, SimulationConfig(wording="mixed", n_wizards=3)),
+    "w2s": (38, SimulationConfig(n_wizards=2)),
+    "w2t": (39, SimulationConfig(n_wizards=2)),
+}
+"""Several wizards, each teaching in their own wording and gestures (W1, W2, ... take the
+participants in turn). With ``mixed``, ``mixed`` and ``h11``: the 13 datasets
+``join_wizard_halves`` was chosen on (``--datasets wizards``)."""
+WIZARDS_FRESH: dict[str, tuple[int, SimulationConfig | None]] = {
+    "v50": (50, SimulationConfig(wording="mixed", n_wizards=2)),
+    "v51": (51, SimulationConfig(wording="mixed", n_wizards=2)),
+    "v52": (52, SimulationConfig(n_wizards=2)),
+    "v53": (53, SimulationConfig(n_wizards=2)),
+    "v54": (54, SimulationConfig(wording="mixed", n_wizards=3)),
+    "v55": (55, SimulationConfig(n_wizards=4)),
+    "v56": (56, SimulationConfig(wording="alternative", n_wizards=2)),
+    "v57": (57, SimulationConfig(wording="mixed", n_wizards=2, robot_scale=True)),
+}
+"""Multi-wizard datasets no setting was chosen on (``--datasets wizards-fresh``): like
+``fresh``, check an idea here last."""
 DATASETS |= FRESH | VARIED
 FOLDS: dict[str, tuple[int, str]] = {
     f"f{seed}{held}": (seed, held) for seed in range(6) for held in ("P01", "P02", "P03", "P04")
@@ -106,7 +129,11 @@ GROUPS = {
     "fresh": list(FRESH),
     "varied": list(VARIED),
     "folds": list(FOLDS),
+    "all": list(DATASETS),
+    "wizards": ["m9", "mixed", "h11", *WIZARDS],
+    "wizards-fresh": list(WIZARDS_FRESH),
 }
+DATASETS |= WIZARDS | WIZARDS_FRESH  # not in "all", which stays the 21 above
 
 CLUSTERING_FIELDS = frozenset(inspect.signature(TwoStageClustering).parameters) & frozenset(
     f.name for f in dataclasses.fields(LearningParams)
@@ -225,7 +252,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--datasets",
         default="main",
         help="comma-separated names, or a group: main (the 9 of bench_learning), fresh, varied, "
-        "all (those 21), folds (bench_policy's 24 training sets)",
+        "all (those 21), folds (bench_policy's 24 training sets), wizards, wizards-fresh "
+        "(several wizards)",
     )
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", dest="overrides")
     ap.add_argument("--oracle-skills", action="store_true", help="annotated skills for stage 3")
@@ -233,8 +261,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--rebuild", action="store_true", help="recompute the cached D_a")
     args = ap.parse_args(argv)
     overrides = parse_overrides(args.overrides)
-    groups = GROUPS | {"all": list(DATASETS)}
-    names = [m for n in args.datasets.split(",") if n for m in groups.get(n, [n])]
+    names = [m for n in args.datasets.split(",") if n for m in GROUPS.get(n, [n])]
     unknown = [n for n in names if n not in DATASETS and n not in FOLDS]
     if unknown:
         raise SystemExit(
