@@ -195,7 +195,7 @@ def build(name: str, cache: Path) -> Path:
         phrase=np.array([a.phrase or "" for a in result.model.actions]),
         reward=np.array([r or "" for r in result.rewards or []]),
         prompted=np.array(result.prompted or [], dtype=bool),
-        wizard=np.array([t.wizard for t in trials]),
+        wizard=np.array(result.wizards or []),
     )
     return path
 

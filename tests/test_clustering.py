@@ -340,6 +340,7 @@ def assert_refits(res, preset: str) -> None:
         phrases=[a.phrase for a in m.actions],
         rewards=res.rewards,
         prompted=res.prompted,
+        wizards=res.wizards,
     )
     refit_behaviors = np.where(refit.behavior_of_action_ >= 0, refit.behavior_of_action_, PRUNED)
     assert np.array_equal(refit_behaviors, m.behavior_of_action)

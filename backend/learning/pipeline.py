@@ -358,7 +358,7 @@ class LearningResult:
     ``distances`` is D_a, ``distance_parts`` its gesture and verbal parts (they sum to it
     when ``combine="sum"``), ``trial_of_action`` the trial index of each action and
     ``rewards`` the reward the wizard's button named for it, ``prompted`` whether the prompt
-    button was pressed for it: what
+    button was pressed for it, ``wizards`` who demonstrated each trial: what
     :meth:`TwoStageClustering.fit` was given, so clustering can be re-run without D_a.
     """
 
@@ -372,6 +372,7 @@ class LearningResult:
     trial_of_action: np.ndarray | None = None
     rewards: list[str | None] | None = None
     prompted: list[bool] | None = None
+    wizards: list[str] | None = None
 
 
 def body_frame(
@@ -539,6 +540,7 @@ def learn_behavior_model(
     # Two-stage clustering.
     t0 = time.perf_counter()
     clus = params.clustering()
+    wizards = [t.wizard for t in trials]
     clus.fit(
         distances,
         np.asarray(trial_of_action, dtype=np.int64) if actions else np.zeros(0, np.int64),
@@ -546,7 +548,7 @@ def learn_behavior_model(
         phrases=[a.phrase for a in actions],
         rewards=rewards,
         prompted=prompted,
-        wizards=[t.wizard for t in trials],
+        wizards=wizards,
     )
     report("clustering", 1.0)
     timing["clustering"] = time.perf_counter() - t0
@@ -600,6 +602,7 @@ def learn_behavior_model(
         trial_of_action=np.asarray(trial_of_action, dtype=np.int64),
         rewards=rewards,
         prompted=prompted,
+        wizards=wizards,
     )
 
 
