@@ -1391,13 +1391,14 @@ def join_wizard_halves(
         owner.append(str(names[top]) if counts[top] >= min_share * counts.sum() else None)
     if np.array([o is not None for o in owner])[lab].mean() > 0.5:
         return lab
+    onehot = np.zeros((len(lab), k))
+    onehot[np.arange(len(lab)), lab] = 1.0
+    sizes = onehot.sum(axis=0)
     out = lab.copy()
     joined: set[int] = set()
     for view in views:
-        d = 0.5 * (view + view.T)
-        between = np.array(
-            [[d[np.ix_(lab == a, lab == b)].mean() for b in range(k)] for a in range(k)]
-        )
+        # Mean distance between every two clusters: M^T D M / (|a| |b|).
+        between = onehot.T @ (0.5 * (view + view.T)) @ onehot / np.outer(sizes, sizes)
         np.fill_diagonal(between, np.inf)
         nearest = between.argmin(axis=1)
         for a in range(k):
