@@ -12,6 +12,7 @@ from dtaidistance import dtw_ndim
 
 from backend.learning.distance import (
     ActionDistance,
+    active_part,
     dtw_matrix,
     dtw_pairs,
     mirror_arms,
@@ -90,6 +91,33 @@ def test_unit_free_weighting_does_not_depend_on_joint_units(embedder) -> None:
     p_m = ActionDistance(**paper).fit(metres).pairwise(metres)
     p_mm = ActionDistance(**paper).fit(millimetres).pairwise(millimetres)
     assert not np.allclose(p_m, p_mm, rtol=1e-3)  # eq. 4 mixes a speed with a count
+
+
+def test_either_pair_activity_weighs_a_gesture_against_none_as_two_gestures() -> None:
+    rng = np.random.default_rng(1)
+    segs = [np.cumsum(rng.normal(size=(30, 12)), axis=0) * 0.01 for _ in range(3)]
+    emb = [np.eye(4)[0], np.eye(4)[1], np.eye(4)[2]]
+    metric = ActionDistance()
+    packed = metric.prepare(segs, emb, gesture_share=[0.6, 0.6, 0.0])
+    metric.fit(packed)
+    summed, _ = metric.weights(packed)
+    either, beta = metric.weights(packed, pair_activity="either")
+    assert summed[0, 2] < summed[0, 1]  # eq. 4: a still action halves G
+    assert either[0, 2] == pytest.approx(either[0, 1]) == pytest.approx(summed[0, 1])
+    assert beta[0, 2] == pytest.approx(beta[0, 1])
+    with pytest.raises(ValueError, match="pair_activity"):
+        metric.weights(packed, pair_activity="mean")
+
+
+def test_active_part_is_where_a_hand_leaves_rest() -> None:
+    frames = np.zeros((40, 12))
+    frames[10:20, 6:9] = [0.0, 0.3, 0.8]  # the right hand 0.85 forearms out
+    frames[15, 0:3] = [0.0, 0.0, 0.2]  # the left hand stirs, not far
+    part = active_part(frames, reach=0.5, pad_frames=2)
+    assert part is not None and len(part) == 14
+    np.testing.assert_array_equal(part, frames[8:22])
+    assert active_part(frames, reach=0.9) is None
+    assert active_part(np.zeros((0, 12)), reach=0.5) is None
 
 
 def test_one_to_many_matches_pairwise_and_handles_missing_modalities(embedder) -> None:

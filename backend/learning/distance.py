@@ -208,6 +208,27 @@ def one_arm_as_right(joints: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(mirror_arms(joints))
 
 
+def hand_reach(frames: np.ndarray) -> np.ndarray:
+    """Per frame, how far the farther hand is from the origin (frames relative to rest:
+    the distance from rest, in the frames' unit)."""
+    if len(frames) == 0:
+        return np.zeros(0)
+    return np.maximum(
+        np.linalg.norm(frames[:, 0:3], axis=1), np.linalg.norm(frames[:, 6:9], axis=1)
+    )
+
+
+def active_part(frames: np.ndarray, *, reach: float, pad_frames: int = 0) -> np.ndarray | None:
+    """The frames from the first to the last in which a hand is more than ``reach`` from
+    rest (frames relative to rest), ``pad_frames`` more either side; None when fewer than
+    two frames are so far out (the hands stayed at rest)."""
+    away = np.flatnonzero(hand_reach(frames) > reach)
+    if len(away) < 2:
+        return None
+    start, end = max(int(away[0]) - pad_frames, 0), int(away[-1]) + 1 + pad_frames
+    return np.ascontiguousarray(frames[start:end])
+
+
 def mean_activity(joints: np.ndarray, *, rate_hz: float) -> float:
     """avg(g) of eq. 4 over a segment: the mean of the gestural activity g (joint units per second)."""
     if len(joints) < 2:
@@ -424,6 +445,16 @@ class ActionDistance:
 
         ``D_a = alpha * gesture + beta * verbal`` elementwise.
         """
+        sa = self._as_set(a)
+        sb = None if b is None else self._as_set(b)
+        gest, verbal = self.scaled_terms(sa, sb)
+        alpha, beta = self.weights(sa, sb)
+        return gest, verbal, alpha, beta
+
+    def scaled_terms(
+        self, a: ActionSet | Sequence[Segment], b: ActionSet | Sequence[Segment] | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The gesture and verbal terms of eq. 3 for all pairs, on the fitted scales (no weights)."""
         self._check_fitted()
         sa = self._as_set(a)
         symmetric = b is None
@@ -457,35 +488,59 @@ class ActionDistance:
         verbal = np.where(pa & pb, verbal, np.where(pa | pb, self.missing_phrase_distance, 0.0))
         if symmetric:
             np.fill_diagonal(verbal, 0.0)
-        v_ind = (pa | pb).astype(np.float64)
-
-        if self.term_scale == "quantile":
-            # Each term as its rank among the fitted pairs (empirical CDF): bounded, unit-free.
+        if self.term_scale in ("quantile", "mixed"):
+            # Gesture DTW is heavy-tailed: its rank among the fitted pairs (empirical CDF),
+            # bounded and unit-free. With "mixed" the phrase distance keeps its unit-median
+            # scale (its low range, paraphrase vs. related vs. unrelated, matters).
             gest = _cdf(gest, self.gesture_quantiles_)
-            verbal = np.where(verbal > 0, _cdf(verbal, self.verbal_quantiles_), 0.0)
+            if self.term_scale == "quantile":
+                verbal = np.where(verbal > 0, _cdf(verbal, self.verbal_quantiles_), 0.0)
+        elif self.term_scale != "median":
+            raise ValueError(
+                f"unknown term_scale {self.term_scale!r} (expected 'median', 'quantile' or 'mixed')"
+            )
+        return gest, verbal
+
+    def weights(
+        self,
+        a: ActionSet | Sequence[Segment],
+        b: ActionSet | Sequence[Segment] | None = None,
+        *,
+        pair_activity: str = "sum",
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """alpha and beta of eq. 4 for all pairs (``c`` and ``d`` included).
+
+        ``pair_activity``: a pair's G is ``"sum"``, ``avg(g_1) + avg(g_2)`` as eq. 4 has it,
+        or ``"either"``, twice the larger of the two, as V counts a phrase in either action:
+        one action gesturing and the other not weighs the gesture term as two gesturing do.
+        """
+        self._check_fitted()
+        sa = self._as_set(a)
+        sb = sa if b is None else self._as_set(b)
+        na, nb = len(sa), len(sb)
+        both_j = sa.has_joints[:, None] & sb.has_joints[None, :]
+        v_ind = (sa.has_phrase[:, None] | sb.has_phrase[None, :]).astype(np.float64)
+        if self.term_scale == "quantile":
             cg, cv = self.gesture_weight, self.verbal_weight
         elif self.term_scale == "mixed":
-            # Gesture DTW is heavy-tailed: its rank. The phrase distance is bounded and its
-            # low range (paraphrase vs. related vs. unrelated) matters: unit-median scaling.
-            gest = _cdf(gest, self.gesture_quantiles_)
             cg, cv = self.gesture_weight, self.verbal_weight / self.verbal_scale_
-        elif self.term_scale == "median":  # unit-median scaling: c = weight / median term
+        else:  # unit-median scaling: c = weight / median term
             cg, cv = (
                 self.gesture_weight / self.gesture_scale_,
                 self.verbal_weight / self.verbal_scale_,
             )
-        else:
-            raise ValueError(
-                f"unknown term_scale {self.term_scale!r} (expected 'median', 'quantile' or 'mixed')"
-            )
-
         if self.weighting in ("paper", "unit_free"):
             act_a, act_b = sa.activity, sb.activity
             if self.weighting == "unit_free":
                 # G without units: a gesture share, or the speed in units of its median.
                 act_a = act_a if sa.activity_is_share else act_a / self.activity_scale_
                 act_b = act_b if sb.activity_is_share else act_b / self.activity_scale_
-            g_sum = act_a[:, None] + act_b[None, :]
+            if pair_activity == "sum":
+                g_sum = act_a[:, None] + act_b[None, :]
+            elif pair_activity == "either":
+                g_sum = 2.0 * np.maximum(act_a[:, None], act_b[None, :])
+            else:
+                raise ValueError(f"pair_activity must be 'sum' or 'either', got {pair_activity!r}")
             denom = g_sum + v_ind
             with np.errstate(invalid="ignore", divide="ignore"):
                 alpha = np.where(denom > 0, g_sum / denom, 0.0)
@@ -499,7 +554,7 @@ class ActionDistance:
             )
         alpha = np.where(both_j, alpha, 0.0) * cg
         beta = beta * cv
-        return gest, verbal, alpha, beta
+        return alpha, beta
 
     # ------------------------------------------------------------------ D_a
 

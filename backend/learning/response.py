@@ -19,7 +19,7 @@ import numba
 import numpy as np
 from scipy.ndimage import median_filter
 
-from backend.learning.distance import mirror_arms
+from backend.learning.distance import active_part, hand_reach, mirror_arms
 from backend.learning.recordings import PRUNED, BehaviorModel
 from backend.learning.states import (
     END,
@@ -137,13 +137,6 @@ def _body_relative(joints: np.ndarray, rate_hz: float) -> np.ndarray:
     return np.ascontiguousarray(resample(j, rate_hz, _GESTURE_HZ))
 
 
-def _hand_travel(rel: np.ndarray) -> np.ndarray:
-    """Per frame, the farther hand's distance from its rest (forearm units)."""
-    if len(rel) == 0:
-        return np.zeros(0)
-    return np.maximum(np.linalg.norm(rel[:, 0:3], axis=1), np.linalg.norm(rel[:, 6:9], axis=1))
-
-
 @numba.njit(cache=True)
 def _subsequence_dtw(template: np.ndarray, series: np.ndarray) -> float:
     """Cost per template frame of the best alignment of the whole ``template`` to any stretch
@@ -192,7 +185,7 @@ class _GestureBank:
         at 1) and, per behavior, the share of its modelled gesture the child reproduced (1 -
         subsequence-DTW cost / the cost of staying at rest: 1 the same motion, 0 none)."""
         rel = _body_relative(child.joints, child.rate_hz)
-        travel = _hand_travel(rel)
+        travel = hand_reach(rel)
         moved = min(float(travel.max()) / 2.0, 1.0) if len(travel) else 0.0
         sims = np.zeros(len(self.behaviors))
         if len(rel) >= 2:
@@ -222,11 +215,11 @@ def behavior_gesture_banks(
                 continue
             a = model.actions[i]
             rel = _body_relative(a.joints, a.rate_hz)
-            active = np.flatnonzero(_hand_travel(rel) > _ACTIVE_FOREARMS)
-            if len(active) < 2:
+            part = active_part(rel, reach=_ACTIVE_FOREARMS)
+            if part is None:
                 continue  # said without a gesture: nothing to imitate
-            part = np.ascontiguousarray(rel[active[0] : active[-1] + 1])
-            templates.setdefault(b, []).append((float(len(active)), part))
+            n_away = int((hand_reach(part) > _ACTIVE_FOREARMS).sum())
+            templates.setdefault(b, []).append((float(n_away), part))
         kept = {
             b: [t for _, t in sorted(ts, key=lambda x: -x[0])[:_MAX_TEMPLATES]]
             for b, ts in templates.items()
@@ -406,7 +399,7 @@ class RoleModel:
                 if role == "consequence":
                     if kinds[s] == "motion":
                         rel = _body_relative(e.child.joints, e.child.rate_hz)
-                        cor.append((g, rel, _active_part(rel)))
+                        cor.append((g, rel, active_part(rel, reach=_ACTIVE_FOREARMS)))
                     cor_p += [(g, v) for _, v in e.child.phrases]
                 elif role == "opener":
                     wrong_p += [(g, v) for _, v in e.child.phrases]
@@ -480,9 +473,9 @@ class RoleModel:
         spoke = float(bool(child.phrases))
         if self.kinds[skill] == "motion":
             rel = _body_relative(child.joints, child.rate_hz)
-            travel = _hand_travel(rel)
+            travel = hand_reach(rel)
             moved = min(float(travel.max()) / 2.0, 1.0) if len(travel) else 0.0
-            act = _active_part(rel)
+            act = active_part(rel, reach=_ACTIVE_FOREARMS)
             cor = [(r, a) for g, r, a in self._correct.get(skill, []) if g != exclude]
             # Both ways: the child's motion holds a rewarded answer, and a rewarded answer's
             # window holds the child's active motion (a longer motion than the answer misses).
@@ -567,17 +560,9 @@ class RoleModel:
 def _still_share(rel: np.ndarray) -> float:
     """How long the hands have been still at the window's end (since the last frame a hand was
     away from rest, or the whole window), as a share of :data:`_QUIET_S` (capped at 1)."""
-    active = np.flatnonzero(_hand_travel(rel) > _ACTIVE_FOREARMS)
+    active = np.flatnonzero(hand_reach(rel) > _ACTIVE_FOREARMS)
     still = len(rel) - 1 - int(active[-1]) if len(active) else len(rel)
     return min(still / _GESTURE_HZ / _QUIET_S, 1.0)
-
-
-def _active_part(rel: np.ndarray) -> np.ndarray | None:
-    """The stretch of a body-relative window where a hand is away from rest (None: at rest)."""
-    active = np.flatnonzero(_hand_travel(rel) > _ACTIVE_FOREARMS)
-    if len(active) < 2:
-        return None
-    return np.ascontiguousarray(rel[active[0] : active[-1] + 1])
 
 
 def _gesture_similarity(template: np.ndarray | None, rel: np.ndarray) -> float:
@@ -597,7 +582,7 @@ def _modelled_gestures(model: BehaviorModel, skill: int, roles: dict[int, str]) 
         if roles.get(int(model.behavior_of_action[i])) not in ("opener", "prompt"):
             continue
         a = model.actions[i]
-        part = _active_part(_body_relative(a.joints, a.rate_hz))
+        part = active_part(_body_relative(a.joints, a.rate_hz), reach=_ACTIVE_FOREARMS)
         if part is not None:
             found.append((len(part), part))
     found.sort(key=lambda x: -x[0])
