@@ -137,8 +137,10 @@ DATASETS |= WIZARDS | WIZARDS_FRESH  # not in "all", which stays the 21 above
 
 CLUSTERING_FIELDS = frozenset(inspect.signature(TwoStageClustering).parameters) & frozenset(
     f.name for f in dataclasses.fields(LearningParams)
-)
-"""The learning parameters that reach only the clustering (the others change D_a)."""
+) | {"skill_views"}
+"""The learning parameters that reach only the clustering (the others change D_a).
+``skill_views=false`` drops the cached skill partitions of D_a's variants, which stay as the
+default settings found them whatever else is set."""
 
 
 def parse_overrides(items: Sequence[str]) -> dict:
@@ -196,6 +198,9 @@ def build(name: str, cache: Path) -> Path:
         reward=np.array([r or "" for r in result.rewards or []]),
         prompted=np.array(result.prompted or [], dtype=bool),
         wizard=np.array(result.wizards or []),
+        skill_partitions=np.array(result.skill_partitions or [], dtype=np.int64).reshape(
+            len(result.skill_partitions or []), len(result.model.trial_skill)
+        ),
     )
     return path
 
@@ -221,6 +226,10 @@ def score(data: dict, overrides: dict, *, oracle_skills: bool) -> tuple[float, f
         "rewards": [r or None for r in data["reward"].tolist()] if "reward" in data else None,
         "prompted": data["prompted"].tolist() if "prompted" in data else None,
         "wizards": data["wizard"].tolist() if "wizard" in data else None,
+        # The skills found on D_a's variants are cached as found with the default settings.
+        "skill_partitions": list(data["skill_partitions"])
+        if "skill_partitions" in data and overrides.get("skill_views", True)
+        else None,
     }
     if oracle_skills:
         truth = trial_skills(data)

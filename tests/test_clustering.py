@@ -18,6 +18,7 @@ from backend.learning.clustering import (
     choose_cut,
     labels_at,
     linkage_tree,
+    median_partition,
     redelivered_openings,
     reweigh_by_opening,
     shared_neighbor_distances,
@@ -169,6 +170,41 @@ def test_a_skill_cut_in_two_by_its_two_wizards_is_joined() -> None:
     assert (join_wizard_halves(labels, [d], ["W1"] * len(labels)) == labels).all()
     with pytest.raises(ValueError, match="wizards holds 2 entries, one per trial"):
         TwoStageClustering().fit(np.zeros((3, 3)), [0, 1, 2], wizards=["W1", "W2"])
+
+
+def test_median_partition_is_the_one_the_others_agree_with_most() -> None:
+    a = np.array([0, 0, 0, 1, 1, 1, 2, 2, 2])
+    b = np.array([0, 0, 0, 0, 0, 0, 1, 1, 1])  # a's first two skills merged
+    c = np.array([0, 0, 0, 1, 1, 1, 2, 2, 1])  # a with one trial moved
+    assert median_partition([b, a, c]) == 1
+    assert median_partition([a, b, b]) == 1
+    assert median_partition([a, a, a]) == 0  # equals: the first
+    assert median_partition([b, a]) == 0  # two cannot outvote each other
+
+
+def test_skills_come_from_the_partition_d_a_and_its_variants_agree_on() -> None:
+    # Three skills of four two-action trials; D_a merges the first two, both variants hold
+    # them apart.
+    skill_of_trial = np.repeat([0, 1, 2], 4)
+    trial_of_action = np.repeat(np.arange(12), 2)
+    skill_of_action = skill_of_trial[trial_of_action]
+    merged = np.where(skill_of_action == 2, 1, 0)
+    d = np.where(merged[:, None] == merged[None, :], 0.1, 1.0)
+    np.fill_diagonal(d, 0.0)
+    apart = np.where(skill_of_action[:, None] == skill_of_action[None, :], 0.1, 1.0)
+    np.fill_diagonal(apart, 0.0)
+    clus = LearningParams().clustering()
+    alone = LearningParams().clustering().fit(d, trial_of_action)
+    assert len(set(alone.trial_skill_.tolist())) == 2
+    view = clus.skill_partition(apart, trial_of_action)
+    assert adjusted_rand_score(view, skill_of_trial) == 1.0
+    clus.fit(d, trial_of_action, skill_partitions=[view, view.copy()])
+    assert clus.skill_partition_ == 1
+    assert adjusted_rand_score(clus.trial_skill_, skill_of_trial) == 1.0
+    # Finding a variant's partition leaves the fitted model alone.
+    before = clus.skill_distances_.copy()
+    clus.skill_partition(d, trial_of_action)
+    np.testing.assert_array_equal(clus.skill_distances_, before)
 
 
 def test_silhouette_cut_splits_only_above_its_bar() -> None:
@@ -341,6 +377,7 @@ def assert_refits(res, preset: str) -> None:
         rewards=res.rewards,
         prompted=res.prompted,
         wizards=res.wizards,
+        skill_partitions=res.skill_partitions,
     )
     refit_behaviors = np.where(refit.behavior_of_action_ >= 0, refit.behavior_of_action_, PRUNED)
     assert np.array_equal(refit_behaviors, m.behavior_of_action)
@@ -366,6 +403,10 @@ def test_learn_default_and_paper_presets_on_simulated_sessions(small_dataset, em
         assert set(res.timing_s) >= {"embed", "distances", "clustering", "total"}
         assert np.isfinite(res.distances).all()
         assert_refits(res, preset)
+        # The default also finds the skills on D_a's two variants; the paper's method does not.
+        assert len(res.skill_partitions or []) == (2 if preset == "default" else 0)
+        for labels in res.skill_partitions or []:
+            assert labels.shape == (len(trials),)
         assert json.loads(json.dumps(m.params))["learning"]["preset"] == preset
         assert m.params["sessions"] == sorted({t.session_id for t in trials})
         assert set(m.trial_skill) == {t.key for t in trials}

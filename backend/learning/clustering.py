@@ -117,6 +117,14 @@ Refinements the default preset switches on (see :class:`TwoStageClustering`):
   cluster is one wizard's). Two-wizard m9 15 -> 12 skills (0.841 -> 0.963); on 8 new
   multi-wizard datasets no setting was chosen on, skills 0.907 -> 0.926 (two better, none
   worse); single-wizard data is unchanged.
+* ``skill_partitions`` (:meth:`TwoStageClustering.fit`; the pipeline's ``skill_views``):
+  the skills are also found on two variants of D_a (:func:`~backend.learning.pipeline.skill_view_parts`:
+  the gesture term on each action's active part; G counting a gesture in either action),
+  and the partition the other two agree with most is kept (:func:`median_partition`).
+  Which balance of gesture and words tells sibling skills apart varies with the wizard; a
+  variant's single failure is outvoted. ``clustering_sweep.py``: the 21 datasets 0.971 ->
+  0.975 (a13 0.865 -> 0.956), the 24 folds 0.964 -> 0.967, 21 multi-wizard datasets
+  0.965 -> 0.971 and 0.924 -> 0.931.
 * ``discriminative``: inverse-trial-frequency weights ``log(K / n_b)`` (off by default: with
   praise worded a dozen ways each wording is as rare as an S^D).
 
@@ -126,6 +134,7 @@ structure").
 
 from __future__ import annotations
 
+import copy
 import difflib
 import math
 import re
@@ -137,7 +146,7 @@ from scipy import sparse
 from scipy.cluster.hierarchy import fcluster, linkage
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial.distance import squareform
-from sklearn.metrics import silhouette_score
+from sklearn.metrics import adjusted_rand_score, silhouette_score
 
 from backend.learning.segmentation import otsu_threshold
 
@@ -556,6 +565,9 @@ class TwoStageClustering:
         Skill id per trial (``-1`` pruned), ids ``0..S-1`` by decreasing size.
     skill_of_action_, behavior_of_action_:
         Per action (``-1`` pruned); behavior ids are global.
+    skill_partition_:
+        Which partition the skills came from: ``0`` the one of ``distances``, ``i`` the
+        ``i``-th of ``skill_partitions``.
     opening_worded_, closing_worded_:
         Per action: it opens its trial or (``wording_roles``) is worded like an opening
         action of its skill; (``wording_roles``) it is worded like the actions that end
@@ -791,6 +803,7 @@ class TwoStageClustering:
         rewards: Sequence[str | None] | None = None,
         prompted: Sequence[bool] | None = None,
         wizards: Sequence[str] | None = None,
+        skill_partitions: Sequence[np.ndarray] | None = None,
     ) -> TwoStageClustering:
         """Cluster actions given their ``(n, n)`` D_a matrix and the trial index (0..K-1) of each.
 
@@ -804,6 +817,9 @@ class TwoStageClustering:
         (:func:`~backend.learning.recordings.prompted_actions`), for ``wording_roles``: such
         an action is a prompt, never the S^D or a consequence, whatever its words.
         ``wizards``: per trial, the wizard who demonstrated it, for ``join_wizard_halves``.
+        ``skill_partitions``: per trial, the skill clusters stages 1-2 found on variants of
+        D_a (:meth:`skill_partition`); the skills are the median partition of these and the
+        one ``distances`` gives (:func:`median_partition`).
         """
         d = np.asarray(distances, dtype=np.float64)
         trial_of_action = np.asarray(trial_of_action, dtype=np.int64)
@@ -823,6 +839,124 @@ class TwoStageClustering:
                 opens[int(idx.min())] = True
                 closes[int(idx.max())] = True
 
+        skill = self._fit_skills(
+            d,
+            trial_of_action,
+            trials,
+            opens,
+            gesture_part=modality_terms[0] if modality_terms is not None else None,
+            wizards=wizards,
+        )
+        tau = self.same_behavior_threshold_
+        self.skill_partition_ = 0
+        if skill_partitions:
+            # Where D_a's variants disagree on the skills, keep the partition they agree on
+            # most (the median partition): one variant's failure is outvoted.
+            self.skill_partition_ = median_partition([skill, *skill_partitions])
+            skill = np.asarray(
+                [skill, *skill_partitions][self.skill_partition_], dtype=np.int64
+            ).copy()
+        skill = _prune_and_relabel(skill, self.min_skill_trials)
+        self.trial_skill_ = skill
+
+        # Stage 3: re-cluster each skill's actions into its behaviors.
+        skill_of_action = np.full(n, -1, dtype=np.int64)
+        for s in range(int(skill.max(initial=-1)) + 1):
+            skill_of_action[np.concatenate([trials[k] for k in np.flatnonzero(skill == s)])] = s
+        shared = np.zeros(n, dtype=bool)
+        if self.shared_behaviors and n > 2:
+            spread = cross_skill_spread(d, skill_of_action)
+            n_skills = int(skill_of_action.max(initial=-1)) + 1
+            k = min(n - 1, max(2, round(np.sqrt(n))))
+            # Shared: most neighbours are foreign, and they come from at least half of the
+            # other skills (a prompt "say cow" near "say clock" is not shared by all skills).
+            spread_wide = foreign_skill_count(d, skill_of_action) >= 0.5 * min(k, n_skills - 1)
+            shared = (spread >= 0.5) & spread_wide & (skill_of_action >= 0)
+            self.cross_skill_spread_ = spread
+        # DTT places each role in a trial: the S^D opens it (and comes back when an error
+        # correction re-delivers it), a consequence ends it. A wizard words each behavior from
+        # a few variants, so a wording's place in other trials tells an action's role.
+        sd_worded = opens.copy()
+        end_worded = np.zeros(n, dtype=bool)
+        if self.wording_roles and phrases is not None:
+            # A trial of one action shows no order: its wording says nothing about roles (a
+            # praise alone in a "trial" whose S^D the recogniser dropped is not an S^D).
+            sd_worded = worded_like(
+                phrases,
+                opens & ~closes,
+                skill_of_action,
+                respell=RESPELL_SIMILARITY,
+                other_skills_share=SIBLING_OPENING_SHARE,
+            )
+            # A consequence ends its trial every time; a prompt only when the trial is given up.
+            end_worded = (
+                worded_like(phrases, closes, skill_of_action, share=0.5, respell=RESPELL_SIMILARITY)
+                & ~sd_worded
+            )
+            # Shared praise is a consequence: a prompt worded alike across skills ("the
+            # answer is sad", "the answer is cow") is not.
+            shared &= end_worded
+        if self.wording_roles and prompted is not None:
+            pressed = np.asarray(prompted, dtype=bool) & ~opens  # a trial never opens with one
+            sd_worded &= ~pressed
+            end_worded &= ~pressed
+            shared &= ~pressed
+            if phrases is not None:
+                # The button marks the prompts, so an unpressed mid-trial action worded like
+                # neither the S^D nor a consequence is what error correction also says
+                # there: the S^D again, reworded. Its neighbours tell which.
+                spoken = np.array([bool(p) for p in phrases], dtype=bool)
+                sd_worded |= redelivered_openings(
+                    d,
+                    skill_of_action,
+                    openings=sd_worded,
+                    prompts=pressed,
+                    candidates=spoken & ~opens & ~sd_worded & ~end_worded & ~pressed,
+                )
+        self.opening_worded_ = sd_worded
+        self.closing_worded_ = end_worded
+        # A trial opens with its S^D, never with a consequence: an S^D is not shared praise
+        # even when its words are shared by sibling skills ("do this").
+        shared &= ~sd_worded
+        behavior_of_action = np.full(n, -1, dtype=np.int64)
+        self.behavior_gesture_weight_: dict[int, float] = {}
+        next_id = 0
+        for s in range(int(skill.max(initial=-1)) + 1):
+            members = np.flatnonzero(skill_of_action == s)
+            # Actions whose neighbours lie mostly in other skills (praise: every skill ends
+            # with it, in ever-changing words) form one behavior of the skill.
+            own, common = members[~shared[members]], members[shared[members]]
+            for idx, lab in (
+                (
+                    own,
+                    self._skill_behaviors(
+                        s, own, d, modality_terms, opens, tau, trial_of_action, reward_of_action
+                    ),
+                ),
+                (common, np.zeros(len(common), dtype=np.int64)),
+            ):
+                if len(idx) == 0:
+                    continue
+                behavior_of_action[idx] = lab + next_id
+                next_id += int(lab.max(initial=-1)) + 1
+        self.skill_of_action_ = skill_of_action
+        self.behavior_of_action_ = behavior_of_action
+        return self
+
+    def _fit_skills(
+        self,
+        d: np.ndarray,
+        trial_of_action: np.ndarray,
+        trials: list[np.ndarray],
+        opens: np.ndarray,
+        *,
+        gesture_part: np.ndarray | None,
+        wizards: Sequence[str] | None,
+    ) -> np.ndarray:
+        """Stages 1-2: each trial's skill cluster (``-1``: no actions), before pruning. Sets
+        the stage-1 and D_B attributes."""
+        n = len(d)
+        k_trials = len(trials)
         # Stage 1: behaviors per trial.
         tau = self._stage1_threshold(d, trials)
         self.same_behavior_threshold_ = tau
@@ -927,11 +1061,11 @@ class TwoStageClustering:
             if self.skill_cut == "silhouette" and self.skill_split_ratio > 0 and graph:
                 # Both graphs' distances are 1 - a normalised affinity.
                 views = [1.0 - sub]
-                if self.gesture_split and modality_terms is not None:
+                if self.gesture_split and gesture_part is not None:
                     views.append(
                         1.0
                         - action_neighbor_trial_distances(
-                            modality_terms[0], trial_of_action, weights=knn_weights
+                            gesture_part, trial_of_action, weights=knn_weights
                         )[np.ix_(live, live)]
                     )
                 k = split_separated_merges(
@@ -950,92 +1084,29 @@ class TwoStageClustering:
             if self.settle_trials and graph:
                 lab = settle_trials(lab, orig, sub)
             skill[live] = lab
-        skill = _prune_and_relabel(skill, self.min_skill_trials)
-        self.trial_skill_ = skill
+        return skill
 
-        # Stage 3: re-cluster each skill's actions into its behaviors.
-        skill_of_action = np.full(n, -1, dtype=np.int64)
-        for s in range(int(skill.max(initial=-1)) + 1):
-            skill_of_action[np.concatenate([trials[k] for k in np.flatnonzero(skill == s)])] = s
-        shared = np.zeros(n, dtype=bool)
-        if self.shared_behaviors and n > 2:
-            spread = cross_skill_spread(d, skill_of_action)
-            n_skills = int(skill_of_action.max(initial=-1)) + 1
-            k = min(n - 1, max(2, round(np.sqrt(n))))
-            # Shared: most neighbours are foreign, and they come from at least half of the
-            # other skills (a prompt "say cow" near "say clock" is not shared by all skills).
-            spread_wide = foreign_skill_count(d, skill_of_action) >= 0.5 * min(k, n_skills - 1)
-            shared = (spread >= 0.5) & spread_wide & (skill_of_action >= 0)
-            self.cross_skill_spread_ = spread
-        # DTT places each role in a trial: the S^D opens it (and comes back when an error
-        # correction re-delivers it), a consequence ends it. A wizard words each behavior from
-        # a few variants, so a wording's place in other trials tells an action's role.
-        sd_worded = opens.copy()
-        end_worded = np.zeros(n, dtype=bool)
-        if self.wording_roles and phrases is not None:
-            # A trial of one action shows no order: its wording says nothing about roles (a
-            # praise alone in a "trial" whose S^D the recogniser dropped is not an S^D).
-            sd_worded = worded_like(
-                phrases,
-                opens & ~closes,
-                skill_of_action,
-                respell=RESPELL_SIMILARITY,
-                other_skills_share=SIBLING_OPENING_SHARE,
-            )
-            # A consequence ends its trial every time; a prompt only when the trial is given up.
-            end_worded = (
-                worded_like(phrases, closes, skill_of_action, share=0.5, respell=RESPELL_SIMILARITY)
-                & ~sd_worded
-            )
-            # Shared praise is a consequence: a prompt worded alike across skills ("the
-            # answer is sad", "the answer is cow") is not.
-            shared &= end_worded
-        if self.wording_roles and prompted is not None:
-            pressed = np.asarray(prompted, dtype=bool) & ~opens  # a trial never opens with one
-            sd_worded &= ~pressed
-            end_worded &= ~pressed
-            shared &= ~pressed
-            if phrases is not None:
-                # The button marks the prompts, so an unpressed mid-trial action worded like
-                # neither the S^D nor a consequence is what error correction also says
-                # there: the S^D again, reworded. Its neighbours tell which.
-                spoken = np.array([bool(p) for p in phrases], dtype=bool)
-                sd_worded |= redelivered_openings(
-                    d,
-                    skill_of_action,
-                    openings=sd_worded,
-                    prompts=pressed,
-                    candidates=spoken & ~opens & ~sd_worded & ~end_worded & ~pressed,
-                )
-        self.opening_worded_ = sd_worded
-        self.closing_worded_ = end_worded
-        # A trial opens with its S^D, never with a consequence: an S^D is not shared praise
-        # even when its words are shared by sibling skills ("do this").
-        shared &= ~sd_worded
-        behavior_of_action = np.full(n, -1, dtype=np.int64)
-        self.behavior_gesture_weight_: dict[int, float] = {}
-        next_id = 0
-        for s in range(int(skill.max(initial=-1)) + 1):
-            members = np.flatnonzero(skill_of_action == s)
-            # Actions whose neighbours lie mostly in other skills (praise: every skill ends
-            # with it, in ever-changing words) form one behavior of the skill.
-            own, common = members[~shared[members]], members[shared[members]]
-            for idx, lab in (
-                (
-                    own,
-                    self._skill_behaviors(
-                        s, own, d, modality_terms, opens, tau, trial_of_action, reward_of_action
-                    ),
-                ),
-                (common, np.zeros(len(common), dtype=np.int64)),
-            ):
-                if len(idx) == 0:
-                    continue
-                behavior_of_action[idx] = lab + next_id
-                next_id += int(lab.max(initial=-1)) + 1
-        self.skill_of_action_ = skill_of_action
-        self.behavior_of_action_ = behavior_of_action
-        return self
+    def skill_partition(
+        self,
+        distances: np.ndarray,
+        trial_of_action: Sequence[int],
+        *,
+        gesture_part: np.ndarray | None = None,
+        wizards: Sequence[str] | None = None,
+    ) -> np.ndarray:
+        """Stages 1-2 alone on another D_a of the same actions: per trial its skill cluster
+        (``-1``: no actions; not pruned), for :meth:`fit`'s ``skill_partitions``. Leaves the
+        fitted attributes alone."""
+        d = np.asarray(distances, dtype=np.float64)
+        owner = np.asarray(trial_of_action, dtype=np.int64)
+        trials = [np.flatnonzero(owner == k) for k in range(int(owner.max(initial=-1)) + 1)]
+        opens = np.zeros(len(d), dtype=bool)
+        for idx in trials:
+            if len(idx):
+                opens[int(idx.min())] = True
+        return copy.copy(self)._fit_skills(
+            d, owner, trials, opens, gesture_part=gesture_part, wizards=wizards
+        )
 
 
 def cross_skill_spread(
@@ -1444,6 +1515,19 @@ def settle_trials(
     emptied = np.bincount(lab[move], minlength=k) == sizes
     move &= ~emptied[lab]
     return np.where(move, nearest[0], lab)
+
+
+def median_partition(partitions: Sequence[np.ndarray]) -> int:
+    """Index of the partition with the highest summed adjusted Rand index to the others
+    (the first of equals): the one the others agree with most."""
+    if len(partitions) < 3:
+        return 0
+    labs = [np.asarray(p, dtype=np.int64) for p in partitions]
+    agreement = [
+        sum(adjusted_rand_score(a, b) for j, b in enumerate(labs) if j != i)
+        for i, a in enumerate(labs)
+    ]
+    return int(np.argmax(np.round(agreement, 12)))
 
 
 def _prune_and_relabel(labels: np.ndarray, min_size: int) -> np.ndarray:

@@ -74,7 +74,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
@@ -82,7 +82,7 @@ import numpy as np
 
 from backend.demonstrations.bundle import Phrase
 from backend.learning.clustering import TwoStageClustering
-from backend.learning.distance import ActionDistance
+from backend.learning.distance import ActionDistance, ActionSet, active_part
 from backend.learning.embedding import PhraseEmbedder
 from backend.learning.params import check_field_types
 from backend.learning.recordings import (
@@ -162,6 +162,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "settle_trials": True,
         "join_wizard_halves": True,
         "prompt_min_silhouette": 0.7,
+        "skill_views": True,
     },
 }
 PRESETS["paper"] = {
@@ -199,6 +200,7 @@ PRESETS["paper"] = {
     "settle_trials": False,
     "join_wizard_halves": False,
     "prompt_min_silhouette": 0.25,
+    "skill_views": False,
 }
 
 
@@ -266,6 +268,7 @@ class LearningParams:
     join_wizard_halves: bool | None = None
     gesture_split: bool | None = None
     prompt_min_silhouette: float | None = None
+    skill_views: bool | None = None
     random_state: int = 0
     extra: dict[str, Any] = field(default_factory=dict)
 
@@ -358,7 +361,8 @@ class LearningResult:
     ``distances`` is D_a, ``distance_parts`` its gesture and verbal parts (they sum to it
     when ``combine="sum"``), ``trial_of_action`` the trial index of each action and
     ``rewards`` the reward the wizard's button named for it, ``prompted`` whether the prompt
-    button was pressed for it, ``wizards`` who demonstrated each trial: what
+    button was pressed for it, ``wizards`` who demonstrated each trial, ``skill_partitions``
+    the skills found on D_a's variants (``skill_views``): what
     :meth:`TwoStageClustering.fit` was given, so clustering can be re-run without D_a.
     """
 
@@ -373,6 +377,68 @@ class LearningResult:
     rewards: list[str | None] | None = None
     prompted: list[bool] | None = None
     wizards: list[str] | None = None
+    skill_partitions: list[np.ndarray] | None = None
+
+
+ACTIVE_REACH_FOREARMS = 0.5
+"""A hand this far from its rest posture (in forearms) is gesturing, for :func:`skill_view_parts`."""
+ACTIVE_PAD_FRAMES = 2
+"""Frames kept either side of the active part (the start and end of the reach)."""
+
+
+def skill_view_parts(
+    metric: ActionDistance,
+    packed: ActionSet,
+    terms: tuple[np.ndarray, np.ndarray],
+    joints: Sequence[np.ndarray],
+    embeddings: Sequence[np.ndarray | None],
+    *,
+    gesture_share: Sequence[float] | None,
+    params: LearningParams,
+) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    """The gesture and verbal parts of two variants of D_a, one at a time, to find the skills on.
+
+    Where the skills are told apart by one gesture (an imitation skill's wave against its
+    sibling's head touch, in the same words), D_a's balance of its two terms decides the
+    skill tree, and no one balance suits every wizard. Two variants that shift it in
+    different ways:
+
+    * ``either``: the same terms weighed with G counting a gesture in either action
+      (:meth:`ActionDistance.weights`, ``pair_activity="either"``): a gesture against no
+      gesture weighs as much as two gestures do.
+    * ``active``: the gesture term on each action's active part only (the frames a hand is
+      :data:`ACTIVE_REACH_FOREARMS` from rest, :data:`ACTIVE_PAD_FRAMES` either side; all of
+      it when the hands stay at rest), fitted on its own scales: the rest around a short
+      gesture, said with a long sentence, no longer dilutes it.
+
+    ``joints`` are body-relative (``normalize_body``), ``terms`` the gesture and verbal terms
+    of ``packed`` (:meth:`ActionDistance.scaled_terms`).
+    """
+    gest, verbal = terms
+    alpha, beta = metric.weights(packed, pair_activity="either")
+    alpha *= gest  # in place: at 10x the data each matrix is 170 MB
+    beta *= verbal
+    for part in (alpha, beta):
+        np.fill_diagonal(part, 0.0)
+    yield alpha, beta
+    del alpha, beta
+    trimmed = [
+        j
+        if (part := active_part(j, reach=ACTIVE_REACH_FOREARMS, pad_frames=ACTIVE_PAD_FRAMES))
+        is None
+        else part
+        for j in joints
+    ]
+    active = params.action_distance()
+    packed_active = active.prepare(trimmed, embeddings, gesture_share=gesture_share)
+    active.fit(packed_active)
+    g, v, a, b = active.terms(packed_active)
+    a *= g
+    b *= v
+    del g, v
+    for part in (a, b):
+        np.fill_diagonal(part, 0.0)
+    yield a, b
 
 
 def body_frame(
@@ -518,6 +584,7 @@ def learn_behavior_model(
         else:
             joints.append(a.joints)
     metric = params.action_distance()
+    skill_partitions: list[np.ndarray] = []
     report("distances", 0.0)
     if actions:
         packed = metric.prepare(
@@ -525,11 +592,35 @@ def learn_behavior_model(
         )
         metric.fit(packed)
         # D_a's two parts (eq. 3), kept apart for stage 3's per-skill modality weighting.
-        gest, verbal, alpha, beta = metric.terms(packed)
+        gest, verbal = metric.scaled_terms(packed)
+        alpha, beta = metric.weights(packed)
         parts = (alpha * gest, beta * verbal)
+        del alpha, beta
         for part in parts:
             np.fill_diagonal(part, 0.0)
         distances = metric.combine_parts(*parts)
+        if params.skill_views and params.normalize_body:
+            report("distances", 0.5)
+            owner = np.asarray(trial_of_action, dtype=np.int64)
+            view_clustering = params.clustering()
+            for view in skill_view_parts(
+                metric,
+                packed,
+                (gest, verbal),
+                joints,
+                embeddings,
+                gesture_share=shares if params.weighting == "unit_free" else None,
+                params=params,
+            ):
+                skill_partitions.append(
+                    view_clustering.skill_partition(
+                        metric.combine_parts(*view),
+                        owner,
+                        gesture_part=view[0] if params.combine == "sum" else None,
+                        wizards=[t.wizard for t in trials],
+                    )
+                )
+        del gest, verbal
     else:
         metric.fit(metric.prepare([], []))
         distances = np.zeros((0, 0))
@@ -549,6 +640,7 @@ def learn_behavior_model(
         rewards=rewards,
         prompted=prompted,
         wizards=wizards,
+        skill_partitions=skill_partitions,
     )
     report("clustering", 1.0)
     timing["clustering"] = time.perf_counter() - t0
@@ -603,6 +695,7 @@ def learn_behavior_model(
         rewards=rewards,
         prompted=prompted,
         wizards=wizards,
+        skill_partitions=skill_partitions,
     )
 
 
