@@ -407,6 +407,9 @@ def test_learn_default_and_paper_presets_on_simulated_sessions(small_dataset, em
         assert len(res.skill_partitions or []) == (2 if preset == "default" else 0)
         for labels in res.skill_partitions or []:
             assert labels.shape == (len(trials),)
+        assert m.params["skill_partition"] in (
+            ("D_a", "either", "active") if res.skill_partitions else ("D_a",)
+        )
         assert json.loads(json.dumps(m.params))["learning"]["preset"] == preset
         assert m.params["sessions"] == sorted({t.session_id for t in trials})
         assert set(m.trial_skill) == {t.key for t in trials}

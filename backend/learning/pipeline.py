@@ -380,6 +380,8 @@ class LearningResult:
     skill_partitions: list[np.ndarray] | None = None
 
 
+SKILL_VIEWS = ("either", "active")
+"""The variants of D_a :func:`skill_view_parts` yields, in order."""
 ACTIVE_REACH_FOREARMS = 0.5
 """A hand this far from its rest posture (in forearms) is gesturing, for :func:`skill_view_parts`."""
 ACTIVE_PAD_FRAMES = 2
@@ -422,13 +424,10 @@ def skill_view_parts(
         np.fill_diagonal(part, 0.0)
     yield alpha, beta
     del alpha, beta
-    trimmed = [
-        j
-        if (part := active_part(j, reach=ACTIVE_REACH_FOREARMS, pad_frames=ACTIVE_PAD_FRAMES))
-        is None
-        else part
-        for j in joints
-    ]
+    trimmed = []
+    for j in joints:
+        part = active_part(j, reach=ACTIVE_REACH_FOREARMS, pad_frames=ACTIVE_PAD_FRAMES)
+        trimmed.append(j if part is None else part)
     active = params.action_distance()
     packed_active = active.prepare(trimmed, embeddings, gesture_share=gesture_share)
     active.fit(packed_active)
@@ -679,6 +678,10 @@ def learn_behavior_model(
                 sid: {"rest": r.tolist(), "forearm": f} for sid, (r, f) in scale.items()
             },
             "same_behavior_threshold": _finite(clus.same_behavior_threshold_),
+            # Which D_a the skills came from (skill_views): its own or a variant's.
+            "skill_partition": ("D_a", *SKILL_VIEWS)[clus.skill_partition_]
+            if skill_partitions
+            else "D_a",
             "sessions": sorted({t.session_id for t in trials}),
             "n_trials": len(trials),
         },
