@@ -393,8 +393,14 @@ class ActionDistance:
 
     # ------------------------------------------------------------------ fitting
 
-    def fit(self, actions: ActionSet | Sequence[Segment]) -> ActionDistance:
-        """Estimate the terms' scales (unit-median scaling) from a sample of pairs of ``actions``."""
+    def fit(
+        self, actions: ActionSet | Sequence[Segment], *, activity_scale: float | None = None
+    ) -> ActionDistance:
+        """Estimate the terms' scales (unit-median scaling) from a sample of pairs of ``actions``.
+
+        ``activity_scale``: the median speed of these actions' joints when already known (a
+        variant of a metric fitted on the same actions), to skip measuring it again.
+        """
         s = self._as_set(actions)
         n = len(s)
         rng = np.random.default_rng(self.random_state)
@@ -409,13 +415,15 @@ class ActionDistance:
         ev = np.linalg.norm(s.embeddings[v[:, 0]] - s.embeddings[v[:, 1]], axis=1)
         self.verbal_scale_ = _positive_median(ev)
         self.gesture_quantiles_ = _quantile_grid(eg)
-        if s.activity_is_share:  # keep a speed scale for later queries that bring no share
+        if activity_scale is not None:
+            self.activity_scale_ = float(activity_scale)
+        elif s.activity_is_share:  # keep a speed scale for later queries that bring no share
             speeds = np.array(
                 [mean_activity(x, rate_hz=self.rate_hz) for x in s.segments if len(x)]
             )
+            self.activity_scale_ = _positive_median(speeds)
         else:
-            speeds = s.activity[s.has_joints]
-        self.activity_scale_ = _positive_median(speeds)
+            self.activity_scale_ = _positive_median(s.activity[s.has_joints])
         self.verbal_quantiles_ = _quantile_grid(ev)
         self.n_fit_actions_ = n
         return self

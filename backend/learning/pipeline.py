@@ -409,9 +409,9 @@ def skill_view_parts(
       (:meth:`ActionDistance.weights`, ``pair_activity="either"``): a gesture against no
       gesture weighs as much as two gestures do.
     * ``active``: the gesture term on each action's active part only (the frames a hand is
-      :data:`ACTIVE_REACH_FOREARMS` from rest, :data:`ACTIVE_PAD_FRAMES` either side; all of
-      it when the hands stay at rest), fitted on its own scales: the rest around a short
-      gesture, said with a long sentence, no longer dilutes it.
+      :data:`ACTIVE_REACH_FOREARMS` from rest, :data:`ACTIVE_PAD_FRAMES` either side; the
+      median posture when the hands stay at rest), fitted on its own scales: the rest around
+      a short gesture, said with a long sentence, no longer dilutes it.
 
     ``joints`` are body-relative (``normalize_body``), ``terms`` the gesture and verbal terms
     of ``packed`` (:meth:`ActionDistance.scaled_terms`).
@@ -427,10 +427,14 @@ def skill_view_parts(
     trimmed = []
     for j in joints:
         part = active_part(j, reach=ACTIVE_REACH_FOREARMS, pad_frames=ACTIVE_PAD_FRAMES)
+        if part is None and len(j):
+            # The hands stayed at rest: the posture held is all there is to compare, and one
+            # frame keeps this DTW pass short (most actions are speech alone).
+            part = np.median(j, axis=0, keepdims=True)
         trimmed.append(j if part is None else part)
     active = params.action_distance()
     packed_active = active.prepare(trimmed, embeddings, gesture_share=gesture_share)
-    active.fit(packed_active)
+    active.fit(packed_active, activity_scale=metric.activity_scale_)
     g, v, a, b = active.terms(packed_active)
     a *= g
     b *= v
