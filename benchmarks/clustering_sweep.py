@@ -218,7 +218,10 @@ def trial_skills(data: dict) -> np.ndarray:
 
 def score(data: dict, overrides: dict, *, oracle_skills: bool) -> tuple[float, float, int, int]:
     """Skill and behavior accuracy (spec definitions) and cluster counts for one dataset."""
-    clus = LearningParams(**overrides).clustering()
+    params = LearningParams(**overrides)
+    clus = params.clustering()
+    # As learn_behavior_model: the variants' partitions only where the cut is found from data.
+    views = params.skill_views and params.skill_cut not in ("n_clusters", "threshold")
     parts = (data["gesture_part"], data["verbal_part"])
     fit_data = {
         "modality_terms": parts,
@@ -228,7 +231,7 @@ def score(data: dict, overrides: dict, *, oracle_skills: bool) -> tuple[float, f
         "wizards": data["wizard"].tolist() if "wizard" in data else None,
         # The skills found on D_a's variants are cached as found with the default settings.
         "skill_partitions": list(data["skill_partitions"])
-        if "skill_partitions" in data and overrides.get("skill_views", True)
+        if "skill_partitions" in data and views
         else None,
     }
     if oracle_skills:

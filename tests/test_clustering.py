@@ -467,6 +467,8 @@ def test_a_known_number_of_skills_is_the_cut(small_dataset, embedder) -> None:
     trials = [t for d in small_dataset for t in trial_recordings(d)]
     res = learn_behavior_model(trials, params=LearningParams(n_skills=4), embedder=embedder)
     assert len(res.model.skills()) == 4
+    # A given count is the cut: D_a's variants have no cut left to vote on.
+    assert res.skill_partitions == [] and res.model.params["skill_partition"] == "D_a"
 
 
 def test_an_sd_and_its_prompt_said_back_to_back_stay_two_actions(embedder) -> None:

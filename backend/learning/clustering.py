@@ -122,9 +122,9 @@ Refinements the default preset switches on (see :class:`TwoStageClustering`):
   the gesture term on each action's active part; G counting a gesture in either action),
   and the partition the other two agree with most is kept (:func:`median_partition`).
   Which balance of gesture and words tells sibling skills apart varies with the wizard; a
-  variant's single failure is outvoted. ``clustering_sweep.py``: the 21 datasets 0.971 ->
-  0.975 (a13 0.865 -> 0.956), the 24 folds 0.964 -> 0.967, 21 multi-wizard datasets
-  0.965 -> 0.971 and 0.924 -> 0.931.
+  variant's single failure is outvoted. ``clustering_sweep.py``, skill accuracy: the 21
+  datasets 0.971 -> 0.975 (a13 0.865 -> 0.974, s8 0.954 -> 0.924), the 24 folds 0.964 ->
+  0.968, the multi-wizard sets 0.965 -> 0.967 and 0.924 -> 0.941.
 * ``discriminative``: inverse-trial-frequency weights ``log(K / n_b)`` (off by default: with
   praise worded a dozen ways each wording is as rare as an S^D).
 

@@ -213,6 +213,11 @@ class LearningParams:
     ``normalize_body`` expresses each session's joints relative to its rest posture in units
     of its forearm length. Clustering: see
     :class:`~backend.learning.clustering.TwoStageClustering`.
+    ``skill_views`` (needs ``normalize_body``) also finds the skills on two variants of D_a
+    and keeps the partition of the three the others agree with most
+    (:func:`skill_view_parts`). With the skill cut given (``n_skills``, a threshold) it is
+    off: the variants mostly fix a count found wrong (given the true count, on
+    ``clustering_sweep.py``'s fresh datasets 0.954 with them, 0.959 without).
     """
 
     preset: str = "default"
@@ -602,7 +607,12 @@ def learn_behavior_model(
         for part in parts:
             np.fill_diagonal(part, 0.0)
         distances = metric.combine_parts(*parts)
-        if params.skill_views and params.normalize_body:
+        # The variants vote on where to cut; an explicit cut (a skill count) leaves no vote.
+        if (
+            params.skill_views
+            and params.normalize_body
+            and params.skill_cut not in ("n_clusters", "threshold")
+        ):
             report("distances", 0.5)
             owner = np.asarray(trial_of_action, dtype=np.int64)
             view_clustering = params.clustering()
