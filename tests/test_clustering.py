@@ -19,6 +19,7 @@ from backend.learning.clustering import (
     labels_at,
     linkage_tree,
     median_partition,
+    nearest_indices,
     redelivered_openings,
     reweigh_by_opening,
     shared_neighbor_distances,
@@ -170,6 +171,18 @@ def test_a_skill_cut_in_two_by_its_two_wizards_is_joined() -> None:
     assert (join_wizard_halves(labels, [d], ["W1"] * len(labels)) == labels).all()
     with pytest.raises(ValueError, match="wizards holds 2 entries, one per trial"):
         TwoStageClustering().fit(np.zeros((3, 3)), [0, 1, 2], wizards=["W1", "W2"])
+
+
+def test_nearest_indices_are_a_stable_argsorts_first_k() -> None:
+    rng = np.random.default_rng(3)
+    d = rng.integers(0, 6, size=(40, 50)).astype(float)  # many ties
+    d[rng.random(d.shape) < 0.2] = np.inf
+    d[0] = np.inf  # a row with no finite value
+    d[1, :3] = -np.inf
+    for k in (1, 5, 17, 49, 50, 80):
+        expected = np.argsort(d, axis=1, kind="stable")[:, :k]
+        np.testing.assert_array_equal(nearest_indices(d, k), expected)
+    assert nearest_indices(d, 0).shape == (40, 0)
 
 
 def test_median_partition_is_the_one_the_others_agree_with_most() -> None:

@@ -322,6 +322,26 @@ def choose_cut(
     raise ValueError(f"unknown cut rule {rule!r} (otsu, silhouette, threshold, n_clusters)")
 
 
+def nearest_indices(distances: np.ndarray, k: int) -> np.ndarray:
+    """Per row, the columns of its ``k`` smallest values, nearest first, ties by column: the
+    first ``k`` of a stable argsort, in O(n) a row instead of a sort's O(n log n) (a D_a of
+    10x the data has 4,600 actions a row, and four rules ask for its neighbours)."""
+    d = np.asarray(distances, dtype=np.float64)
+    n = d.shape[1]
+    k = min(k, n)
+    if k <= 0:
+        return np.zeros((len(d), 0), dtype=np.int64)
+    if k == n:
+        return np.argsort(d, axis=1, kind="stable")
+    kth = np.partition(d, k - 1, axis=1)[:, k - 1 : k]
+    # Every value up to the k-th smallest is a candidate (ties at the boundary included).
+    rows, cols = np.nonzero(d <= kth)
+    order = np.lexsort((cols, d[rows, cols], rows))
+    rows, cols = rows[order], cols[order]
+    start = np.searchsorted(rows, np.arange(len(d)))
+    return cols[start[:, None] + np.arange(k)[None, :]]
+
+
 def shared_neighbor_distances(
     distances: np.ndarray, *, n_neighbors: int | None = None
 ) -> np.ndarray:
@@ -339,7 +359,7 @@ def shared_neighbor_distances(
     k = min(k, n - 1)
     d = np.asarray(distances, dtype=np.float64).copy()
     np.fill_diagonal(d, -np.inf)  # each item is its own first neighbour
-    nearest = np.argsort(d, axis=1, kind="stable")[:, : k + 1]
+    nearest = nearest_indices(d, k + 1)
     member = np.zeros((n, n))
     np.put_along_axis(member, nearest, 1.0, axis=1)
     out = 1.0 - (member @ member.T) / (k + 1)
@@ -393,7 +413,7 @@ def action_neighbor_trial_distances(
     d[owner[:, None] == owner[None, :]] = np.inf  # neighbours come from other trials
     foreign = n - np.bincount(owner, minlength=k_trials)[owner]  # actions outside own trial
     ks = list(n_neighbors or range(3, max(3, round(np.sqrt(k_trials) / 1.5)) + 1))
-    order = np.argsort(d, axis=1, kind="stable")[:, : max(ks)]
+    order = nearest_indices(d, max(ks))
     affinity = np.zeros((k_trials, k_trials))
     for k in ks:
         kk = np.minimum(k, foreign)  # an action has at most that many foreign neighbours
@@ -1118,7 +1138,7 @@ def cross_skill_spread(
     k = min(n - 1, n_neighbors or max(2, round(np.sqrt(n))))
     d = np.asarray(distances, dtype=np.float64).copy()
     np.fill_diagonal(d, np.inf)
-    nearest = np.argsort(d, axis=1, kind="stable")[:, :k]
+    nearest = nearest_indices(d, k)
     foreign = skill_of_action[nearest] != skill_of_action[:, None]
     return foreign.mean(axis=1)
 
@@ -1131,7 +1151,7 @@ def foreign_skill_count(
     k = min(n - 1, n_neighbors or max(2, round(np.sqrt(n))))
     d = np.asarray(distances, dtype=np.float64).copy()
     np.fill_diagonal(d, np.inf)
-    nearest = np.argsort(d, axis=1, kind="stable")[:, :k]
+    nearest = nearest_indices(d, k)
     out = np.zeros(n, dtype=np.int64)
     for i in range(n):
         nb = skill_of_action[nearest[i]]
