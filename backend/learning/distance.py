@@ -463,15 +463,22 @@ class ActionDistance:
         self, a: ActionSet | Sequence[Segment], b: ActionSet | Sequence[Segment] | None = None
     ) -> tuple[np.ndarray, np.ndarray]:
         """The gesture and verbal terms of eq. 3 for all pairs, on the fitted scales (no weights)."""
+        sa = self._as_set(a)
+        sb = None if b is None else self._as_set(b)
+        return self.gesture_term(sa, sb), self.verbal_term(sa, sb)
+
+    def gesture_term(
+        self, a: ActionSet | Sequence[Segment], b: ActionSet | Sequence[Segment] | None = None
+    ) -> np.ndarray:
+        """Eq. 3's gesture term (normalised DTW) for all pairs, on the fitted scale."""
         self._check_fitted()
         sa = self._as_set(a)
         symmetric = b is None
         sb = sa if symmetric else self._as_set(b)
-        na, nb = len(sa), len(sb)
-        gest = np.zeros((na, nb))
+        gest = np.zeros((len(sa), len(sb)))
         both_j = sa.has_joints[:, None] & sb.has_joints[None, :]
         if symmetric:
-            iu = np.triu_indices(na, k=1)
+            iu = np.triu_indices(len(sa), k=1)
             pairs = np.column_stack(iu)
             pairs = pairs[both_j[iu]]
             vals = self._gesture_terms(sa, sb, pairs)
@@ -480,7 +487,22 @@ class ActionDistance:
         else:
             pairs = np.argwhere(both_j)
             gest[pairs[:, 0], pairs[:, 1]] = self._gesture_terms(sa, sb, pairs)
+        self._check_term_scale()
+        if self.term_scale in ("quantile", "mixed"):
+            # Gesture DTW is heavy-tailed: its rank among the fitted pairs (empirical CDF),
+            # bounded and unit-free.
+            gest = _cdf(gest, self.gesture_quantiles_)
+        return gest
 
+    def verbal_term(
+        self, a: ActionSet | Sequence[Segment], b: ActionSet | Sequence[Segment] | None = None
+    ) -> np.ndarray:
+        """Eq. 3's verbal term (embedding distance) for all pairs, on the fitted scale."""
+        self._check_fitted()
+        sa = self._as_set(a)
+        symmetric = b is None
+        sb = sa if symmetric else self._as_set(b)
+        na, nb = len(sa), len(sb)
         pa, pb = sa.has_phrase[:, None], sb.has_phrase[None, :]
         # ||psi1 - psi2|| for unit vectors, from the Gram matrix (clipped for rounding).
         ea, eb = sa.embeddings, sb.embeddings
@@ -496,18 +518,18 @@ class ActionDistance:
         verbal = np.where(pa & pb, verbal, np.where(pa | pb, self.missing_phrase_distance, 0.0))
         if symmetric:
             np.fill_diagonal(verbal, 0.0)
-        if self.term_scale in ("quantile", "mixed"):
-            # Gesture DTW is heavy-tailed: its rank among the fitted pairs (empirical CDF),
-            # bounded and unit-free. With "mixed" the phrase distance keeps its unit-median
-            # scale (its low range, paraphrase vs. related vs. unrelated, matters).
-            gest = _cdf(gest, self.gesture_quantiles_)
-            if self.term_scale == "quantile":
-                verbal = np.where(verbal > 0, _cdf(verbal, self.verbal_quantiles_), 0.0)
-        elif self.term_scale != "median":
+        self._check_term_scale()
+        if self.term_scale == "quantile":
+            # With "mixed" the phrase distance keeps its unit-median scale (its low range,
+            # paraphrase vs. related vs. unrelated, matters).
+            verbal = np.where(verbal > 0, _cdf(verbal, self.verbal_quantiles_), 0.0)
+        return verbal
+
+    def _check_term_scale(self) -> None:
+        if self.term_scale not in ("quantile", "mixed", "median"):
             raise ValueError(
                 f"unknown term_scale {self.term_scale!r} (expected 'median', 'quantile' or 'mixed')"
             )
-        return gest, verbal
 
     def weights(
         self,
@@ -523,6 +545,7 @@ class ActionDistance:
         one action gesturing and the other not weighs the gesture term as two gesturing do.
         """
         self._check_fitted()
+        self._check_term_scale()
         sa = self._as_set(a)
         sb = sa if b is None else self._as_set(b)
         na, nb = len(sa), len(sb)

@@ -397,6 +397,8 @@ def skill_view_parts(
     metric: ActionDistance,
     packed: ActionSet,
     terms: tuple[np.ndarray, np.ndarray],
+    alpha: np.ndarray,
+    verbal_part: np.ndarray,
     joints: Sequence[np.ndarray],
     embeddings: Sequence[np.ndarray | None],
     *,
@@ -419,16 +421,17 @@ def skill_view_parts(
       a short gesture, said with a long sentence, no longer dilutes it.
 
     ``joints`` are body-relative (``normalize_body``), ``terms`` the gesture and verbal terms
-    of ``packed`` (:meth:`ActionDistance.scaled_terms`).
+    of ``packed`` (:meth:`ActionDistance.scaled_terms`), ``alpha`` and ``verbal_part`` D_a's
+    gesture weight and verbal part.
     """
     gest, verbal = terms
-    alpha, beta = metric.weights(packed, pair_activity="either")
-    alpha *= gest  # in place: at 10x the data each matrix is 170 MB
-    beta *= verbal
-    for part in (alpha, beta):
+    either_gesture, either_verbal = metric.weights(packed, pair_activity="either")
+    either_gesture *= gest  # in place: at 10x the data each matrix is 170 MB
+    either_verbal *= verbal
+    for part in (either_gesture, either_verbal):
         np.fill_diagonal(part, 0.0)
-    yield alpha, beta
-    del alpha, beta
+    yield either_gesture, either_verbal
+    del either_gesture, either_verbal
     trimmed = []
     for j in joints:
         part = active_part(j, reach=ACTIVE_REACH_FOREARMS, pad_frames=ACTIVE_PAD_FRAMES)
@@ -440,13 +443,12 @@ def skill_view_parts(
     active = params.action_distance()
     packed_active = active.prepare(trimmed, embeddings, gesture_share=gesture_share)
     active.fit(packed_active, activity_scale=metric.activity_scale_)
-    g, v, a, b = active.terms(packed_active)
-    a *= g
-    b *= v
-    del g, v
-    for part in (a, b):
-        np.fill_diagonal(part, 0.0)
-    yield a, b
+    # Only the joints differ: the phrases, and so the verbal part, and eq. 4's weights
+    # (gesture shares, phrases) are D_a's own.
+    gesture_part = active.gesture_term(packed_active)
+    gesture_part *= alpha
+    np.fill_diagonal(gesture_part, 0.0)
+    yield gesture_part, verbal_part
 
 
 def body_frame(
@@ -603,7 +605,7 @@ def learn_behavior_model(
         gest, verbal = metric.scaled_terms(packed)
         alpha, beta = metric.weights(packed)
         parts = (alpha * gest, beta * verbal)
-        del alpha, beta
+        del beta
         for part in parts:
             np.fill_diagonal(part, 0.0)
         distances = metric.combine_parts(*parts)
@@ -620,6 +622,8 @@ def learn_behavior_model(
                 metric,
                 packed,
                 (gest, verbal),
+                alpha,
+                parts[1],
                 joints,
                 embeddings,
                 gesture_share=shares if params.weighting == "unit_free" else None,
@@ -633,7 +637,7 @@ def learn_behavior_model(
                         wizards=[t.wizard for t in trials],
                     )
                 )
-        del gest, verbal
+        del gest, verbal, alpha
     else:
         metric.fit(metric.prepare([], []))
         distances = np.zeros((0, 0))
