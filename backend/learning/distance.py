@@ -471,10 +471,7 @@ class ActionDistance:
         self, a: ActionSet | Sequence[Segment], b: ActionSet | Sequence[Segment] | None = None
     ) -> np.ndarray:
         """Eq. 3's gesture term (normalised DTW) for all pairs, on the fitted scale."""
-        self._check_fitted()
-        sa = self._as_set(a)
-        symmetric = b is None
-        sb = sa if symmetric else self._as_set(b)
+        sa, sb, symmetric = self._pair_sets(a, b)
         gest = np.zeros((len(sa), len(sb)))
         both_j = sa.has_joints[:, None] & sb.has_joints[None, :]
         if symmetric:
@@ -487,7 +484,6 @@ class ActionDistance:
         else:
             pairs = np.argwhere(both_j)
             gest[pairs[:, 0], pairs[:, 1]] = self._gesture_terms(sa, sb, pairs)
-        self._check_term_scale()
         if self.term_scale in ("quantile", "mixed"):
             # Gesture DTW is heavy-tailed: its rank among the fitted pairs (empirical CDF),
             # bounded and unit-free.
@@ -498,10 +494,7 @@ class ActionDistance:
         self, a: ActionSet | Sequence[Segment], b: ActionSet | Sequence[Segment] | None = None
     ) -> np.ndarray:
         """Eq. 3's verbal term (embedding distance) for all pairs, on the fitted scale."""
-        self._check_fitted()
-        sa = self._as_set(a)
-        symmetric = b is None
-        sb = sa if symmetric else self._as_set(b)
+        sa, sb, symmetric = self._pair_sets(a, b)
         na, nb = len(sa), len(sb)
         pa, pb = sa.has_phrase[:, None], sb.has_phrase[None, :]
         # ||psi1 - psi2|| for unit vectors, from the Gram matrix (clipped for rounding).
@@ -518,12 +511,20 @@ class ActionDistance:
         verbal = np.where(pa & pb, verbal, np.where(pa | pb, self.missing_phrase_distance, 0.0))
         if symmetric:
             np.fill_diagonal(verbal, 0.0)
-        self._check_term_scale()
         if self.term_scale == "quantile":
             # With "mixed" the phrase distance keeps its unit-median scale (its low range,
             # paraphrase vs. related vs. unrelated, matters).
             verbal = np.where(verbal > 0, _cdf(verbal, self.verbal_quantiles_), 0.0)
         return verbal
+
+    def _pair_sets(
+        self, a: ActionSet | Sequence[Segment], b: ActionSet | Sequence[Segment] | None
+    ) -> tuple[ActionSet, ActionSet, bool]:
+        """Both sides packed, and whether the pairs are ``a`` with itself."""
+        self._check_fitted()
+        self._check_term_scale()
+        sa = self._as_set(a)
+        return sa, sa if b is None else self._as_set(b), b is None
 
     def _check_term_scale(self) -> None:
         if self.term_scale not in ("quantile", "mixed", "median"):
@@ -544,10 +545,7 @@ class ActionDistance:
         or ``"either"``, twice the larger of the two, as V counts a phrase in either action:
         one action gesturing and the other not weighs the gesture term as two gesturing do.
         """
-        self._check_fitted()
-        self._check_term_scale()
-        sa = self._as_set(a)
-        sb = sa if b is None else self._as_set(b)
+        sa, sb, _ = self._pair_sets(a, b)
         na, nb = len(sa), len(sb)
         both_j = sa.has_joints[:, None] & sb.has_joints[None, :]
         v_ind = (sa.has_phrase[:, None] | sb.has_phrase[None, :]).astype(np.float64)
