@@ -850,14 +850,7 @@ class TwoStageClustering:
             [r or "" for r in rewards] if rewards is not None else [""] * len(d), dtype=object
         )
         n = len(d)
-        trials = [np.flatnonzero(trial_of_action == k) for k in range(k_trials)]
-        # DTT: a trial opens with its S^D and ends with its consequence; the levels below use both.
-        opens = np.zeros(n, dtype=bool)
-        closes = np.zeros(n, dtype=bool)
-        for idx in trials:
-            if len(idx):
-                opens[int(idx.min())] = True
-                closes[int(idx.max())] = True
+        trials, opens, closes = _trial_layout(trial_of_action, n)
 
         skill = self._fit_skills(
             d,
@@ -1119,11 +1112,7 @@ class TwoStageClustering:
         fitted attributes alone."""
         d = np.asarray(distances, dtype=np.float64)
         owner = np.asarray(trial_of_action, dtype=np.int64)
-        trials = [np.flatnonzero(owner == k) for k in range(int(owner.max(initial=-1)) + 1)]
-        opens = np.zeros(len(d), dtype=bool)
-        for idx in trials:
-            if len(idx):
-                opens[int(idx.min())] = True
+        trials, opens, _ = _trial_layout(owner, len(d))
         return copy.copy(self)._fit_skills(
             d, owner, trials, opens, gesture_part=gesture_part, wizards=wizards
         )
@@ -1535,6 +1524,22 @@ def settle_trials(
     emptied = np.bincount(lab[move], minlength=k) == sizes
     move &= ~emptied[lab]
     return np.where(move, nearest[0], lab)
+
+
+def _trial_layout(
+    trial_of_action: np.ndarray, n: int
+) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
+    """Each trial's actions, and per action whether it opens or closes its trial (DTT: a
+    trial opens with its S^D and ends with its consequence; the levels use both)."""
+    k_trials = int(trial_of_action.max(initial=-1)) + 1
+    trials = [np.flatnonzero(trial_of_action == k) for k in range(k_trials)]
+    opens = np.zeros(n, dtype=bool)
+    closes = np.zeros(n, dtype=bool)
+    for idx in trials:
+        if len(idx):
+            opens[int(idx.min())] = True
+            closes[int(idx.max())] = True
+    return trials, opens, closes
 
 
 def median_partition(partitions: Sequence[np.ndarray]) -> int:

@@ -594,12 +594,12 @@ def learn_behavior_model(
         else:
             joints.append(a.joints)
     metric = params.action_distance()
+    g_shares = shares if params.weighting == "unit_free" else None  # eq. 4's G, unit-free
+    wizards = [t.wizard for t in trials]
     skill_partitions: list[np.ndarray] = []
     report("distances", 0.0)
     if actions:
-        packed = metric.prepare(
-            joints, embeddings, gesture_share=shares if params.weighting == "unit_free" else None
-        )
+        packed = metric.prepare(joints, embeddings, gesture_share=g_shares)
         metric.fit(packed)
         # D_a's two parts (eq. 3), kept apart for stage 3's per-skill modality weighting.
         gest, verbal = metric.scaled_terms(packed)
@@ -626,7 +626,7 @@ def learn_behavior_model(
                 parts[1],
                 joints,
                 embeddings,
-                gesture_share=shares if params.weighting == "unit_free" else None,
+                gesture_share=g_shares,
                 params=params,
             ):
                 skill_partitions.append(
@@ -634,7 +634,7 @@ def learn_behavior_model(
                         metric.combine_parts(*view),
                         owner,
                         gesture_part=view[0] if params.combine == "sum" else None,
-                        wizards=[t.wizard for t in trials],
+                        wizards=wizards,
                     )
                 )
         del gest, verbal, alpha
@@ -648,7 +648,6 @@ def learn_behavior_model(
     # Two-stage clustering.
     t0 = time.perf_counter()
     clus = params.clustering()
-    wizards = [t.wizard for t in trials]
     clus.fit(
         distances,
         np.asarray(trial_of_action, dtype=np.int64) if actions else np.zeros(0, np.int64),
