@@ -13,7 +13,7 @@ import sys
 from collections.abc import Callable, Sequence
 from dataclasses import asdict
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 from backend.config import Settings, get_settings
 
@@ -36,7 +36,7 @@ def _note(msg: str) -> None:
     print(msg, file=sys.stderr)
 
 
-def _progress(total: int, desc: str):  # type: ignore[no-untyped-def]
+def _progress(total: int, desc: str) -> Any:  # a tqdm bar (tqdm has no type hints)
     from tqdm import tqdm
 
     return tqdm(
@@ -341,6 +341,13 @@ def _read_bundles(files: Sequence[str], settings: Settings) -> list[Any]:
     return out
 
 
+def _decision_writer(sink: IO[str]) -> Callable[[dict], None]:
+    def write(d: dict) -> None:
+        sink.write(json.dumps(d, default=str) + "\n")
+
+    return write
+
+
 def cmd_evaluate(args: argparse.Namespace, settings: Settings) -> int:
     from backend.learning.evaluation import format_table
     from backend.services.evaluation import run_evaluation
@@ -360,7 +367,7 @@ def cmd_evaluate(args: argparse.Namespace, settings: Settings) -> int:
             threshold=args.threshold,
             learning_overrides=_parse_overrides(args.set),
             model_id=args.model,
-            decisions=(lambda d: sink.write(json.dumps(d, default=str) + "\n")) if sink else None,
+            decisions=_decision_writer(sink) if sink else None,
             progress=bars,
         )
     finally:

@@ -25,7 +25,7 @@ import logging
 import math
 import time
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from pydantic import ValidationError
@@ -58,7 +58,7 @@ class BridgeCommandError(BridgeError):
         super().__init__(f"{code}: {detail}")
 
 
-def _frame_json(frame: Sequence[float] | np.ndarray | None) -> p.Frame:
+def _frame_json(frame: Sequence[float | None] | np.ndarray | None) -> p.Frame:
     if frame is None:
         return None
     vals = [float(v) for v in np.asarray(frame, dtype=np.float64).reshape(-1)]
@@ -322,14 +322,14 @@ class BridgeClient:
         frame: np.ndarray | Sequence[float | None] | None,
         *,
         t_s: float | None = None,
-        who: str = "wizard",
+        who: Literal["wizard", "participant"] = "wizard",
     ) -> None:
         """Send one live frame (fire-and-forget)."""
         await self._send(
             p.Follow(
                 t_s=t_s if t_s is not None else time.monotonic(), frame=_frame_json(frame), who=who
             )
-        )  # type: ignore[arg-type]
+        )
 
     async def say(self, text: str, *, wait: bool = False, timeout_s: float | None = None) -> None:
         """Say ``text`` now, the motion untouched (live speech). ``wait``: until the bridge has

@@ -91,7 +91,7 @@ class JointFrames(_Message):
     """A recorded joint stream: frame ``i`` at ``t0 + i / rate_hz`` (seconds)."""
 
     t0: float = 0.0
-    rate_hz: float = Field(20.0, gt=0, le=1000)
+    rate_hz: float = Field(default=20.0, gt=0, le=1000)
     frames: list[Frame]
 
     @field_validator("frames")
@@ -104,7 +104,9 @@ class JointFrames(_Message):
 
 class Speech(_Message):
     text: str
-    start_s: float = Field(0.0, ge=0, description="Seconds after the behavior's motion starts.")
+    start_s: float = Field(
+        default=0.0, ge=0, description="Seconds after the behavior's motion starts."
+    )
 
 
 class Perform(_Message):
@@ -127,7 +129,9 @@ class Prepare(_Message):
     A later ``perform`` of that name with the same frames (or with none) uses it."""
 
     type: Literal["prepare"] = "prepare"
-    id: str | None = Field(None, description="With an id the bridge acks; without, no answer.")
+    id: str | None = Field(
+        default=None, description="With an id the bridge acks; without, no answer."
+    )
     behavior: str
     joints: JointFrames | None = None
     speech: list[Speech] = Field(default_factory=list)
@@ -137,7 +141,9 @@ class Follow(_Message):
     """One live frame of the wizard (drives the robot) or the participant (shown in the view)."""
 
     type: Literal["follow"] = "follow"
-    t_s: float | None = Field(None, description="Sender's clock, seconds; used for smoothing.")
+    t_s: float | None = Field(
+        default=None, description="Sender's clock, seconds; used for smoothing."
+    )
     frame: Frame
     who: Literal["wizard", "participant"] = "wizard"
 
@@ -153,7 +159,9 @@ class Say(_Message):
     follows it."""
 
     type: Literal["say"] = "say"
-    id: str | None = Field(None, description="With an id the bridge acks; without, no answer.")
+    id: str | None = Field(
+        default=None, description="With an id the bridge acks; without, no answer."
+    )
     text: str = Field(min_length=1, max_length=500)
 
 
@@ -182,7 +190,7 @@ ClientMessage = Annotated[
     Hello | Perform | Prepare | Follow | Say | Stop | Resume | Heartbeat | GetState,
     Field(discriminator="type"),
 ]
-CLIENT_MESSAGE = TypeAdapter(ClientMessage)
+CLIENT_MESSAGE: TypeAdapter[ClientMessage] = TypeAdapter(ClientMessage)
 
 
 # --- bridge → backend ------------------------------------------------------------------------
@@ -250,7 +258,7 @@ class Event(_Message):
 
 
 ServerMessage = Annotated[Welcome | Ack | State | Event, Field(discriminator="type")]
-SERVER_MESSAGE = TypeAdapter(ServerMessage)
+SERVER_MESSAGE: TypeAdapter[ServerMessage] = TypeAdapter(ServerMessage)
 
 
 def finite_or_none(x: float) -> float | None:

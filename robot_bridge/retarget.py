@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import cast
 
 import numpy as np
 from scipy.signal import butter, filtfilt
@@ -308,7 +309,8 @@ def hand_errors_m(
 
 def _at_limit(arm: kin.ArmGeometry, q: np.ndarray) -> np.ndarray:
     tol = 1e-4
-    return ((q <= arm.lower_rad + tol) | (q >= arm.upper_rad - tol)).any(axis=1)
+    # q is (n, joints), so any(axis=1) is an array (numpy's stubs also allow a scalar).
+    return cast(np.ndarray, ((q <= arm.lower_rad + tol) | (q >= arm.upper_rad - tol)).any(axis=1))
 
 
 def _repair_jumps(

@@ -389,10 +389,16 @@ class BridgeServer:
                     )
                     background.add(task)
                     task.add_done_callback(background.discard)
+
+                    def ended(  # a def: mypy cannot infer a lambda with default arguments
+                        _: asyncio.Task[None],
+                        name: str = msg.behavior,
+                        done: asyncio.Future[None] = done,
+                    ) -> None:
+                        self._end_preparation(name, done)
+
                     # Even if cancelled before it ran, nothing may wait on it any longer.
-                    task.add_done_callback(
-                        lambda _, name=msg.behavior, done=done: self._end_preparation(name, done)
-                    )
+                    task.add_done_callback(ended)
                     continue
                 await self._answer(client, msg, received_s)
         except ConnectionClosed:

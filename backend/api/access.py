@@ -216,8 +216,9 @@ def _authenticate_in_db(settings: Settings, kind: str, secret: str) -> Principal
     return who
 
 
-def route_template(conn: HTTPConnection) -> str:
-    """The matched route's full path template, include_router prefixes applied.
+def route_template(conn: HTTPConnection) -> str | None:
+    """The matched route's full path template, include_router prefixes applied (None for a
+    route without a path, which no ACCESS rule matches).
 
     ``scope["route"]`` is the route as declared, without the prefix it was included with;
     FastAPI's public ``iter_route_contexts`` knows the full path of each inclusion.
@@ -225,7 +226,7 @@ def route_template(conn: HTTPConnection) -> str:
     route = conn.scope.get("route")
     # Walking the route table costs ~0.05 ms a request: a route included once keeps its answer
     # (per app, by identity: routes compare equal by path and are not hashable).
-    known: dict[int, str] | None = getattr(conn.app.state, "route_templates", None)
+    known: dict[int, str | None] | None = getattr(conn.app.state, "route_templates", None)
     if known is None:
         known = conn.app.state.route_templates = {}
     path = known.get(id(route))
@@ -246,7 +247,7 @@ async def authorize(conn: HTTPConnection) -> None:
     every request; only a database lookup (:func:`authenticate`) leaves the event loop."""
     path = route_template(conn)
     method = "WS" if conn.scope["type"] == "websocket" else conn.scope["method"].upper()
-    rule = ACCESS.get(("GET" if method == "HEAD" else method, path))
+    rule = ACCESS.get(("GET" if method == "HEAD" else method, path)) if path is not None else None
     if rule is None:
         raise _refuse(
             conn, status.HTTP_403_FORBIDDEN, f"route not in the access table: {method} {path}"

@@ -31,7 +31,7 @@ from backend.services.users import (
 )
 
 # Later services register their own error types here (e.g. a model that is not found -> 404).
-STATUS_OF_ERROR: dict[type[BaseException], int] = {
+STATUS_OF_ERROR: dict[type[Exception], int] = {
     BundleTooLargeError: 413,
     BundleError: 422,
     SessionExistsError: 409,
@@ -171,4 +171,4 @@ def document_error_shape(app: FastAPI) -> None:
             components.pop(unused, None)
         return schema
 
-    app.openapi = openapi  # type: ignore[method-assign]
+    app.openapi = openapi  # type: ignore[method-assign]  # FastAPI's documented schema override

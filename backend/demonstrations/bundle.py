@@ -19,7 +19,7 @@ import math
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import Any, BinaryIO, cast
 
 import numpy as np
 
@@ -109,9 +109,9 @@ class JointStream:
         cls, frames: np.ndarray, *, t0: float = 0.0, rate_hz: float = 20.0
     ) -> JointStream:
         frames = np.asarray(frames, dtype=np.float64).reshape(-1, N_CHANNELS)
-        return cls(
-            t0, rate_hz, frames, np.isnan(frames).all(axis=1) if len(frames) else np.zeros(0, bool)
-        )
+        # frames is 2-D, so all(axis=1) is an array (numpy's stubs also allow a scalar).
+        lost = cast(np.ndarray, np.isnan(frames).all(axis=1)) if len(frames) else np.zeros(0, bool)
+        return cls(t0, rate_hz, frames, lost)
 
 
 @dataclass(frozen=True)

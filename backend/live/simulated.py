@@ -116,7 +116,8 @@ class SimulatedParticipantDriver:
         self._task: asyncio.Task[None] | None = None
 
     def on_robot_action(self, done: dict[str, Any]) -> None:
-        skill = self.labels.skill.get(done.get("skill"))  # type: ignore[arg-type]
+        skill_id = done.get("skill")  # None: no trial, or a trial without a skill
+        skill = None if skill_id is None else self.labels.skill.get(skill_id)
         behavior = self.labels.behavior.get(done["behavior"])
         if skill is None or behavior is None:
             return  # a behavior the simulator has no word for: the child just carries on
@@ -196,12 +197,13 @@ class SimulatedParticipantDriver:
 async def attach_simulated_participant(
     runtime: LiveRuntime, *, seed: int = 0, share_correct: float = 0.5
 ) -> SimulatedParticipantDriver:
-    if runtime.version_id is None:
+    version_id = runtime.version_id
+    if version_id is None:
         raise ValueError("the simulated participant needs an Assist session (a model)")
 
     def labels() -> SimulatorLabels:
         with session_scope(runtime.hub.settings) as db:
-            return simulator_labels(db, runtime.version_id)  # type: ignore[arg-type]
+            return simulator_labels(db, version_id)
 
     driver = SimulatedParticipantDriver(
         runtime, await asyncio.to_thread(labels), seed=seed, share_correct=share_correct

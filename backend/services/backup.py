@@ -231,7 +231,7 @@ def create_backup(settings: Settings, path: str | Path) -> BackupReport:
                     members[member.name] = member.close()
                     sessions_out.append({"id": key, "member": member.name})
                     db.expunge_all()  # one session's streams in memory at a time
-            manifest = {
+            manifest: dict[str, Any] = {
                 "format": FORMAT,
                 "created_at": datetime.now(UTC).isoformat(),
                 "tlfd_version": __version__,

@@ -14,9 +14,9 @@ import time
 import traceback
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
-from typing import Any
+from typing import Any, cast
 
-from sqlalchemy import select, update
+from sqlalchemy import CursorResult, select, update
 from sqlalchemy.orm import Session
 
 from backend.config import Settings
@@ -39,12 +39,16 @@ class TooManyJobsError(RuntimeError):
 
 
 def fail_interrupted_jobs(db: Session) -> int:
-    res = db.execute(
-        update(Job)
-        .where(Job.status.in_(("queued", "running")))
-        .values(status="failed", error=INTERRUPTED, updated_at=utcnow())
+    # SQLAlchemy types execute() as Result; an UPDATE's result is a CursorResult (rowcount).
+    res = cast(
+        CursorResult[Any],
+        db.execute(
+            update(Job)
+            .where(Job.status.in_(("queued", "running")))
+            .values(status="failed", error=INTERRUPTED, updated_at=utcnow())
+        ),
     )
-    return int(res.rowcount or 0)  # type: ignore[attr-defined]
+    return int(res.rowcount or 0)
 
 
 def get_job(db: Session, job_id: int) -> Job:

@@ -54,7 +54,7 @@ import time
 from collections import Counter
 from collections.abc import Callable, Sequence
 from datetime import UTC, datetime
-from typing import Any
+from typing import Any, TypeGuard
 
 import numpy as np
 from sqlalchemy import select
@@ -157,7 +157,11 @@ def _robot_status_dict(robot: Any) -> dict[str, Any]:
         st = robot.status()
     except Exception as exc:  # a status call must never break the console
         return {"connected": False, "detail": f"robot status failed: {exc}"}
-    out = dataclasses.asdict(st) if dataclasses.is_dataclass(st) else dict(st)
+    out = (
+        dataclasses.asdict(st)
+        if dataclasses.is_dataclass(st) and not isinstance(st, type)
+        else dict(st)
+    )
     detail = str(out.get("detail") or "")
     if not out.get("connected") and "not connected" not in detail:
         # what the wizard reads first; the bridge's own reason after it
@@ -165,14 +169,18 @@ def _robot_status_dict(robot: Any) -> dict[str, Any]:
     return out
 
 
+def _tracked(values: list[float | None]) -> TypeGuard[list[float]]:
+    return all(v is not None for v in values)
+
+
 def _hands_speed(a: list[float | None], b: list[float | None], dt: float) -> float:
     """The faster hand's speed between two frames (m/s); 0 where a hand was lost."""
     best = 0.0
     for k in (0, 6):
         pa, pb = a[k : k + 3], b[k : k + 3]
-        if any(v is None for v in (*pa, *pb)):
+        if not (_tracked(pa) and _tracked(pb)):
             continue
-        d = math.dist(pa, pb)  # type: ignore[arg-type]
+        d = math.dist(pa, pb)
         best = max(best, d / dt)
     return best
 
@@ -277,7 +285,8 @@ class ConsoleQueue:
         self.user = user
         self.queue: asyncio.Queue[dict[str, Any] | None] = asyncio.Queue(maxsize=2000)
 
-    def put(self, msg: dict[str, Any]) -> None:
+    def put(self, msg: dict[str, Any] | None) -> None:
+        """``None`` tells the console's sender to close the connection."""
         with contextlib.suppress(asyncio.QueueFull):
             self.queue.put_nowait(msg)
 
@@ -362,6 +371,14 @@ class LiveRuntime:
         self._wake = asyncio.Event()  # new response input: suggest now, not at the next tick
         self._gesture_last_t: float | None = None  # the last moving frame of a gesture
         self._asked_heard_t = -math.inf  # the response input the last provisional ask covered
+
+    @property
+    def model_version_id(self) -> int:
+        """``version_id`` where it must be set: :meth:`LiveHub.create` gives every assist
+        session its model, and only an assist session suggests, performs behaviors or records
+        decisions (a record session has no suggestion to decide on, nor a decision to correct)."""
+        assert self.version_id is not None, f"live session {self.id} has no model"
+        return self.version_id
 
     # -- clock and summary ---------------------------------------------------------------
 
@@ -534,7 +551,8 @@ class LiveRuntime:
         elif m.event == "prompt_level":
             cmd = wire.PromptLevel(kind="prompt_level", level=int(m.value or 1))
         else:
-            cmd = wire.Reward(kind="reward", reward=str(m.value))  # type: ignore[arg-type]
+            # validated as a console command is: a reward not in wire.REWARDS is refused
+            cmd = wire.Reward.model_validate({"kind": "reward", "reward": str(m.value)})
         await self.command(None, cmd, actor=self.controller, t=m.t)
 
     def _on_child_frame(self, t: float, frame: list[float | None] | None) -> None:
@@ -695,7 +713,8 @@ class LiveRuntime:
                 if ended or (st["deadline_t"] is not None and now >= st["deadline_t"]):
                     await self._finalize(now)
                 elif self._provisional_due():
-                    self._asked_heard_t = resp["heard_t"]  # type: ignore[index]
+                    assert resp is not None  # _provisional_due() is False without a response
+                    self._asked_heard_t = resp["heard_t"]
                     await self._suggest(now, final=False)
             elif st["phase"] == "deciding" and st["pending"] is not None:
                 auto = self.options.get("auto_accept_s")
@@ -752,13 +771,13 @@ class LiveRuntime:
 
         def run() -> dict[str, Any]:
             with session_scope(self.hub.settings) as db:
-                why = _version_usable(db, self.version_id)  # type: ignore[arg-type]
+                why = _version_usable(db, self.model_version_id)
                 if why:
                     raise LiveInputError(why)
                 out, _ = policy_service.suggest(
                     db,
                     self.hub.policies,
-                    self.version_id,  # type: ignore[arg-type]
+                    self.model_version_id,
                     skill=trial["skill"],
                     history=trial["history"],
                     child=child,
@@ -854,8 +873,8 @@ class LiveRuntime:
         return policy_service.action_to_perform(
             db,
             self.hub.policies,
-            self.version_id,
-            behavior,  # type: ignore[arg-type]
+            self.model_version_id,
+            behavior,
         )
 
     def _label(self, behavior: int) -> str:
@@ -1079,7 +1098,7 @@ class LiveRuntime:
 
         def fetch() -> dict[str, Any]:
             with session_scope(self.hub.settings) as db:
-                why = _version_usable(db, self.version_id)  # type: ignore[arg-type]
+                why = _version_usable(db, self.model_version_id)
                 if why:
                     raise LiveInputError(why)
                 action = self._fetch_action(db, sd)
@@ -1095,7 +1114,8 @@ class LiveRuntime:
             return {"trial": index, "notice": st["notice"]}
         await self._perform(action, sd)
         st["trial"]["history"].append(sd)
-        st["trial"]["history_names"].append(self.facts.behavior_name(sd))  # type: ignore[union-attr]
+        assert self.facts is not None  # the skill (so its S^D) was taken from the model's facts
+        st["trial"]["history_names"].append(self.facts.behavior_name(sd))
         st["phase"] = "waiting"
         result = {"trial": index, "skill": skill["id"], "behavior": sd}
         self._remember(command_id, result)
@@ -1160,7 +1180,11 @@ class LiveRuntime:
             behavior = chosen
             how = cmd.how
         trial = st["trial"]
-        allowed = {b["id"] for b in self.facts.skill(trial["skill"])["behaviors"]}  # type: ignore[union-attr]
+        # A suggestion is only pending while the model is usable: a session whose model could
+        # not be loaded lost it (_lose_model clears the pending one) and suggests no more.
+        facts = self.facts
+        assert facts is not None
+        allowed = {b["id"] for b in facts.skill(trial["skill"])["behaviors"]}
         if ("End" if chosen == END else chosen) not in allowed:
             raise LiveInputError(
                 f"behavior {chosen} is not a behavior of skill {trial['skill_name']} "
@@ -1178,7 +1202,7 @@ class LiveRuntime:
                 decision = policy_service.decide(
                     db,
                     self.hub.policies,
-                    self.version_id,  # type: ignore[arg-type]
+                    self.model_version_id,
                     suggestion_id=cmd.suggestion_id,
                     behavior=behavior,
                     how=how,
@@ -1219,7 +1243,7 @@ class LiveRuntime:
         if performing is not None:
             await performing
             trial["history"].append(chosen)
-            trial["history_names"].append(self.facts.behavior_name(chosen))  # type: ignore[union-attr]
+            trial["history_names"].append(facts.behavior_name(chosen))
             st["phase"] = "waiting"
             await self.save()
         return result
@@ -1350,7 +1374,7 @@ class LiveRuntime:
                 decision = policy_service.decide(
                     db,
                     self.hub.policies,
-                    self.version_id,  # type: ignore[arg-type]
+                    self.model_version_id,
                     suggestion_id=entry["suggestion_id"],
                     behavior=behavior,
                     how="search",
@@ -1671,9 +1695,15 @@ class LiveHub:
                     if row is None:
                         raise LiveSessionNotFoundError(live_id)
                     f = facts
-                    if f is None and row.mode == "assist" and row.status != "ended":
+                    version_id = row.model_version_id  # set for every assist session (create)
+                    if (
+                        f is None
+                        and row.mode == "assist"
+                        and row.status != "ended"
+                        and version_id is not None
+                    ):
                         try:
-                            f = model_facts(db, self.policies, row.model_version_id)  # type: ignore[arg-type]
+                            f = model_facts(db, self.policies, version_id)
                         except (ModelNotFoundError, policy_service.ModelWithdrawnError):
                             f = None
                     chunks = _chunks(db, live_id) if row.status != "ended" else []
@@ -1821,7 +1851,8 @@ def datasheet(db: Session, participant: str) -> dict[str, Any]:
         from backend.services.participants import ParticipantNotFoundError
 
         raise ParticipantNotFoundError(participant)
-    sessions, totals = [], {}
+    sessions: list[dict[str, Any]] = []
+    totals: dict[str, dict[str, int]] = {}
     for row in rows:
         state = row.state or {}
         trials = list(state.get("trials", []))

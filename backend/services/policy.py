@@ -14,16 +14,17 @@ from __future__ import annotations
 import logging
 import threading
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
-from sqlalchemy import bindparam, insert, select
+from sqlalchemy import Table, bindparam, insert, select
 from sqlalchemy.orm import Session
 
 from backend.config import Settings
 from backend.db.models import Decision, ModelVersion, OnlineEntry, SuggestionRecord, utcnow
 from backend.db.session import JSONText, encode_json
 from backend.learning.distance import ActionDistance
+from backend.learning.embedding import PhraseEmbedder
 from backend.learning.executed import ActionRotation
 from backend.learning.policy import KNNPolicy, PolicyParams
 from backend.learning.recordings import trial_recordings
@@ -97,7 +98,7 @@ class PolicyRegistry:
         self._warming: threading.Thread | None = None
 
     @property
-    def embedder(self):  # type: ignore[no-untyped-def]
+    def embedder(self) -> PhraseEmbedder:
         return shared_embedder(self._settings.embedding_model)
 
     @property
@@ -310,7 +311,8 @@ def suggest(
 _VERSION_STATUS = select(ModelVersion.__table__.c.status).where(
     ModelVersion.__table__.c.id == bindparam("version_id")
 )
-_INSERT_SUGGESTION = insert(SuggestionRecord.__table__)
+# A declarative class's __table__ is a Table; SQLAlchemy types it as any FromClause.
+_INSERT_SUGGESTION = insert(cast(Table, SuggestionRecord.__table__))
 
 
 def _encoded_state(child: ChildState) -> JSONText:

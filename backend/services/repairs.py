@@ -18,11 +18,11 @@ from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from datetime import datetime
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, cast
 
 import numpy as np
 from pydantic import BaseModel, Field, TypeAdapter
-from sqlalchemy import func, select, update
+from sqlalchemy import CursorResult, func, select, update
 from sqlalchemy.orm import Session
 
 from backend.db.models import AuditEntry, ModelAction, ModelDraft, ModelVersion, utcnow
@@ -453,7 +453,7 @@ def draft_tree(base: BaseActions, state: DraftState) -> dict[str, Any]:
     trials_of_skill = Counter(int(k) for _, _, k in base.trial_skills)
     skills = []
     for s in sorted(state.skills()):
-        behaviors = [
+        behaviors: list[dict[str, Any]] = [
             {
                 "id": b,
                 "name": _bname(state, b),
@@ -637,17 +637,21 @@ def _commit_change(
     db: Session, draft: ModelDraft, *, revision: int, ops: list[dict[str, Any]], applied: int
 ) -> None:
     """Compare-and-set on the revision, so two concurrent writers cannot both win."""
-    res = db.execute(
-        update(ModelDraft)
-        .where(
-            ModelDraft.id == draft.id,
-            ModelDraft.revision == revision,
-            ModelDraft.status == "open",
-        )
-        .values(ops=ops, applied=applied, revision=revision + 1, updated_at=utcnow())
-        .execution_options(synchronize_session=False)
+    # SQLAlchemy types execute() as Result; an UPDATE's result is a CursorResult (rowcount).
+    res = cast(
+        CursorResult[Any],
+        db.execute(
+            update(ModelDraft)
+            .where(
+                ModelDraft.id == draft.id,
+                ModelDraft.revision == revision,
+                ModelDraft.status == "open",
+            )
+            .values(ops=ops, applied=applied, revision=revision + 1, updated_at=utcnow())
+            .execution_options(synchronize_session=False)
+        ),
     )
-    if res.rowcount != 1:  # type: ignore[attr-defined]
+    if res.rowcount != 1:
         raise RepairConflictError(
             "the draft changed while your change was being made: reload; nothing was changed"
         )
@@ -937,6 +941,7 @@ def repaired_model(row: ModelVersion, base: BaseActions, state: DraftState) -> B
 
 def _restrict(model: BehaviorModel, sessions: set[str]) -> BehaviorModel:
     idx = [i for i, a in enumerate(model.actions) if a.session_id in sessions]
+    assert model.hidden is not None  # BehaviorModel.__post_init__ fills it in
     return BehaviorModel(
         [model.actions[i] for i in idx],
         model.skill_of_action[idx],
@@ -1134,7 +1139,9 @@ def measure_impact(
 
         distance = fit_distance(raw, embedder=embedder)
     to_repaired = _majority_map(raw, fixed)
-    tallies = {c: {"all": [], "certain": [], "uncertain": []} for c in ("before", "after")}
+    tallies: dict[str, dict[str, list[bool]]] = {
+        c: {"all": [], "certain": [], "uncertain": []} for c in ("before", "after")
+    }
     annotated = all(
         (d.annotations or {}).get("actions") and (d.annotations or {}).get("trials") for d in demos
     )

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import contextlib
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 from backend.config import Settings
 from robot_bridge.client import BridgeClient, BridgeCommandError, BridgeError
@@ -114,7 +114,11 @@ class RobotLink:
         return report.model_dump()
 
     async def follow_frame(
-        self, *, frame: list[float | None] | None, t_s: float, who: str = "wizard"
+        self,
+        *,
+        frame: list[float | None] | None,
+        t_s: float,
+        who: Literal["wizard", "participant"] = "wizard",
     ) -> None:
         """Teleoperation: one live frame (fire-and-forget; silently dropped while disconnected)."""
         if self._client.connected:

@@ -10,9 +10,10 @@ import hashlib
 import json
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TypeVar
 
 import numpy as np
-from sqlalchemy import func, select
+from sqlalchemy import Select, func, select
 from sqlalchemy.orm import Session, selectinload
 
 from backend.db.models import (
@@ -76,9 +77,10 @@ def content_sha256(demo: Demonstration) -> str:
     ).hexdigest()
 
 
-def _get_or_create(
-    db: Session, model: type[Participant] | type[Wizard], code: str
-) -> Participant | Wizard:
+_Person = TypeVar("_Person", Participant, Wizard)
+
+
+def _get_or_create(db: Session, model: type[_Person], code: str) -> _Person:
     row = db.scalar(select(model).where(model.code == code))
     if row is None:
         row = model(code=code)
@@ -187,7 +189,7 @@ def import_demonstrations(
     return [import_demonstration(db, d, replace=replace, actor=actor) for d in demos]
 
 
-def _session_query(key: str):  # type: ignore[no-untyped-def]
+def _session_query(key: str) -> Select[TherapySession]:
     return (
         select(TherapySession)
         .where(TherapySession.session_key == key)

@@ -12,6 +12,7 @@ per-repetition jitter keep two waves by the same person similar but never identi
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 
@@ -88,7 +89,8 @@ class MotionStyle:
             dominant_side=RIGHT if rng.random() < 0.85 else LEFT,
             amplitude=float(np.clip(rng.lognormal(0.0, 0.18), 0.65, 1.5)),
             speed=float(np.clip(rng.lognormal(0.0, 0.15), 0.7, 1.4)),
-            rest_offset=tuple(float(v) for v in rng.normal(0.0, [0.03, 0.04, 0.02])),
+            # Three scales, so three numbers.
+            rest_offset=cast(Vec, tuple(float(v) for v in rng.normal(0.0, [0.03, 0.04, 0.02]))),
             sway_m=float(rng.uniform(0.004, 0.014)),
             sway_period_s=float(rng.uniform(4.0, 9.0)),
             tilt_deg=(float(rng.normal(0.0, 4.0)), float(rng.normal(3.0, 4.0))),
@@ -207,11 +209,12 @@ def _jitter(pose: ArmPose, rng: np.random.Generator, sd: float, reach: float = 1
     (a, b, c), hint = pose
     (ra, rb, rc), _ = REST
     # Reach < 1 stops short of the authored target (a lazier, smaller version of the move).
-    target = tuple(
-        r + reach * (v - r) + rng.normal(0.0, sd)
-        for v, r in zip((a, b, c), (ra, rb, rc), strict=True)
+    target: Vec = (
+        ra + reach * (a - ra) + rng.normal(0.0, sd),
+        rb + reach * (b - rb) + rng.normal(0.0, sd),
+        rc + reach * (c - rc) + rng.normal(0.0, sd),
     )
-    return (target, hint)  # type: ignore[return-value]
+    return (target, hint)
 
 
 def gesture_keyframes(
@@ -384,9 +387,9 @@ def gesture_keyframes(
         add(dur(1.0, 3.0), *one(h))
     elif name == "swing":  # both arms swing a little (fidgeting)
         for _ in range(int(rng.integers(2, 5))):
-            f = float(rng.uniform(0.08, 0.2)) * amp
-            add(dur(0.3, 0.5), shift(REST, 0, f, 0.02), shift(REST, 0, -f, 0.02))
-            add(dur(0.3, 0.5), shift(REST, 0, -f, 0.02), shift(REST, 0, f, 0.02))
+            fwd = float(rng.uniform(0.08, 0.2)) * amp
+            add(dur(0.3, 0.5), shift(REST, 0, fwd, 0.02), shift(REST, 0, -fwd, 0.02))
+            add(dur(0.3, 0.5), shift(REST, 0, -fwd, 0.02), shift(REST, 0, fwd, 0.02))
     add(dur(0.45, 0.8), None, None)
     return keys
 
@@ -469,7 +472,7 @@ def add_tracker_noise(
         i = int(rng.integers(0, n))
         joint = int(rng.integers(0, 4))
         jump = rng.normal(0.0, 1.0, 3)
-        jump *= rng.uniform(0.05, 0.15) / max(np.linalg.norm(jump), 1e-9)
+        jump *= rng.uniform(0.05, 0.15) / max(float(np.linalg.norm(jump)), 1e-9)
         frames[i : i + int(rng.integers(1, 3)), joint * 3 : joint * 3 + 3] += jump
 
     lost = _bursts(n, dropout_rate, mean_burst, rng)

@@ -201,7 +201,7 @@ class SimulatedParticipant:
         gesture = target if correct else str(rng.choice(_WRONG_GESTURES[target]))
         frames = gesture_frames(self.body, gesture, rate_hz=rate, rng=rng)
         end = onset + len(frames) / rate
-        phrases: tuple[Phrase, ...] = ()
+        phrases = ()
         if rng.random() < 0.1:
             phrases, _ = self._say(str(rng.choice(("like this", "okay", "look"))), onset + 0.3, rng)
         return ParticipantResponse(outcome, onset, end, phrases, frames, onset, gesture)

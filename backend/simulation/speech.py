@@ -178,7 +178,7 @@ def child_answer(
     if skill.startswith("emotion_"):
         target = skill.removeprefix("emotion_")
         if correct:
-            forms = (
+            forms: tuple[str, ...] = (
                 ("you are {e}", "you're {e}", "you feel {e}", "{e} face")
                 if sentence
                 else ("{e}", "{e}", "is {e}")
@@ -212,12 +212,12 @@ def child_answer(
             if skill == "wh_time" and rng.random() < 0.2:
                 return "a watch"
             return str(rng.choice(forms))
-        wrong = {
+        wrong_answers = {
             "wh_plane": ("a bird", "a doctor", "a teacher", "superman", "a driver"),
             "wh_time": ("a book", "a spoon", "the sun", "a car", "a tree"),
             "wh_cow": ("a dog", "a cat", "a duck", "a pig", "a horse"),
         }[skill]
-        return str(rng.choice((*wrong, "i don't know")))
+        return str(rng.choice((*wrong_answers, "i don't know")))
     raise ValueError(f"{skill!r} has no verbal answer")
 
 

@@ -7,7 +7,7 @@ overwrite each other. Saving creates a new version (parent = the draft's base).
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Literal
 
 from fastapi import APIRouter, Header, Request, Response, status
 from pydantic import BaseModel, Field
@@ -128,11 +128,16 @@ def apply_op(
 
 
 def _move(
-    model_id: int, step: int, body: Revisioned | None, if_match: str | None, db: Any, actor: str
+    model_id: int,
+    step: Literal[-1, 1],
+    body: Revisioned | None,
+    if_match: str | None,
+    db: Any,
+    actor: str,
 ) -> dict[str, Any]:
     view = service.move_pointer(
         db, model_id, step=step, revision=_revision(body, if_match), actor=actor
-    )  # type: ignore[arg-type]
+    )
     db.commit()
     return view
 

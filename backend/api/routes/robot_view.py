@@ -15,11 +15,14 @@ import websockets
 from fastapi import APIRouter, HTTPException, Request, WebSocket, WebSocketDisconnect
 from fastapi.responses import HTMLResponse
 from websockets.exceptions import ConnectionClosed
+from websockets.typing import Subprotocol
+
+from backend.config import Settings
 
 router = APIRouter(tags=["robot"])
 
 
-def _viser_port(settings) -> int:  # type: ignore[no-untyped-def]
+def _viser_port(settings: Settings) -> int:
     return int(settings.viser_port)
 
 
@@ -44,14 +47,14 @@ async def robot_view_page(request: Request) -> HTMLResponse:
 async def robot_view_socket(websocket: WebSocket) -> None:
     settings = websocket.app.state.settings
     offered = [
-        p.strip()
+        Subprotocol(p.strip())
         for p in websocket.headers.get("sec-websocket-protocol", "").split(",")
         if p.strip()
     ]
     try:
         upstream = await websockets.connect(
             f"ws://127.0.0.1:{_viser_port(settings)}",
-            subprotocols=offered or None,  # type: ignore[arg-type]
+            subprotocols=offered or None,
             max_size=50 * 1024 * 1024,
             compression=None,
             open_timeout=5,

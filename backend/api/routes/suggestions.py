@@ -66,7 +66,7 @@ class ChildPhraseIn(BaseModel):
 class ChildStateIn(BaseModel):
     """The participant's state since the previous robot action began (bundle frame layout)."""
 
-    rate_hz: float = Field(20.0, gt=0, le=1000)
+    rate_hz: float = Field(default=20.0, gt=0, le=1000)
     frames: list[list[float | None] | None] = Field(
         default_factory=list,
         max_length=20_000,
@@ -106,10 +106,10 @@ class DecisionRequest(BaseModel):
     supersedes: int | None = Field(default=None, description="The decision this one corrects.")
 
 
-def _behavior_id(b: int | str | None) -> int | None:
+def _behavior_id(b: int | Literal["End"] | None) -> int | None:
     from backend.learning.states import END
 
-    return END if b == "End" else b  # type: ignore[return-value]
+    return END if b == "End" else b
 
 
 # Suggestions computed at once. The work is CPU (the policy, then storing the suggestion) under
