@@ -16,7 +16,7 @@ fi
 
 # torch first, pinned: 2.13.0 is the CPU build on disk; an unpinned one pulls a CUDA build.
 python -c "import torch" 2>/dev/null || python -m pip install -q "torch==2.13.0"
-python -c "import backend, pytest, playwright, dtaidistance, schemathesis" 2>/dev/null && pip show -q tlfd >/dev/null 2>&1 \
+python -c "import backend, pytest, playwright, dtaidistance, schemathesis, mypy" 2>/dev/null && pip show -q tlfd >/dev/null 2>&1 \
   || python -m pip install -q -e ".[test]"
 
 # A throwaway PostgreSQL for the tests marked `postgres`, unless one is given.
@@ -50,6 +50,7 @@ if [ -z "${TLFD_TEST_POSTGRES_URL:-}" ]; then
 fi
 
 ruff check .
+python -m mypy  # backend/ and robot_bridge/ ([tool.mypy] in pyproject.toml)
 python -m pytest "$@"
 
 # The full run (no pytest arguments, as CI runs it) ends with a short load run: 20 suggestion

@@ -474,6 +474,21 @@ def test_params_round_trip_and_override() -> None:
     # Numbers of any kind where a number fits; a word where the knob takes one.
     assert LearningParams(skill_threshold=1, n_skills=np.int64(12)).n_skills == 12
     assert LearningParams(skill_neighbors="multiscale").skill_neighbors == "multiscale"
+    # A word the knob does not take, or a rule without its number, is refused when the
+    # parameters are given (a REST request, a CLI flag), not minutes into learning.
+    for bad, match in (
+        ({"skill_cut": "silhouete"}, "skill_cut must be one of 'otsu', 'silhouette'"),
+        ({"linkage": "avg"}, "linkage must be one of"),
+        ({"weighting": "unitfree"}, "weighting must be one of"),
+        ({"phrase_join": "join"}, "phrase_join must be one of"),
+        ({"skill_cut": "threshold"}, "skill_cut='threshold' needs skill_threshold"),
+        ({"action_cut": "threshold"}, "action_cut='threshold' needs action_threshold"),
+        ({"skill_neighbors": "many"}, "skill_neighbors must be a positive integer"),
+        ({"skill_neighbors": 0}, "skill_neighbors must be a positive integer"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            LearningParams.from_dict(bad)
+    assert LearningParams(skill_cut="threshold", skill_threshold=0.4).skill_threshold == 0.4
 
 
 def test_a_known_number_of_skills_is_the_cut(small_dataset, embedder) -> None:

@@ -49,6 +49,15 @@ def test_presets_resolve_and_round_trip() -> None:
         PolicyParams.from_dict({"role_model": "False"})
     with pytest.raises(ValueError, match="policy parameter k must be an integer, got '3'"):
         PolicyParams.from_dict({"k": "3"})
+    # The knobs that take a number or a word take only their own word.
+    with pytest.raises(ValueError, match="history_penalty must be a non-negative number, 'auto'"):
+        PolicyParams(history_penalty="0.5")
+    with pytest.raises(ValueError, match="history_penalty must be a non-negative number"):
+        PolicyParams(history_penalty=-1.0)
+    with pytest.raises(ValueError, match="executed_gesture_weight must be a non-negative number"):
+        PolicyParams(executed_gesture_weight="heavy")
+    assert PolicyParams(history_penalty="auto").history_penalty == "auto"
+    assert PolicyParams(executed_gesture_weight=None).executed_gesture_weight is None
 
 
 # --------------------------------------------------------------------------- tables

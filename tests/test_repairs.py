@@ -291,6 +291,7 @@ def test_learning_with_a_bad_parameter_is_refused_by_name(client: Any) -> None:
         ({"settle_trials": "False"}, "settle_trials must be true or false, got 'False'"),
         ({"n_skills": "12"}, "n_skills must be an integer"),
         ({"cut": 3}, "unknown learning parameters: cut"),
+        ({"skill_cut": "threshold"}, "skill_cut='threshold' needs skill_threshold"),
     ):
         res = client.post(M, json={"params": params})
         assert res.status_code == 422, res.text

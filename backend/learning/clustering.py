@@ -148,6 +148,7 @@ from scipy.optimize import linear_sum_assignment
 from scipy.spatial.distance import squareform
 from sklearn.metrics import adjusted_rand_score, silhouette_score
 
+from backend.learning.params import check_choice
 from backend.learning.segmentation import otsu_threshold
 
 
@@ -172,8 +173,10 @@ def labels_at(
         return np.zeros(1, dtype=np.int64)
     if n_clusters is not None:
         raw = fcluster(tree, t=max(1, min(n_clusters, n)), criterion="maxclust")
-    else:
+    elif threshold is not None:
         raw = fcluster(tree, t=float(threshold), criterion="distance")
+    else:
+        raise ValueError("labels_at needs a threshold or n_clusters")
     _, out = np.unique(raw, return_inverse=True)
     return out.astype(np.int64)
 
@@ -181,6 +184,9 @@ def labels_at(
 MIN_SILHOUETTE = 0.25
 """Kaufman & Rousseeuw (1990): a mean silhouette at or below 0.25 means no substantial
 structure, so a split that scores less is not made."""
+_CUT_RULES = ("otsu", "silhouette", "threshold", "n_clusters")
+# scipy's linkage methods (ward, centroid and median assume Euclidean distances).
+_LINKAGES = ("average", "complete", "single", "weighted", "ward", "centroid", "median")
 
 
 def silhouette_cut(
@@ -307,6 +313,8 @@ def choose_cut(
     if rule == "n_clusters":
         return labels_at(tree, n, n_clusters=int(n_clusters or 1))
     if rule == "threshold":
+        if threshold is None:
+            raise ValueError("the threshold cut rule needs a threshold")
         return labels_at(tree, n, threshold=float(threshold))
     if rule == "otsu":
         return labels_at(tree, n, threshold=otsu_threshold(tree[:, 2]) if len(tree) > 1 else np.inf)
@@ -382,6 +390,8 @@ def skill_graph_distances(
         hi = max(4, round(np.sqrt(n)))
         ks = range(min(4, hi), hi + 1)
         return np.mean([shared_neighbor_distances(distances, n_neighbors=k) for k in ks], axis=0)
+    if isinstance(n_neighbors, str):
+        raise ValueError(f"n_neighbors must be an int, None or 'multiscale', got {n_neighbors!r}")
     return shared_neighbor_distances(distances, n_neighbors=n_neighbors)
 
 
@@ -629,13 +639,41 @@ class TwoStageClustering:
         gesture_split: bool = False,
         prompt_min_silhouette: float = MIN_SILHOUETTE,
     ) -> None:
-        if skill_graph not in ("none", "snn", "action_knn"):
-            raise ValueError(
-                f"skill_graph must be 'none', 'snn' or 'action_knn', got {skill_graph!r}"
+        # Refused here, not minutes into a fit: learning parameters arrive from the CLI and REST.
+        for name, value, allowed in (
+            ("linkage", linkage, _LINKAGES),
+            ("action_cut", action_cut, ("otsu", "log_otsu", "threshold")),
+            ("skill_cut", skill_cut, _CUT_RULES),
+            ("behavior_cut", behavior_cut, _CUT_RULES),
+            ("skill_graph", skill_graph, ("none", "snn", "action_knn")),
+            ("behavior_graph", behavior_graph, ("none", "snn")),
+            ("set_distance", set_distance, ("hungarian", "chamfer")),
+            ("skill_score", skill_score, ("distances", "graph", "both")),
+            ("behavior_cap", behavior_cap, ("fixed", "trial")),
+            ("behavior_modality", behavior_modality, ("fixed", "opening")),
+        ):
+            check_choice(name, value, allowed)
+        for cut, rule, threshold in (
+            ("action_cut", action_cut, action_threshold),
+            ("skill_cut", skill_cut, skill_threshold),
+            ("behavior_cut", behavior_cut, behavior_threshold),
+        ):
+            if rule == "threshold" and threshold is None:
+                raise ValueError(f"{cut}='threshold' needs {cut.split('_')[0]}_threshold")
+        if skill_cut == "n_clusters" and n_skills is None:
+            raise ValueError("skill_cut='n_clusters' needs n_skills")
+        if not (
+            skill_neighbors is None
+            or skill_neighbors == "multiscale"
+            or (
+                isinstance(skill_neighbors, int)
+                and not isinstance(skill_neighbors, bool)
+                and skill_neighbors >= 1
             )
-        if behavior_modality not in ("fixed", "opening"):
+        ):
             raise ValueError(
-                f"behavior_modality must be 'fixed' or 'opening', got {behavior_modality!r}"
+                f"skill_neighbors must be a positive integer, None or 'multiscale', "
+                f"got {skill_neighbors!r}"
             )
         self.behavior_modality = behavior_modality
         self.wording_roles = wording_roles
@@ -673,6 +711,7 @@ class TwoStageClustering:
 
     def _stage1_threshold(self, distances: np.ndarray, trials: Sequence[np.ndarray]) -> float:
         if self.action_cut == "threshold":
+            assert self.action_threshold is not None  # __init__ refuses the rule without one
             return float(self.action_threshold)
         heights = []
         for idx in trials:
@@ -816,7 +855,7 @@ class TwoStageClustering:
     def fit(
         self,
         distances: np.ndarray,
-        trial_of_action: Sequence[int],
+        trial_of_action: Sequence[int] | np.ndarray,
         *,
         modality_terms: tuple[np.ndarray, np.ndarray] | None = None,
         phrases: Sequence[str | None] | None = None,
@@ -1059,12 +1098,15 @@ class TwoStageClustering:
             else:
                 sub = orig
             tree = linkage_tree(sub, method=self.linkage)
+            score_views: dict[str, np.ndarray | list[np.ndarray]] = {
+                "distances": orig,
+                "graph": sub,
+                "both": [orig, sub],
+            }
             lab = choose_cut(
                 sub,
                 tree,
-                score_distances={"distances": orig, "graph": sub, "both": [orig, sub]}[
-                    self.skill_score
-                ],
+                score_distances=score_views[self.skill_score],
                 rule=self.skill_cut,
                 threshold=self.skill_threshold,
                 n_clusters=self.n_skills,
@@ -1102,7 +1144,7 @@ class TwoStageClustering:
     def skill_partition(
         self,
         distances: np.ndarray,
-        trial_of_action: Sequence[int],
+        trial_of_action: Sequence[int] | np.ndarray,
         *,
         gesture_part: np.ndarray | None = None,
         wizards: Sequence[str] | None = None,
@@ -1444,7 +1486,7 @@ def absorb_small_clusters(
 def join_wizard_halves(
     labels: np.ndarray,
     views: Sequence[np.ndarray],
-    wizard_of_item: Sequence[str],
+    wizard_of_item: Sequence[str] | np.ndarray,
     *,
     min_share: float = 0.8,
 ) -> np.ndarray:

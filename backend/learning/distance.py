@@ -47,10 +47,12 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numba
 import numpy as np
 
+from backend.learning.params import check_choice
 from backend.learning.segmentation import gestural_activity
 
 Segment = tuple[np.ndarray, np.ndarray | None]
@@ -322,8 +324,13 @@ class ActionDistance:
         self.verbal_weight = verbal_weight
         self.weighting = weighting
         self.term_scale = term_scale
-        if dtw_normalization not in ("min", "sum"):
-            raise ValueError(f"dtw_normalization must be 'min' or 'sum', got {dtw_normalization!r}")
+        for name, value, allowed in (
+            ("weighting", weighting, ("paper", "unit_free", "constant")),
+            ("term_scale", term_scale, ("quantile", "mixed", "median")),
+            ("dtw_normalization", dtw_normalization, ("min", "sum")),
+            ("combine", combine, ("sum", "max")),
+        ):
+            check_choice(name, value, allowed)
         self.dtw_normalization = dtw_normalization
         self.missing_phrase_distance = missing_phrase_distance
         self.rate_hz = rate_hz
@@ -630,7 +637,7 @@ class ActionDistance:
 
     def to_dict(self) -> dict:
         """Parameters and fitted scales, JSON-ready (to store beside a model)."""
-        out = {"params": self.get_params()}
+        out: dict[str, Any] = {"params": self.get_params()}
         if hasattr(self, "gesture_scale_"):
             out["gesture_scale_"] = self.gesture_scale_
             out["verbal_scale_"] = self.verbal_scale_

@@ -26,7 +26,7 @@ import hashlib
 import json
 import time
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 
@@ -54,6 +54,9 @@ from backend.learning.states import (
     child_state_from_trial,
     state_window_s,
 )
+
+if TYPE_CHECKING:
+    from _typeshed import DataclassInstance
 
 END_LABEL = "End"
 KINDS = ("gestural", "verbal")
@@ -95,9 +98,9 @@ def annotated_model(demos: Sequence[Demonstration]) -> BehaviorModel:
     in sorted order). Used for the "repaired" condition and as a test oracle.
     """
     check_annotated(demos, "training")
-    skills = sorted({str(t["skill"]) for d in demos for t in d.annotations["trials"]})
+    skills = sorted({str(t["skill"]) for d in demos for t in _annotations(d)["trials"]})
     labels = sorted(
-        {f"{a['skill']}/{a['behavior']}" for d in demos for a in d.annotations["actions"]}
+        {f"{a['skill']}/{a['behavior']}" for d in demos for a in _annotations(d)["actions"]}
     )
     skill_id = {s: i for i, s in enumerate(skills)}
     behavior_id = {lab: i for i, lab in enumerate(labels)}
@@ -105,7 +108,7 @@ def annotated_model(demos: Sequence[Demonstration]) -> BehaviorModel:
     trial_skill: dict[tuple[str, int], int] = {}
     for d in demos:
         trials = trial_recordings(d)
-        for t in d.annotations["trials"]:
+        for t in _annotations(d)["trials"]:
             trial_skill[(d.session.id, int(t["index"]))] = skill_id[str(t["skill"])]
         for ta in true_actions(d):
             trial = _trial_of(trials, ta.start_s, ta.end_s)
@@ -118,6 +121,12 @@ def annotated_model(demos: Sequence[Demonstration]) -> BehaviorModel:
     return BehaviorModel(
         actions, np.array(skill_of), np.array(behavior_of), trial_skill, params={"oracle": names}
     )
+
+
+def _annotations(demo: Demonstration) -> dict[str, Any]:
+    """The annotations of a bundle :func:`check_annotated` passed (so it has them)."""
+    assert demo.annotations is not None
+    return demo.annotations
 
 
 def _trial_of(
@@ -137,7 +146,10 @@ def fit_distance(
     """D_a fitted (unit-median scales) on a model's own actions, for a model given without one."""
     metric = distance or ActionDistance()
     texts = sorted({a.phrase for a in model.actions if a.phrase})
-    vecs = dict(zip(texts, embedder.embed(texts), strict=True)) if texts else {}
+    # Keyed by str | None: a silent action's phrase (None) looks up no embedding.
+    vecs: dict[str | None, np.ndarray] = (
+        dict(zip(texts, embedder.embed(texts), strict=True)) if texts else {}
+    )
     return metric.fit(
         metric.prepare(
             [a.joints for a in model.actions], [vecs.get(a.phrase) for a in model.actions]
@@ -314,7 +326,8 @@ def _params_dict(params: Any) -> dict | None:
         return params.to_dict()
     from dataclasses import asdict, is_dataclass
 
-    return asdict(params) if is_dataclass(params) else dict(params)
+    # is_dataclass() also passes a dataclass type, which asdict() refuses (as it always has).
+    return asdict(cast("DataclassInstance", params)) if is_dataclass(params) else dict(params)
 
 
 def _skill_of_label(model: BehaviorModel, labels: Sequence[str | None]) -> dict[str, int]:

@@ -313,7 +313,10 @@ def behavior_of_executed_action(
 def _pack_actions(acts: Sequence[Action], matcher: ExecutedActionMatcher) -> ActionSet:
     """Learned actions packed for D_a, in the model's joint units."""
     texts = sorted({a.phrase for a in acts if a.phrase})
-    vecs = dict(zip(texts, matcher.embedder.embed(texts), strict=True)) if texts else {}
+    # Keyed by str | None: a silent action's phrase (None) looks up no embedding.
+    vecs: dict[str | None, np.ndarray] = (
+        dict(zip(texts, matcher.embedder.embed(texts), strict=True)) if texts else {}
+    )
     joints = [matcher.joints_for_distance(a.joints, a.session_id) for a in acts]
     return matcher.distance.prepare(joints, [vecs.get(a.phrase) for a in acts])
 
@@ -329,6 +332,7 @@ def typical_actions(
     """
     if n < 1:
         raise PolicyInputError(f"n must be at least 1, got {n}")
+    assert model.hidden is not None  # BehaviorModel.__post_init__ fills it
     idx = np.flatnonzero((model.behavior_of_action == behavior) & ~model.hidden)
     if len(idx) == 0:
         return []

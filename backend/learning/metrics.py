@@ -17,6 +17,7 @@ from __future__ import annotations
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
@@ -46,7 +47,8 @@ def match_actions(
     pairs = []
     for i, f in enumerate(found):
         for j, t in enumerate(true):
-            v = iou(tuple(f), tuple(t))
+            # tuple(): a span given as a list must still equal its tuple twin in iou's tie case.
+            v = iou(cast(tuple[float, float], tuple(f)), cast(tuple[float, float], tuple(t)))
             if v >= min_iou:
                 pairs.append((v, i, j))
     # Best overlap first; ties broken by position so the result is deterministic.
@@ -124,7 +126,7 @@ def match_model_actions(demos: Sequence[Demonstration], model: BehaviorModel) ->
     return ActionMatching(true, np.asarray(found_of_true, dtype=np.int64), n_found)
 
 
-def clustering_accuracy(true_labels: Sequence[str], clusters: Sequence[int]) -> float:
+def clustering_accuracy(true_labels: Sequence[str], clusters: Sequence[int] | np.ndarray) -> float:
     """Share of all true actions whose cluster is the one mapped (one-to-one) to their label.
 
     ``clusters[k]`` is the cluster of true action ``k``'s matched found action, or a negative
@@ -133,28 +135,28 @@ def clustering_accuracy(true_labels: Sequence[str], clusters: Sequence[int]) -> 
     n = len(true_labels)
     if n == 0:
         return float("nan")
-    clusters = np.asarray(clusters, dtype=np.int64)
-    ok = clusters >= 0
+    ids = np.asarray(clusters, dtype=np.int64)
+    ok = ids >= 0
     if not ok.any():
         return 0.0
     labels = sorted(set(true_labels))
     lab_idx = {lab: i for i, lab in enumerate(labels)}
-    cl = sorted(set(clusters[ok].tolist()))
+    cl = sorted(set(ids[ok].tolist()))
     cl_idx = {c: i for i, c in enumerate(cl)}
     table = np.zeros((len(cl), len(labels)), dtype=np.int64)
-    for lab, c in zip(true_labels, clusters.tolist(), strict=True):
+    for lab, c in zip(true_labels, ids.tolist(), strict=True):
         if c >= 0:
             table[cl_idx[c], lab_idx[lab]] += 1
     rows, cols = linear_sum_assignment(table, maximize=True)
     return float(table[rows, cols].sum() / n)
 
 
-def adjusted_rand(true_labels: Sequence[str], clusters: Sequence[int]) -> float:
+def adjusted_rand(true_labels: Sequence[str], clusters: Sequence[int] | np.ndarray) -> float:
     """ARI over the given (matched) actions; negative clusters (pruned) become singletons."""
-    clusters = np.asarray(clusters, dtype=np.int64)
-    if len(clusters) == 0:
+    ids = np.asarray(clusters, dtype=np.int64)
+    if len(ids) == 0:
         return float("nan")
-    out = clusters.copy()
+    out = ids.copy()
     dropped = np.flatnonzero(out < 0)
     out[dropped] = out.max(initial=0) + 1 + np.arange(len(dropped))
     return float(adjusted_rand_score(list(true_labels), out))

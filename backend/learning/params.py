@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import numbers
+from collections.abc import Sequence
 from dataclasses import fields
 from functools import cache
 from types import UnionType
@@ -39,7 +40,9 @@ def check_field_types(params: Any, *, what: str) -> None:
     ``"False"`` for a switch would otherwise read as on, and ``"0.5"`` for a number fail deep
     inside learning. Integers pass where a number is asked for; booleans never pass as numbers.
     """
-    for name, allowed in _field_kinds(type(params)).items():
+    # Declared ``type``: mypy does not see ``type[Any]`` as Hashable (python/mypy#11470).
+    cls: type = type(params)
+    for name, allowed in _field_kinds(cls).items():
         value = getattr(params, name)
         if value is None:
             ok = type(None) in allowed
@@ -54,3 +57,9 @@ def check_field_types(params: Any, *, what: str) -> None:
         if not ok:
             kinds = [_KIND_NAMES.get(t, t.__name__) for t in allowed if t is not type(None)]
             raise ValueError(f"{what} {name} must be {' or '.join(kinds)}, got {value!r}")
+
+
+def check_choice(name: str, value: object, allowed: Sequence[object]) -> None:
+    """Refuse a value that is not one of ``allowed``, naming the parameter and the choices."""
+    if value not in allowed:
+        raise ValueError(f"{name} must be one of {', '.join(map(repr, allowed))}, got {value!r}")

@@ -72,6 +72,7 @@ Two presets (:data:`PRESETS`); any field of :class:`LearningParams` overrides it
 
 from __future__ import annotations
 
+import inspect
 import math
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -290,6 +291,10 @@ class LearningParams:
         for key, value in PRESETS[self.preset].items():
             if getattr(self, key) is None:
                 setattr(self, key, value)
+        # Each part checks its own values: a bad one is refused here, not minutes into learning.
+        self.segmentation()
+        self.action_distance()
+        self.clustering()
 
     def to_dict(self) -> dict[str, Any]:
         """All resolved values, JSON-ready."""
@@ -307,52 +312,19 @@ class LearningParams:
         names = {f.name for f in fields(SegmentationParams)}
         return SegmentationParams(**{k: getattr(self, k) for k in names})
 
+    def _kwargs_for(self, target: Callable[..., object]) -> dict[str, Any]:
+        """The resolved fields named like parameters of ``target`` (a class: its constructor), by
+        name; the parameters with no such field keep ``target``'s defaults."""
+        own = {f.name for f in fields(self)}
+        return {k: getattr(self, k) for k in inspect.signature(target).parameters if k in own}
+
     def action_distance(self) -> ActionDistance:
-        return ActionDistance(
-            gesture_weight=self.gesture_weight,
-            verbal_weight=self.verbal_weight,
-            weighting=self.weighting,
-            term_scale=self.term_scale,
-            dtw_normalization=self.dtw_normalization,
-            missing_phrase_distance=self.missing_phrase_distance,
-            random_state=self.random_state,
-            combine=self.combine,
-            mirror_one_arm=bool(self.mirror_one_arm),
-        )
+        kw = self._kwargs_for(ActionDistance)
+        kw["mirror_one_arm"] = bool(self.mirror_one_arm)
+        return ActionDistance(**kw)
 
     def clustering(self) -> TwoStageClustering:
-        return TwoStageClustering(
-            linkage=self.linkage,
-            action_cut=self.action_cut,
-            skill_cut=self.skill_cut,
-            behavior_cut=self.behavior_cut,
-            action_threshold=self.action_threshold,
-            skill_threshold=self.skill_threshold,
-            behavior_threshold=self.behavior_threshold,
-            n_skills=self.n_skills,
-            discriminative=self.discriminative,
-            min_skill_trials=self.min_skill_trials,
-            max_behaviors_per_skill=self.max_behaviors_per_skill,
-            skill_graph=self.skill_graph,
-            behavior_graph=self.behavior_graph,
-            opening_weight=self.opening_weight,
-            shared_behaviors=self.shared_behaviors,
-            set_distance=self.set_distance,
-            skill_score=self.skill_score,
-            skill_neighbors=self.skill_neighbors,
-            opening_split=self.opening_split,
-            behavior_cap=self.behavior_cap,
-            behavior_cap_slack=self.behavior_cap_slack,
-            behavior_modality=self.behavior_modality,
-            wording_roles=self.wording_roles,
-            skill_cut_tolerance=self.skill_cut_tolerance,
-            min_skill_share=self.min_skill_share,
-            skill_split_ratio=self.skill_split_ratio,
-            settle_trials=self.settle_trials,
-            join_wizard_halves=self.join_wizard_halves,
-            gesture_split=self.gesture_split,
-            prompt_min_silhouette=self.prompt_min_silhouette,
-        )
+        return TwoStageClustering(**self._kwargs_for(TwoStageClustering))
 
 
 @dataclass
@@ -428,10 +400,10 @@ def skill_view_parts(
     either_gesture, either_verbal = metric.weights(packed, pair_activity="either")
     either_gesture *= gest  # in place: at 10x the data each matrix is 170 MB
     either_verbal *= verbal
-    for part in (either_gesture, either_verbal):
-        np.fill_diagonal(part, 0.0)
+    for matrix in (either_gesture, either_verbal):
+        np.fill_diagonal(matrix, 0.0)
     yield either_gesture, either_verbal
-    del either_gesture, either_verbal
+    del either_gesture, either_verbal, matrix
     trimmed = []
     for j in joints:
         part = active_part(j, reach=ACTIVE_REACH_FOREARMS, pad_frames=ACTIVE_PAD_FRAMES)
@@ -536,8 +508,6 @@ def learn_behavior_model(
     t0 = time.perf_counter()
     seg_params = params.segmentation()
     calib = calibrate_sessions(trials, params=seg_params)
-    if seg_params.phrase_join not in ("gap", "typical"):
-        raise ValueError(f"unknown phrase_join {seg_params.phrase_join!r}; known: gap, typical")
     phrases_of = [usable_phrases(trial, warnings) for trial in trials]
     if seg_params.phrase_merge_gap_s > 0:
         typicality = (

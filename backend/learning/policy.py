@@ -69,7 +69,7 @@ import uuid
 from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass, field, fields, replace
 from datetime import UTC, datetime
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -184,6 +184,11 @@ _WEIGHT_RATIOS = (1 / 30, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0)  # d / c candidates of
 # response dominates the state distance. Skills answered by moving have no such feature yet
 # (hand travel alone did not separate right from wrong gestures on the simulated data).
 _RESPONSE_WEIGHT = {"verbal": 3.0, "motion": 3.0}
+
+
+def _negative(value: object) -> bool:
+    """A number below zero (or NaN): no weight or penalty may be one."""
+    return isinstance(value, (int, float)) and not value >= 0
 
 
 @dataclass
@@ -324,6 +329,16 @@ class PolicyParams:
         for name, value in _PRESETS[self.preset].items():
             if name not in _NONE_IS_A_VALUE and getattr(self, name) is None:
                 setattr(self, name, value)
+        p = self.history_penalty
+        if (isinstance(p, str) and p != "auto") or _negative(p):
+            raise ValueError(
+                f"history_penalty must be a non-negative number, 'auto' or None, got {p!r}"
+            )
+        w = self.executed_gesture_weight
+        if isinstance(w, str) or _negative(w):
+            raise ValueError(
+                f"executed_gesture_weight must be a non-negative number or None, got {w!r}"
+            )
         if not isinstance(self.k, int) or self.k < 1:
             raise ValueError(f"k must be a positive integer, got {self.k!r}")
         if self.weighting not in ("uniform", "distance"):
@@ -334,6 +349,7 @@ class PolicyParams:
             raise ValueError(
                 f"threshold must be a non-negative number or None, got {self.threshold!r}"
             )
+        assert self.state_rate_hz is not None  # every preset sets it
         if self.state_rate_hz < 0:
             raise ValueError(
                 f"state_rate_hz must be positive (or 0 to keep), got {self.state_rate_hz!r}"
@@ -377,7 +393,7 @@ class Neighbor:
     start_s: float | None
     end_s: float | None
     phrases: tuple[str, ...]
-    joint_summary: dict[str, float | int]
+    joint_summary: dict[str, float | int | str]  # "role" holds a role's name
     behavior: int
     distance: float
     history_match: HistoryMatch
@@ -688,7 +704,10 @@ class KNNPolicy:
                     end_s=end,
                 )
             )
-        self._participant = {t.key: t.participant for t in trials}
+        # Looked up by entry keys too, which online entries leave None.
+        self._participant: dict[tuple[str | None, int | None], str] = {
+            t.key: t.participant for t in trials
+        }
         self._demo_entries = entries
         self._online = {}
         folded = list(extra_entries)
@@ -702,7 +721,7 @@ class KNNPolicy:
         # skill's states (the annotations' response kind is never read).
         self.response_kind_ = {
             s: "verbal"
-            if np.mean([bool(e.child.phrases) for e in entries if e.skill == s] or [0.0]) >= 0.3
+            if np.mean([bool(e.child.phrases) for e in entries if e.skill == s] or [False]) >= 0.3
             else "motion"
             for s in skills
         }
@@ -839,11 +858,15 @@ class KNNPolicy:
         per fold it preferred no features where held-out participants, another seed and an
         unseen wording all gained from them.
         """
-        self._parts: dict[int, tuple[np.ndarray, np.ndarray, list[Any], str, np.ndarray]] = {}
+        self._parts: dict[
+            int, tuple[np.ndarray, np.ndarray, list[Any], str, np.ndarray, np.ndarray]
+        ] = {}
         self.modality_weights_: dict[int, tuple[float, float]] = {}
         self.history_penalty_: dict[int, float | None] = {}
         self.response_weight_: dict[int, float] = {}
-        base = (float(self.params_.gesture_weight), float(self.params_.verbal_weight))
+        gesture_weight, verbal_weight = self.params_.gesture_weight, self.params_.verbal_weight
+        assert gesture_weight is not None and verbal_weight is not None  # every preset sets them
+        base = (float(gesture_weight), float(verbal_weight))
         for s, table in self._tables.items():
             if not table.entries:
                 self.modality_weights_[s] = base
@@ -890,6 +913,7 @@ class KNNPolicy:
 
     def _certain_level(self) -> int:
         """The softest history level (see ``_history_level``) a certain suggestion may rest on."""
+        assert self.params_.certain_history is not None  # PolicyParams checked it is a level
         return _CERTAIN_LEVEL[self.params_.certain_history]
 
     def _role_group(self, e: TableEntry) -> Any:
@@ -1084,7 +1108,7 @@ class KNNPolicy:
         return [(name, np.asarray(ix, dtype=np.int64)) for name, ix in levels if ix]
 
     def _neighbor(self, entry: TableEntry, dist: float, match: HistoryMatch) -> Neighbor:
-        summary = entry.child.joint_summary()
+        summary: dict[str, float | int | str] = dict(entry.child.joint_summary())
         if self.params_.response_features:
             summary |= self._response.summary(entry.skill, self._response(entry.skill, entry.child))
         rm = self._role_model
@@ -1140,6 +1164,7 @@ class KNNPolicy:
             # Too far for the full history: soften, as the paper does (the suggestion stays uncertain).
             match, idx = levels[1]
             behavior, dist, _ = self._vote(table, idx, dist_all[idx])
+        assert self.params_.k is not None  # PolicyParams checked it is a positive int
         n_show = max(self.params_.n_neighbors_shown, self.params_.k)
         shown = np.argsort(dist_all[idx], kind="stable")[:n_show]
         neighbors = [
@@ -1258,6 +1283,7 @@ class KNNPolicy:
         idx = np.arange(len(table.entries))
         behavior, dist, lv = self._soft_vote(table, idx, dist_all, level, penalty)
         total = dist_all + penalty * level
+        assert self.params_.k is not None  # PolicyParams checked it is a positive int
         n_show = max(self.params_.n_neighbors_shown, self.params_.k)
         shown = np.argsort(total, kind="stable")[:n_show]
         neighbors = [
@@ -1386,7 +1412,8 @@ class KNNPolicy:
                 self._model,
                 distance=self._distance,
                 embedder=self._embedder,
-                gesture_weight=self.params_.executed_gesture_weight,
+                # PolicyParams refused anything but a number or None here.
+                gesture_weight=cast(float | None, self.params_.executed_gesture_weight),
                 prompted=self._prompted,
                 rewards=self._rewards,
             )

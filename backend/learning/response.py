@@ -259,9 +259,9 @@ def behavior_phrase_banks(
         )
         texts = sorted(
             {
-                (model.actions[i].phrase, int(model.behavior_of_action[i]))
+                (phrase, int(model.behavior_of_action[i]))
                 for i in idx
-                if model.actions[i].phrase
+                if (phrase := model.actions[i].phrase)
             }
         )
         if texts:

@@ -24,6 +24,7 @@ from __future__ import annotations
 import itertools
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import TypedDict
 
 import numpy as np
 from scipy.ndimage import binary_closing, label
@@ -31,6 +32,7 @@ from scipy.signal import savgol_coeffs, savgol_filter
 
 from backend.demonstrations.bundle import N_CHANNELS as N_JOINT_CHANNELS
 from backend.demonstrations.bundle import Phrase
+from backend.learning.params import check_choice
 from backend.learning.recordings import Action, TrialRecording
 
 
@@ -56,6 +58,10 @@ class SegmentationParams:
     phrase_join: str = "typical"
     # Motion with no phrase shorter than this is a stray movement (fidget), not an action.
     min_silent_action_s: float = 1.0
+
+    def __post_init__(self) -> None:
+        check_choice("threshold_rule", self.threshold_rule, ("log_otsu", "otsu"))
+        check_choice("phrase_join", self.phrase_join, ("gap", "typical"))
 
 
 @dataclass(frozen=True)
@@ -113,16 +119,25 @@ def interpolate_lost(frames: np.ndarray) -> tuple[np.ndarray, bool]:
         if ok.any() and not ok.all():
             out[:, c] = np.interp(idx, idx[ok], frames[ok, c])
     dead = ~np.isfinite(out).all(axis=0)
-    for c in np.flatnonzero(dead):
-        sibling = c + 3 if (c // 3) % 2 == 0 else c - 3
-        same_axis = [k for k in range(c % 3, out.shape[1], 3) if not dead[k]]
+    for col in np.flatnonzero(dead):
+        sibling = col + 3 if (col // 3) % 2 == 0 else col - 3
+        same_axis = [k for k in range(col % 3, out.shape[1], 3) if not dead[k]]
         if 0 <= sibling < out.shape[1] and not dead[sibling]:
-            out[:, c] = out[:, sibling]
+            out[:, col] = out[:, sibling]
         elif same_axis:
-            out[:, c] = out[:, same_axis].mean(axis=1)
+            out[:, col] = out[:, same_axis].mean(axis=1)
         else:
-            out[:, c] = np.nanmean(out[:, ~dead])
+            out[:, col] = np.nanmean(out[:, ~dead])
     return out, True
+
+
+class _FilterKw(TypedDict):
+    """The smoothing keywords shared by :func:`gestural_activity`, :func:`_smooth` and
+    :func:`activity_noise_level`."""
+
+    rate_hz: float
+    window_s: float
+    polyorder: int
 
 
 def _window_frames(window_s: float, rate_hz: float, polyorder: int, n: int) -> int:
@@ -201,8 +216,6 @@ def adaptive_threshold(
         return np.inf
     if params.threshold_rule == "otsu":
         return otsu_threshold(a)
-    if params.threshold_rule != "log_otsu":
-        raise ValueError(f"unknown threshold_rule {params.threshold_rule!r}")
     floor = params.noise_factor * noise_level
     pos = a[a > 0]
     if len(pos) < 2:
@@ -327,7 +340,11 @@ def trace_trial(
     if calibration is None and has_joints:
         calibration = calibrate_sessions([trial], params=params).get(trial.session_id)
 
-    kw = {"rate_hz": rate, "window_s": params.smooth_window_s, "polyorder": params.smooth_polyorder}
+    kw: _FilterKw = {
+        "rate_hz": rate,
+        "window_s": params.smooth_window_s,
+        "polyorder": params.smooth_polyorder,
+    }
     activity = gestural_activity(joints, **kw) if has_joints else np.zeros(n)
     excursion = np.zeros(n)
     thr, noise, p_thr = np.inf, 0.0, None
@@ -507,7 +524,7 @@ def calibrate_sessions(
             joints, ok = interpolate_lost(t.robot_joints)
             if not ok or len(joints) < 5:
                 continue
-            kw = {
+            kw: _FilterKw = {
                 "rate_hz": t.robot_rate_hz,
                 "window_s": params.smooth_window_s,
                 "polyorder": params.smooth_polyorder,
