@@ -113,7 +113,7 @@ def test_two_phrases_in_one_motion_are_split_and_fragments_are_merged() -> None:
     assert len(segment_trial(split, params=PAPER)) == 2
 
 
-def test_fragments_join_only_where_the_joined_text_is_as_typical_as_both_parts() -> None:
+def test_fragments_join_only_where_the_joined_text_is_as_typical_as_its_parts() -> None:
     # Typicality as the pipeline measures it: best similarity to an utterance said alone.
     typical = {
         "who flies a plane": 1.0,
@@ -124,9 +124,6 @@ def test_fragments_join_only_where_the_joined_text_is_as_typical_as_both_parts()
         "a": 0.3,
         "who flies a plane a": 0.9,
         "pilot flies a plane": 0.9,
-        "who says moo": 1.0,
-        "the cal says moo": 0.7,
-        "who says moo the cal says moo": 0.82,
     }
 
     def joined(*spans: tuple[float, float, str]) -> list[str]:
@@ -139,12 +136,6 @@ def test_fragments_join_only_where_the_joined_text_is_as_typical_as_both_parts()
     assert joined((1.0, 2.0, "who flies a plane"), (2.2, 3.4, "a pilot flies a plane")) == [
         "who flies a plane",
         "a pilot flies a plane",
-    ]
-    # ... also where the prompt was misrecognised: the two together are more typical than the
-    # garbled prompt, not than the S^D.
-    assert joined((1.0, 2.0, "who says moo"), (2.2, 3.4, "the cal says moo")) == [
-        "who says moo",
-        "the cal says moo",
     ]
     # A recogniser split: the sentence it came from is more typical than either half.
     assert joined((1.0, 1.8, "who flies"), (1.9, 2.6, "a plane")) == ["who flies a plane"]

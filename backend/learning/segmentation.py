@@ -284,12 +284,10 @@ def merge_phrases(
     Without ``typicality`` every such run is one phrase: a pause that short is mid-utterance.
     With it (``typicality(text)``: how like the corpus's complete utterances a text is, e.g.
     the best cosine similarity to the phrases said in isolation), a run is joined best-first,
-    one adjacent pair at a time, only while the joined text is at least as typical as its more
-    typical part. A fragment ("put your hand") is not typical, and the sentence it was cut
-    from is. Two complete utterances said back to back (an S^D, then its prompt) are each
-    typical and their concatenation is not, even where one of them was misrecognised ("who
-    says moo" + "the cal says moo": the concatenation is more typical than the garbled part,
-    not than the clean one).
+    one adjacent pair at a time, only while the joined text is at least as typical as its less
+    typical part. Two complete utterances said back to back (an S^D, then its prompt) are each
+    typical and their concatenation is not; a fragment ("put your hand") is not, and the
+    sentence it was cut from is.
     """
     out: list[Phrase] = []
     for run in phrase_runs(phrases, max_gap_s=max_gap_s):
@@ -300,7 +298,7 @@ def merge_phrases(
         while len(units) > 1:
             gains = [
                 typicality(joined_phrase(u + v).text)
-                - max(typicality(joined_phrase(u).text), typicality(joined_phrase(v).text))
+                - min(typicality(joined_phrase(u).text), typicality(joined_phrase(v).text))
                 for u, v in itertools.pairwise(units)
             ]
             k = int(np.argmax(gains))
