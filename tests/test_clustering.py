@@ -489,6 +489,17 @@ def test_params_round_trip_and_override() -> None:
         with pytest.raises(ValueError, match=match):
             LearningParams.from_dict(bad)
     assert LearningParams(skill_cut="threshold", skill_threshold=0.4).skill_threshold == 0.4
+    # Numbers out of their range fail here too, by name (a negative weight would fail deep in
+    # the clustering, a negative polynomial order in the smoothing).
+    for bad, match in (
+        ({"gesture_weight": -1.0}, r"gesture_weight must be at least 0, got -1.0"),
+        ({"smooth_polyorder": -1}, r"smooth_polyorder must be at least 0"),
+        ({"min_skill_trials": 0}, r"min_skill_trials must be at least 1"),
+        ({"min_skill_share": 2.0}, r"min_skill_share must be in \[0, 1\], got 2.0"),
+        ({"skill_split_ratio": float("nan")}, r"skill_split_ratio must be in \[0, 1\]"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            LearningParams.from_dict(bad)
 
 
 def test_a_known_number_of_skills_is_the_cut(small_dataset, embedder) -> None:

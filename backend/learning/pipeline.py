@@ -205,6 +205,38 @@ PRESETS["paper"] = {
 }
 
 
+_RANGES: tuple[tuple[str, float, float], ...] = (
+    *(
+        (name, 0.0, math.inf)
+        for name in (
+            "smooth_window_s",
+            "smooth_polyorder",
+            "activity_threshold",
+            "noise_factor",
+            "gap_s",
+            "min_gesture_s",
+            "min_action_s",
+            "posture_threshold",
+            "phrase_merge_gap_s",
+            "min_silent_action_s",
+            "gesture_weight",
+            "verbal_weight",
+            "missing_phrase_distance",
+            "action_threshold",
+            "skill_threshold",
+            "behavior_threshold",
+            "opening_weight",
+            "behavior_cap_slack",
+            "skill_cut_tolerance",
+        )
+    ),
+    *((name, 1, math.inf) for name in ("min_skill_trials", "max_behaviors_per_skill")),
+    *((name, 0.0, 1.0) for name in ("min_skill_share", "skill_split_ratio")),
+    ("prompt_min_silhouette", -1.0, 1.0),  # a silhouette's range
+)
+"""Where each number may lie (a bad one would fail deep in learning or cluster nonsense)."""
+
+
 @dataclass
 class LearningParams:
     """Every knob of learning. Fields left ``None`` take the value of ``preset``.
@@ -291,6 +323,11 @@ class LearningParams:
         for key, value in PRESETS[self.preset].items():
             if getattr(self, key) is None:
                 setattr(self, key, value)
+        for name, lo, hi in _RANGES:
+            value = getattr(self, name)
+            if value is not None and not lo <= value <= hi:
+                where = f"at least {lo:g}" if hi == math.inf else f"in [{lo:g}, {hi:g}]"
+                raise ValueError(f"{name} must be {where}, got {value!r}")
         # Each part checks its own values: a bad one is refused here, not minutes into learning.
         self.segmentation()
         self.action_distance()
