@@ -75,7 +75,7 @@ import numpy as np
 
 from backend.learning.distance import ActionDistance, ActionSet, mirror_arms
 from backend.learning.executed import ExecutedActionMatcher
-from backend.learning.params import check_field_types
+from backend.learning.params import check_choice, check_field_types
 from backend.learning.recordings import (
     PRUNED,
     BehaviorModel,
@@ -363,6 +363,18 @@ class PolicyParams:
                 f"certain_history must be one of {', '.join(_CERTAIN_LEVEL)}, "
                 f"got {self.certain_history!r}"
             )
+        check_choice("modality_weights", self.modality_weights, ("fixed", "per_skill"))
+        if self.term_scale is not None:
+            check_choice("term_scale", self.term_scale, ("quantile", "mixed", "median"))
+        for name in ("gesture_weight", "verbal_weight", "missing_phrase_distance"):
+            if _negative(getattr(self, name)):
+                raise ValueError(f"{name} must be at least 0, got {getattr(self, name)!r}")
+        if not 0.0 <= self.min_certain_fraction <= 1.0:
+            raise ValueError(
+                f"min_certain_fraction must be in [0, 1], got {self.min_certain_fraction!r}"
+            )
+        if self.n_neighbors_shown < 0:
+            raise ValueError(f"n_neighbors_shown must be at least 0, got {self.n_neighbors_shown}")
         if self.response_window_s <= 0:
             raise ValueError(f"response_window_s must be positive, got {self.response_window_s!r}")
 
