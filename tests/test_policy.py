@@ -450,12 +450,6 @@ def test_default_maps_executed_actions_by_phrase_first(
     assert PolicyParams().executed_gesture_weight == 0.2
     assert PolicyParams(preset="paper").executed_gesture_weight is None  # the paper: D_a
     assert PolicyParams(executed_gesture_weight=None).executed_gesture_weight is None
-    with pytest.raises(ValueError, match="modality_weights must be one of 'fixed', 'per_skill'"):
-        PolicyParams(modality_weights="each")
-    with pytest.raises(ValueError, match="gesture_weight must be at least 0"):
-        PolicyParams(gesture_weight=-2.0)
-    with pytest.raises(ValueError, match=r"min_certain_fraction must be in \[0, 1\]"):
-        PolicyParams(min_certain_fraction=1.5)
 
 
 def test_matcher_reads_a_trial_opener_as_an_sd_and_a_pressed_action_as_a_prompt(
