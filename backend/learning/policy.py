@@ -517,7 +517,7 @@ class _StateMetric:
             self.metric = copy.copy(distance)  # fitted scales shared, arms as the child moved
             self.metric.mirror_one_arm = False
 
-    def _joints(self, child: ChildState, *, mirrored: bool = False) -> np.ndarray:
+    def _joints(self, child: ChildState) -> np.ndarray:
         j = fill_gaps(child.joints)
         if len(j) == 0:
             return np.zeros((0, N_CHANNELS))
@@ -525,11 +525,9 @@ class _StateMetric:
         if self.params.center_joints:
             j = j - np.median(j[: max(1, round(0.5 * child.rate_hz))], axis=0)
         j = j / scale
-        if mirrored:
-            j = mirror_arms(j)
         return np.ascontiguousarray(resample(j, child.rate_hz, self.rate_hz))
 
-    def prepare(self, states: Sequence[ChildState], *, mirrored: bool = False) -> ActionSet:
+    def prepare(self, states: Sequence[ChildState]) -> ActionSet:
         """Pack states for D_a, every set with the same embedding width (silent sets included)."""
         embs = [s.embedding() for s in states]
         for e in embs:
@@ -541,9 +539,7 @@ class _StateMetric:
                 raise PolicyInputError(
                     f"phrase embedding has {e.shape[0]} dimensions, the policy's have {self.dim}"
                 )
-        out = self.metric_for_packing().prepare(
-            [self._joints(s, mirrored=mirrored) for s in states], embs
-        )
+        out = self.metric_for_packing().prepare([self._joints(s) for s in states], embs)
         dim = self.dim or 1
         if out.embeddings.shape[1] != dim:
             out = replace(out, embeddings=np.zeros((len(states), dim)))
@@ -555,10 +551,20 @@ class _StateMetric:
             rate_hz=self.rate_hz or 20.0, mirror_one_arm=False
         )
 
+    @staticmethod
+    def mirrored(packed: ActionSet) -> ActionSet:
+        """``packed`` with every state's arms swapped (:func:`mirror_arms`). Eq. 4's activity
+        stays the plain one's: a speed norm over the same channels, swapped and sign-flipped
+        (and the per-channel resampling commutes with the swap), so it is not smoothed again."""
+        return replace(
+            packed,
+            segments=tuple(mirror_arms(seg) for seg in packed.segments),
+            data=np.ascontiguousarray(mirror_arms(packed.data)),
+        )
+
     def query(self, child: ChildState) -> tuple[ActionSet, ActionSet | None]:
         q = self.prepare([child])
-        m = self.prepare([child], mirrored=True) if self.params.mirror_invariant else None
-        return q, m
+        return q, self.mirrored(q) if self.params.mirror_invariant else None
 
     def parts(
         self, query: tuple[ActionSet, ActionSet | None], table: ActionSet
@@ -790,10 +796,7 @@ class KNNPolicy:
     # ------------------------------------------------------------------ calibration
 
     def _table_parts(self, table: _SkillTable) -> tuple[np.ndarray, np.ndarray]:
-        children = [e.child for e in table.entries]
-        mirrored = (
-            self._metric.prepare(children, mirrored=True) if self.params_.mirror_invariant else None
-        )
+        mirrored = self._metric.mirrored(table.states) if self.params_.mirror_invariant else None
         return self._metric.parts((table.states, mirrored), table.states)
 
     def _loo_decisions(
