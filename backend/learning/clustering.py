@@ -313,9 +313,7 @@ def choose_cut(
     if rule == "n_clusters":
         return labels_at(tree, n, n_clusters=int(n_clusters or 1))
     if rule == "threshold":
-        if threshold is None:
-            raise ValueError("the threshold cut rule needs a threshold")
-        return labels_at(tree, n, threshold=float(threshold))
+        return labels_at(tree, n, threshold=threshold)  # which refuses None
     if rule == "otsu":
         return labels_at(tree, n, threshold=otsu_threshold(tree[:, 2]) if len(tree) > 1 else np.inf)
     if rule == "silhouette":

@@ -179,6 +179,12 @@ def warm_up() -> None:
 # --------------------------------------------------------------------------- actions
 
 
+WEIGHTINGS = ("paper", "unit_free", "constant")
+"""Eq. 4's weightings (see :class:`ActionDistance`)."""
+TERM_SCALES = ("quantile", "mixed", "median")
+"""How the gesture and verbal terms are put in common units (see :class:`ActionDistance`)."""
+
+
 def mirror_arms(frames: np.ndarray) -> np.ndarray:
     """Swap the arms and flip x: the same gesture made with the other hand (the body frame's
     x points to the demonstrator's left from between the shoulders, or is relative to a
@@ -325,8 +331,8 @@ class ActionDistance:
         self.weighting = weighting
         self.term_scale = term_scale
         for name, value, allowed in (
-            ("weighting", weighting, ("paper", "unit_free", "constant")),
-            ("term_scale", term_scale, ("quantile", "mixed", "median")),
+            ("weighting", weighting, WEIGHTINGS),
+            ("term_scale", term_scale, TERM_SCALES),
             ("dtw_normalization", dtw_normalization, ("min", "sum")),
             ("combine", combine, ("sum", "max")),
         ):
@@ -529,15 +535,8 @@ class ActionDistance:
     ) -> tuple[ActionSet, ActionSet, bool]:
         """Both sides packed, and whether the pairs are ``a`` with itself."""
         self._check_fitted()
-        self._check_term_scale()
         sa = self._as_set(a)
         return sa, sa if b is None else self._as_set(b), b is None
-
-    def _check_term_scale(self) -> None:
-        if self.term_scale not in ("quantile", "mixed", "median"):
-            raise ValueError(
-                f"unknown term_scale {self.term_scale!r} (expected 'median', 'quantile' or 'mixed')"
-            )
 
     def weights(
         self,
@@ -581,13 +580,9 @@ class ActionDistance:
             with np.errstate(invalid="ignore", divide="ignore"):
                 alpha = np.where(denom > 0, g_sum / denom, 0.0)
                 beta = np.where(denom > 0, v_ind / denom, 0.0)
-        elif self.weighting == "constant":
+        else:  # "constant" (__init__ takes no other word)
             alpha = np.ones((na, nb))
             beta = v_ind
-        else:
-            raise ValueError(
-                f"unknown weighting {self.weighting!r} (expected 'paper', 'unit_free' or 'constant')"
-            )
         alpha = np.where(both_j, alpha, 0.0) * cg
         beta = beta * cv
         return alpha, beta

@@ -73,7 +73,7 @@ from typing import Any, cast
 
 import numpy as np
 
-from backend.learning.distance import ActionDistance, ActionSet, mirror_arms
+from backend.learning.distance import TERM_SCALES, ActionDistance, ActionSet, mirror_arms
 from backend.learning.executed import ExecutedActionMatcher
 from backend.learning.params import check_choice, check_field_types
 from backend.learning.recordings import (
@@ -365,7 +365,7 @@ class PolicyParams:
             )
         check_choice("modality_weights", self.modality_weights, ("fixed", "per_skill"))
         if self.term_scale is not None:
-            check_choice("term_scale", self.term_scale, ("quantile", "mixed", "median"))
+            check_choice("term_scale", self.term_scale, TERM_SCALES)
         for name in ("gesture_weight", "verbal_weight", "missing_phrase_distance"):
             if _negative(getattr(self, name)):
                 raise ValueError(f"{name} must be at least 0, got {getattr(self, name)!r}")
