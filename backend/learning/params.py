@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import math
 import numbers
 from collections.abc import Sequence
 from dataclasses import fields
@@ -57,6 +58,13 @@ def check_field_types(params: Any, *, what: str) -> None:
         if not ok:
             kinds = [_KIND_NAMES.get(t, t.__name__) for t in allowed if t is not type(None)]
             raise ValueError(f"{what} {name} must be {' or '.join(kinds)}, got {value!r}")
+
+
+def check_range(name: str, value: float | None, *, lo: float = 0.0, hi: float = math.inf) -> None:
+    """Refuse a number outside ``[lo, hi]`` (NaN included), naming the parameter; None passes."""
+    if value is not None and not lo <= value <= hi:
+        where = f"at least {lo:g}" if hi == math.inf else f"in [{lo:g}, {hi:g}]"
+        raise ValueError(f"{name} must be {where}, got {value!r}")
 
 
 def check_choice(name: str, value: object, allowed: Sequence[object]) -> None:

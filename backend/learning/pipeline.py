@@ -85,7 +85,7 @@ from backend.demonstrations.bundle import Phrase
 from backend.learning.clustering import TwoStageClustering
 from backend.learning.distance import ActionDistance, ActionSet, active_part
 from backend.learning.embedding import PhraseEmbedder
-from backend.learning.params import check_field_types
+from backend.learning.params import check_field_types, check_range
 from backend.learning.recordings import (
     PRUNED,
     Action,
@@ -324,10 +324,7 @@ class LearningParams:
             if getattr(self, key) is None:
                 setattr(self, key, value)
         for name, lo, hi in _RANGES:
-            value = getattr(self, name)
-            if value is not None and not lo <= value <= hi:
-                where = f"at least {lo:g}" if hi == math.inf else f"in [{lo:g}, {hi:g}]"
-                raise ValueError(f"{name} must be {where}, got {value!r}")
+            check_range(name, getattr(self, name), lo=lo, hi=hi)
         # Each part checks its own values: a bad one is refused here, not minutes into learning.
         self.segmentation()
         self.action_distance()

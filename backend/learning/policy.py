@@ -75,7 +75,7 @@ import numpy as np
 
 from backend.learning.distance import TERM_SCALES, ActionDistance, ActionSet, mirror_arms
 from backend.learning.executed import ExecutedActionMatcher
-from backend.learning.params import check_choice, check_field_types
+from backend.learning.params import check_choice, check_field_types, check_range
 from backend.learning.recordings import (
     PRUNED,
     BehaviorModel,
@@ -367,14 +367,9 @@ class PolicyParams:
         if self.term_scale is not None:
             check_choice("term_scale", self.term_scale, TERM_SCALES)
         for name in ("gesture_weight", "verbal_weight", "missing_phrase_distance"):
-            if _negative(getattr(self, name)):
-                raise ValueError(f"{name} must be at least 0, got {getattr(self, name)!r}")
-        if not 0.0 <= self.min_certain_fraction <= 1.0:
-            raise ValueError(
-                f"min_certain_fraction must be in [0, 1], got {self.min_certain_fraction!r}"
-            )
-        if self.n_neighbors_shown < 0:
-            raise ValueError(f"n_neighbors_shown must be at least 0, got {self.n_neighbors_shown}")
+            check_range(name, getattr(self, name))
+        check_range("min_certain_fraction", self.min_certain_fraction, hi=1.0)
+        check_range("n_neighbors_shown", self.n_neighbors_shown)
         if self.response_window_s <= 0:
             raise ValueError(f"response_window_s must be positive, got {self.response_window_s!r}")
 
