@@ -13,6 +13,7 @@ from backend.learning.segmentation import (
     calibrate_sessions,
     interpolate_lost,
     merge_phrases,
+    savgol,
     segment_trial,
     trace_trial,
 )
@@ -36,6 +37,24 @@ def _spans(
     trial: TrialRecording, params: SegmentationParams | None = None
 ) -> list[tuple[float, float]]:
     return [(a.start_s, a.end_s) for a in segment_trial(trial, params=params)]
+
+
+@pytest.mark.parametrize("n_frames", [3, 8, 40, 301])
+def test_cached_savitzky_golay_equals_scipys(n_frames: int) -> None:
+    from scipy.signal import savgol_filter
+
+    rng = np.random.default_rng(n_frames)
+    x = rng.normal(size=(n_frames, 14)) * 40.0 + rng.normal(size=14) * 300.0  # joint units
+    for window in (3, 5, 9):
+        for polyorder in range(1, min(window, 4)):
+            for deriv in range(min(polyorder, 2) + 1):
+                if window > n_frames:
+                    continue
+                want = savgol_filter(
+                    x, window, polyorder, deriv=deriv, delta=0.04, axis=0, mode="interp"
+                )
+                got = savgol(x, window=window, polyorder=polyorder, deriv=deriv, delta=0.04)
+                np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9 * np.abs(want).max())
 
 
 def test_gestures_and_phrases_become_actions_with_one_phrase_each() -> None:

@@ -21,14 +21,15 @@ The ``paper`` preset uses the Otsu cut of ``g`` itself.
 
 from __future__ import annotations
 
+import functools
 import itertools
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import TypedDict
 
 import numpy as np
-from scipy.ndimage import binary_closing, label
-from scipy.signal import savgol_coeffs, savgol_filter
+from scipy.ndimage import binary_closing, correlate1d, label
+from scipy.signal import savgol_coeffs
 
 from backend.demonstrations.bundle import N_CHANNELS as N_JOINT_CHANNELS
 from backend.demonstrations.bundle import Phrase
@@ -146,6 +147,48 @@ def _window_frames(window_s: float, rate_hz: float, polyorder: int, n: int) -> i
     return w if w <= n else (n if n % 2 else n - 1)
 
 
+@functools.lru_cache(maxsize=256)
+def _savgol_operator(
+    window: int, polyorder: int, deriv: int, delta: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Savitzky-Golay filtering as three fixed linear maps: (interior taps, left edge, right edge).
+
+    The same filter as ``scipy.signal.savgol_filter(..., mode="interp")``: the interior is the
+    least-squares polynomial's value (or derivative) at each window's centre; the first and last
+    ``window // 2`` frames take the polynomial fitted to the first/last ``window`` frames. Both
+    are linear in the samples, so they are built once per (window, order, derivative, step) and
+    cached: scipy rebuilds them on every call, which was most of a live suggestion's filtering.
+    """
+    taps = savgol_coeffs(window, polyorder, deriv=deriv, delta=delta, use="dot")
+    half = window // 2
+    t = np.arange(window, dtype=np.float64) - half  # centred, for a well-conditioned fit
+    fit = np.linalg.pinv(np.vander(t, polyorder + 1, increasing=True))  # samples -> coefficients
+    powers = np.arange(polyorder + 1)
+    # d^deriv/dt^deriv of t^k is k!/(k-deriv)! t^(k-deriv)
+    scale = np.array(
+        [np.prod(np.arange(k - deriv + 1, k + 1)) if k >= deriv else 0.0 for k in powers]
+    )
+
+    def at(pos: np.ndarray) -> np.ndarray:
+        rows = scale * pos[:, None] ** np.maximum(powers - deriv, 0)
+        return rows @ fit / delta**deriv
+
+    return taps, at(t[:half]), at(t[window - half :])
+
+
+def savgol(
+    x: np.ndarray, *, window: int, polyorder: int, deriv: int = 0, delta: float = 1.0
+) -> np.ndarray:
+    """Savitzky-Golay filter along axis 0 (``mode="interp"``); needs ``polyorder < window <= len(x)``."""
+    taps, left, right = _savgol_operator(window, polyorder, deriv, float(delta))
+    out = correlate1d(np.asarray(x, dtype=np.float64), taps, axis=0, mode="constant")
+    half = window // 2
+    if half:
+        out[:half] = np.tensordot(left, x[:window], axes=1)
+        out[-half:] = np.tensordot(right, x[-window:], axes=1)
+    return out
+
+
 def gestural_activity(
     joints: np.ndarray, *, rate_hz: float, window_s: float = 0.35, polyorder: int = 2
 ) -> np.ndarray:
@@ -157,9 +200,7 @@ def gestural_activity(
     if w <= polyorder:
         deriv = np.gradient(joints, axis=0) * rate_hz
     else:
-        deriv = savgol_filter(
-            joints, w, polyorder, deriv=1, delta=1.0 / rate_hz, axis=0, mode="interp"
-        )
+        deriv = savgol(joints, window=w, polyorder=polyorder, deriv=1, delta=1.0 / rate_hz)
     return np.linalg.norm(deriv, axis=1)
 
 
@@ -181,7 +222,7 @@ def activity_noise_level(
     deriv = savgol_coeffs(w, polyorder, deriv=1, delta=1.0 / rate_hz)
     resid_filter = -smooth.copy()
     resid_filter[w // 2] += 1.0
-    resid = joints - savgol_filter(joints, w, polyorder, axis=0, mode="interp")
+    resid = joints - savgol(joints, window=w, polyorder=polyorder)
     mad = np.median(np.abs(resid - np.median(resid, axis=0)), axis=0) * 1.4826
     return float(np.linalg.norm(deriv) / np.linalg.norm(resid_filter) * np.sqrt(np.sum(mad**2)))
 
@@ -499,7 +540,7 @@ def _smooth(joints: np.ndarray, *, rate_hz: float, window_s: float, polyorder: i
     w = _window_frames(window_s, rate_hz, polyorder, len(joints))
     if w <= polyorder:
         return joints
-    return savgol_filter(joints, w, polyorder, axis=0, mode="interp")
+    return savgol(joints, window=w, polyorder=polyorder)
 
 
 def calibrate_sessions(
