@@ -187,3 +187,36 @@ def test_bundles_without_annotations_are_refused(train_demos, test_demos, oracle
 def test_a_model_from_other_sessions_is_refused(train_demos, test_demos, oracle) -> None:
     with pytest.raises(EvaluationInputError, match="sessions not among the training bundles"):
         evaluate(train=train_demos[:1], test=test_demos, model=oracle)
+
+
+def test_each_executed_action_is_read_with_the_suggestion_made_for_it(
+    train_demos, test_demos, oracle, embedder, monkeypatch
+) -> None:
+    # The history's reading of action t-1 may lean on what the policy suggested at step t-1
+    # (PolicyParams.executed_expected_margin), never on anything later.
+    from backend.learning.executed import ExecutedActionMatcher
+    from backend.learning.states import END
+
+    seen: list[int | None] = []
+    read = ExecutedActionMatcher.behavior_of
+
+    def spy(self: ExecutedActionMatcher, *args: object, **kw: object) -> int:
+        seen.append(kw.get("expected"))  # type: ignore[arg-type]
+        return read(self, *args, **kw)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(ExecutedActionMatcher, "behavior_of", spy)
+    records: list[dict] = []
+    evaluate(
+        train=train_demos,
+        test=test_demos,
+        model=oracle,
+        embedder=embedder,
+        decisions=records.append,
+    )
+    assert len(seen) == len(records) > 20
+    for rec, prev, expected in zip(records, [None, *records[:-1]], seen, strict=True):
+        if rec["step"] == 1:
+            assert expected is None  # the trial's opener: nothing was suggested for it
+        else:
+            b = prev["suggested_behavior"]
+            assert expected == (END if b == "End" else b)

@@ -16,9 +16,9 @@ from backend.learning.executed import (
     behavior_of_executed_action,
     typical_actions,
 )
-from backend.learning.metrics import majority_labels, true_action_labels
+from backend.learning.metrics import majority_labels, true_action_labels, true_actions
 from backend.learning.policy import KNNPolicy, PolicyParams
-from backend.learning.recordings import Action, BehaviorModel
+from backend.learning.recordings import Action, BehaviorModel, trial_recordings
 from backend.learning.states import END, ChildState, PolicyInputError, PolicyState, TableEntry
 from tests.learning_fixtures import make_trial
 from tests.policy_fixtures import *  # noqa: F403
@@ -505,6 +505,69 @@ def test_matcher_reads_a_trial_opener_as_an_sd_and_a_pressed_action_as_a_prompt(
     )
     assert query(one, rewarded) == f"reward_{first}"
     assert query(one, rewarded, reward=other) == f"reward_{other}"
+
+
+def test_a_near_tie_is_read_as_the_suggested_behavior(
+    oracle: BehaviorModel, oracle_distance, embedder, test_demos
+) -> None:
+    # Held-out executed actions whose two nearest behaviors are within 1.5x of each other:
+    # with the second one expected (the policy suggested it) and a margin above their ratio
+    # it is read as the second; with a margin below it, or nothing expected, as the nearest.
+    from backend.learning.evaluation import _trial_of
+
+    names = oracle.params["oracle"]["behaviors"]
+    skill_id = {s: i for i, s in enumerate(oracle.params["oracle"]["skills"])}
+
+    def matcher(margin: float) -> ExecutedActionMatcher:
+        m = ExecutedActionMatcher(
+            oracle,
+            distance=oracle_distance,
+            embedder=embedder,
+            gesture_weight=0.2,
+            expected_margin=margin,
+        )
+        m.add_sessions(trials)
+        return m
+
+    ties = 0
+    for demo in test_demos:
+        trials = trial_recordings(demo)
+        plain = matcher(1.0)
+        for ta in true_actions(demo):
+            if ta.skill not in skill_id:
+                continue
+            skill = skill_id[ta.skill]
+            a = action_from_span(
+                _trial_of(trials, ta.start_s, ta.end_s), start_s=ta.start_s, end_s=ta.end_s
+            )
+            e = embedder.embed([a.phrase])[0] if a.phrase else None
+            idx, d = plain.member_distances(skill, a.joints, e, session_id=a.session_id)
+            nearest_of: dict[int, float] = {}
+            for i, di in zip(idx, d, strict=True):
+                b = int(oracle.behavior_of_action[i])
+                nearest_of[b] = min(nearest_of.get(b, np.inf), float(di))
+            ranked = sorted(nearest_of, key=nearest_of.__getitem__)
+            if len(ranked) < 2:
+                continue
+            first, second = nearest_of[ranked[0]], nearest_of[ranked[1]]
+            if not 0 < first < second <= 1.5 * first:
+                continue
+            ties += 1
+            ratio = second / first
+            by = {
+                (m, x): names[matcher(m).behavior_of(skill, a, e, expected=x)]
+                for m, x in ((ratio * 1.01, ranked[1]), (ratio * 0.99, ranked[1]), (2.0, None))
+            }
+            assert by[(ratio * 1.01, ranked[1])] == names[ranked[1]]
+            assert by[(ratio * 0.99, ranked[1])] == names[ranked[0]]
+            assert by[(2.0, None)] == names[ranked[0]]
+            # The paper's reading (margin 1): the distance alone, whatever is expected.
+            assert names[plain.behavior_of(skill, a, e, expected=ranked[1])] == names[ranked[0]]
+    assert ties >= 3, ties
+    assert PolicyParams().executed_expected_margin == 1.5
+    assert PolicyParams(preset="paper").executed_expected_margin == 1.0
+    with pytest.raises(ValueError, match="executed_expected_margin must be at least 1"):
+        PolicyParams(executed_expected_margin=0.9)
 
 
 def test_the_prompt_button_marks_the_action_it_was_pressed_for() -> None:

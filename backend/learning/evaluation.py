@@ -373,6 +373,7 @@ def _replay(
         history: list[int] = []
         pressed = prompted_actions(trial, true)  # the wizard's buttons, per action
         rewarded = rewards_of_actions(trial, true)
+        expected: int | None = None  # what the policy suggested for the action now read
         for t in range(1, len(true) + 1):
             prev = true[t - 1]
             nxt_start = true[t].start_s if t < len(true) else trial.end_s
@@ -407,8 +408,10 @@ def _replay(
                         opens_trial=t == 1,
                         prompted=pressed[t - 1],
                         reward=rewarded[t - 1],
+                        expected=expected,
                     )
                 )
+                expected = None
                 child = child_state_from_trial(trial, start_s=start, end_s=end, embeddings=emb)
                 record["child"] = child.to_dict()
                 try:
@@ -425,6 +428,7 @@ def _replay(
                         "error": str(exc),
                     }
                 else:
+                    expected = s.behavior
                     right = _label(s.behavior, majority) == truth
                     tally.add(kind, s.certain, right)
                     record |= {

@@ -120,11 +120,15 @@ class ExecutedActionMatcher:
         gesture_weight: float | None = None,
         prompted: np.ndarray | None = None,
         rewards: Sequence[str | None] | None = None,
+        expected_margin: float = 1.0,
     ) -> None:
+        if not expected_margin >= 1.0:
+            raise ValueError(f"expected_margin must be at least 1, got {expected_margin!r}")
         self.model = model
         self.distance = distance
         self.embedder = embedder
         self.gesture_weight = gesture_weight
+        self.expected_margin = expected_margin
         # Per learned action: the wizard's prompt button was pressed for it.
         self.prompted = (
             np.zeros(len(model.actions), dtype=bool)
@@ -200,33 +204,17 @@ class ExecutedActionMatcher:
         gest, verbal, _, _ = self.distance.terms(query, table)
         return verbal[0] / v_med + self.gesture_weight * gest[0] / g_med
 
-    def nearest(
+    def member_distances(
         self,
         skill: int,
         joints: np.ndarray,
         phrase_embedding: np.ndarray | None,
         *,
         session_id: str | None = None,
-        opens_trial: bool = False,
-        prompted: bool = False,
-        reward: str | None = None,
-    ) -> tuple[int, float]:
-        """(index into ``model.actions``, distance) of the nearest learned action of ``skill``:
-        D_a with the paper's matcher (``gesture_weight`` None), else the phrase-first distance.
-
-        ``joints`` ``(n, 12)`` in metres as recorded (lost frames may be NaN); ``session_id``
-        names the session whose body frame applies (needed when the model uses one).
-        ``opens_trial``: the action opened its trial, so it is the skill's S^D (DTT: a trial
-        opens with it, and the console delivers it when the skill is chosen): only learned
-        actions that opened their trials are candidates. Without it, a wizard who words the
-        S^D like the demonstrations' prompts ("same as me" / "watch me like this") would
-        have it read as a prompt from the trial's first step on. ``prompted``: the wizard's
-        prompt button was pressed for it: only learned actions it was pressed for are
-        candidates (when the skill has any), for the same reason ("watch and copy" is worded
-        like the S^D "copy me"). ``reward``: the reward the wizard's reward button named for it:
-        only learned actions that gave the same reward are candidates (when the skill has any;
-        "here is your song" and "here is your video" are one word apart).
-        """
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """(indices into ``model.actions``, distances) of every learned action of ``skill``
+        from an executed action, by the matcher's distance, before :meth:`nearest`'s
+        constraints (arguments as there)."""
         idx, table = self._skill_set(skill)
         j = np.asarray(joints, dtype=np.float64)
         if j.ndim != 2 or (len(j) and j.shape[1] != N_CHANNELS):
@@ -250,6 +238,40 @@ class ExecutedActionMatcher:
             d = self._distances(
                 skill, with_embedding_width(self.distance.prepare([j], [e]), dim), table
             )
+        return idx, d
+
+    def nearest(
+        self,
+        skill: int,
+        joints: np.ndarray,
+        phrase_embedding: np.ndarray | None,
+        *,
+        session_id: str | None = None,
+        opens_trial: bool = False,
+        prompted: bool = False,
+        reward: str | None = None,
+        expected: int | None = None,
+    ) -> tuple[int, float]:
+        """(index into ``model.actions``, distance) of the nearest learned action of ``skill``:
+        D_a with the paper's matcher (``gesture_weight`` None), else the phrase-first distance.
+
+        ``joints`` ``(n, 12)`` in metres as recorded (lost frames may be NaN); ``session_id``
+        names the session whose body frame applies (needed when the model uses one).
+        ``opens_trial``: the action opened its trial, so it is the skill's S^D (DTT: a trial
+        opens with it, and the console delivers it when the skill is chosen): only learned
+        actions that opened their trials are candidates. Without it, a wizard who words the
+        S^D like the demonstrations' prompts ("same as me" / "watch me like this") would
+        have it read as a prompt from the trial's first step on. ``prompted``: the wizard's
+        prompt button was pressed for it: only learned actions it was pressed for are
+        candidates (when the skill has any), for the same reason ("watch and copy" is worded
+        like the S^D "copy me"). ``reward``: the reward the wizard's reward button named for it:
+        only learned actions that gave the same reward are candidates (when the skill has any;
+        "here is your song" and "here is your video" are one word apart). ``expected``: the
+        behavior the policy suggested for this step: its nearest learned action is taken when
+        it is within ``expected_margin`` times the nearest one's distance (a near-tie in the
+        words is read as what the child's response called for).
+        """
+        idx, d = self.member_distances(skill, joints, phrase_embedding, session_id=session_id)
         pressed = self.prompted[idx]
         for wanted in (
             self.opens[idx] if opens_trial else None,
@@ -262,6 +284,12 @@ class ExecutedActionMatcher:
             if wanted is not None and (wanted & np.isfinite(d)).any():
                 d = np.where(wanted, d, np.inf)
         k = int(np.argmin(d))
+        if expected is not None and self.expected_margin > 1.0:
+            own = np.flatnonzero((self.model.behavior_of_action[idx] == expected) & np.isfinite(d))
+            if len(own):
+                j = int(own[np.argmin(d[own])])
+                if d[j] <= self.expected_margin * d[k]:
+                    k = j
         return int(idx[k]), float(d[k])
 
     def behavior_of(
@@ -273,9 +301,10 @@ class ExecutedActionMatcher:
         opens_trial: bool = False,
         prompted: bool = False,
         reward: str | None = None,
+        expected: int | None = None,
     ) -> int:
         """The behavior of the learned action nearest to an executed :class:`Action`
-        (``opens_trial``, ``prompted``, ``reward``: see :meth:`nearest`)."""
+        (``opens_trial``, ``prompted``, ``reward``, ``expected``: see :meth:`nearest`)."""
         i, _ = self.nearest(
             skill,
             action.joints,
@@ -284,6 +313,7 @@ class ExecutedActionMatcher:
             opens_trial=opens_trial,
             prompted=prompted,
             reward=reward,
+            expected=expected,
         )
         return int(self.model.behavior_of_action[i])
 

@@ -114,6 +114,9 @@ from backend.learning.states import (
 # --------------------------------------------------------------------------- parameters
 
 
+# executed_expected_margin of the default preset (see PolicyParams).
+EXPECTED_MARGIN = 1.5
+
 _PRESETS: dict[str, dict[str, Any]] = {
     "paper": {
         "k": 1,
@@ -136,6 +139,7 @@ _PRESETS: dict[str, dict[str, Any]] = {
         "response_features": False,
         "gesture_features": False,
         "executed_gesture_weight": None,
+        "executed_expected_margin": 1.0,
         "role_model": False,
         "certain_history": "full",
     },
@@ -160,6 +164,7 @@ _PRESETS: dict[str, dict[str, Any]] = {
         "response_features": True,
         "gesture_features": False,
         "executed_gesture_weight": 0.2,
+        "executed_expected_margin": EXPECTED_MARGIN,
         "role_model": True,
         "certain_history": "any",
     },
@@ -280,6 +285,12 @@ class PolicyParams:
         paper) by D_a to the nearest learned action; a number: by the phrase distance plus
         this weight times the gesture distance (both in units of their median within the
         skill), so the words decide and the gesture breaks near-ties.
+    executed_expected_margin:
+        Reading an executed action in a trial's history, the behavior the policy suggested for
+        that step is taken when its nearest learned action is within this factor of the
+        nearest of all (1: the distance alone decides, as in the paper). A wizard who words
+        praise in a way no demonstration did ("high five", "look at you go") is still read
+        from what the child had just done, as the suggestion was.
     role_model:
         Decide the response step (after the S^D or a prompt) by protocol role, pooled across
         skills: the child's response measured against what its own skill asks (see
@@ -315,6 +326,7 @@ class PolicyParams:
     history_penalty: float | str | None = field(default="preset")
     term_scale: str | None = field(default="preset")
     executed_gesture_weight: float | str | None = field(default="preset")
+    executed_expected_margin: float | None = None
     response_window_s: float = 6.0
     min_certain_fraction: float = 1.0 / 3.0
     n_neighbors_shown: int = 3
@@ -369,6 +381,7 @@ class PolicyParams:
         for name in ("gesture_weight", "verbal_weight", "missing_phrase_distance"):
             check_range(name, getattr(self, name))
         check_range("min_certain_fraction", self.min_certain_fraction, hi=1.0)
+        check_range("executed_expected_margin", self.executed_expected_margin, lo=1.0)
         check_range("n_neighbors_shown", self.n_neighbors_shown)
         if self.response_window_s <= 0:
             raise ValueError(f"response_window_s must be positive, got {self.response_window_s!r}")
@@ -1424,6 +1437,7 @@ class KNNPolicy:
                 embedder=self._embedder,
                 # PolicyParams refused anything but a number or None here.
                 gesture_weight=cast(float | None, self.params_.executed_gesture_weight),
+                expected_margin=float(self.params_.executed_expected_margin or 1.0),
                 prompted=self._prompted,
                 rewards=self._rewards,
             )

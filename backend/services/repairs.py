@@ -1006,6 +1006,7 @@ def _replay_clusters(
         acts = [truth.actions[i] for i in idx]
         pressed = prompted_actions(trial, acts)
         rewarded = rewards_of_actions(trial, acts)
+        expected: int | None = None  # what the policy suggested for the action now read
         for t in range(1, len(idx) + 1):
             prev = truth.actions[idx[t - 1]]
             nxt = truth.actions[idx[t]].start_s if t < len(idx) else trial.end_s
@@ -1021,8 +1022,10 @@ def _replay_clusters(
                         opens_trial=t == 1,
                         prompted=pressed[t - 1],
                         reward=rewarded[t - 1],
+                        expected=expected,
                     )
                 history.append(b)
+                expected = None
                 start, end = state_window_s(
                     previous_start_s=prev.start_s,
                     previous_end_s=prev.end_s,
@@ -1037,6 +1040,7 @@ def _replay_clusters(
                 except PolicyInputError:
                     pass
                 else:
+                    expected = s.behavior
                     got = (
                         s.behavior
                         if s.behavior == END or to_truth is None
