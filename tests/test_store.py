@@ -127,3 +127,41 @@ def test_delete_removes_everything_of_the_session(
     )
     with pytest.raises(service.SessionNotFoundError), session_scope(settings) as db:
         service.delete_session(db, "S-0001", actor="tester")
+
+
+def test_the_service_checkpoints_the_sqlite_log_off_the_request_path(
+    settings: Settings, bundle_doc: dict[str, Any]
+) -> None:
+    # SQLite would checkpoint inside whichever commit takes its log past 1000 pages (a live
+    # suggestion request paid 12-20 ms for it): the service does it from a thread of its own.
+    import time
+
+    from fastapi.testclient import TestClient
+
+    from backend.api.main import create_app
+    from backend.db.session import WalCheckpointer
+
+    sqlite = settings.resolved_database_url.startswith("sqlite")
+    with TestClient(create_app(settings)) as client:
+        ck = client.app.state.wal_checkpointer  # type: ignore[attr-defined]
+        assert ck.running == sqlite  # PostgreSQL checkpoints its own log
+    assert not ck.running  # stopped with the service
+    if not sqlite:
+        return
+    ck = WalCheckpointer(settings, interval_s=0.05).start()
+    try:
+        with session_scope(settings) as db:
+            service.import_demonstration(db, parse_bundle(bundle_doc), actor="tests")
+        before = ck.checkpoints
+        deadline = time.monotonic() + 30
+        # Until a checkpoint after the import has copied every page of the log to the store.
+        while not (
+            ck.checkpoints > before and ck.last and ck.last[1] > 0 and ck.last[1] == ck.last[2]
+        ):
+            assert time.monotonic() < deadline, ck.last
+            time.sleep(0.05)
+    finally:
+        ck.stop()
+    assert not ck.running and ck.checkpoints >= 1
+    with session_scope(settings) as db:  # what was stored is all there
+        assert service.list_sessions(db)

@@ -35,7 +35,7 @@ from backend.api.routes import (
     suggestions,
 )
 from backend.config import Settings, get_settings
-from backend.db.session import session_scope
+from backend.db.session import WalCheckpointer, session_scope
 from backend.services.jobs import JobRunner, fail_interrupted_jobs
 from backend.services.live import LiveHub
 from backend.services.policy import PolicyRegistry
@@ -53,6 +53,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         with session_scope(settings) as db:
             fail_interrupted_jobs(db)  # jobs of a process that died are reported failed
+        # SQLite: the log is checkpointed off the request path (PostgreSQL: does nothing).
+        app.state.wal_checkpointer = WalCheckpointer(settings).start()
         app.state.jobs = JobRunner(settings)
         app.state.policies = PolicyRegistry(settings)
         if settings.warm_policies:
@@ -71,6 +73,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         if bridge is not None:
             stop_bridge_process(bridge)
         app.state.jobs.shutdown()
+        app.state.wal_checkpointer.stop()
 
     app = FastAPI(
         lifespan=lifespan,

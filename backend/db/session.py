@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import logging
+import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 from functools import lru_cache
@@ -16,6 +18,8 @@ from sqlalchemy.orm import Session, sessionmaker
 from sqlalchemy.pool import ConnectionPoolEntry
 
 from backend.config import Settings, get_settings
+
+log = logging.getLogger(__name__)
 
 
 class JSONText(str):
@@ -94,3 +98,57 @@ def session_scope(settings: Settings | None = None) -> Iterator[Session]:
         raise
     finally:
         db.close()
+
+
+class WalCheckpointer:
+    """Checkpoints an SQLite store's write-ahead log from a thread of its own.
+
+    SQLite checkpoints inside whichever commit takes the log past 1000 pages (~4 MB): in the
+    web service, the suggestion request that stored about every hundredth suggestion paid
+    12-20 ms for it (once 160 ms), the live path's tail. A passive checkpoint every
+    ``interval_s`` keeps the log short, so the automatic one (still on, as a safety net)
+    does not come due; passive, it waits for no reader and no writer. PostgreSQL needs
+    none: :meth:`start` does nothing there.
+    """
+
+    def __init__(self, settings: Settings, *, interval_s: float = 1.0) -> None:
+        self._url = settings.resolved_database_url
+        self.interval_s = interval_s
+        self.checkpoints = 0  # passive checkpoints run so far
+        self.last: tuple[int, int, int] | None = None  # (busy, log pages, checkpointed pages)
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    @property
+    def running(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    def start(self) -> WalCheckpointer:
+        if self._url.startswith("sqlite") and not self.running:
+            self._stop.clear()
+            self._thread = threading.Thread(
+                target=self._run, name="tlfd-wal-checkpoint", daemon=True
+            )
+            self._thread.start()
+        return self
+
+    def checkpoint(self) -> tuple[int, int, int]:
+        """One passive checkpoint now: (busy, pages in the log, pages checkpointed)."""
+        with engine_for(self._url).connect() as conn:
+            busy, pages, done = conn.exec_driver_sql("PRAGMA wal_checkpoint(PASSIVE)").one()
+        self.last = (int(busy), int(pages), int(done))
+        self.checkpoints += 1  # after ``last``: a reader seeing the count sees its result
+        return self.last
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.interval_s):
+            try:
+                self.checkpoint()
+            except Exception as exc:  # the store may be briefly locked or gone; try again
+                log.warning("WAL checkpoint failed: %s", exc)
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=10)
+            self._thread = None

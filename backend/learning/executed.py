@@ -2,7 +2,8 @@
 
 Reading: which learned behavior an executed robot action was, so a trial's behavior history
 can be built from what the robot did (:class:`ExecutedActionMatcher`: the nearest learned
-action of the skill, words first, with the wizard's buttons as constraints). Performing:
+action of the skill, words first, with the wizard's buttons as constraints and, in a near-tie,
+the behavior the policy suggested for that step). Performing:
 which learned action to execute for a behavior (:func:`typical_actions`, the medoid first, and
 :class:`ActionRotation` among the typical ones so praise does not repeat word for word).
 """
@@ -103,7 +104,9 @@ class ExecutedActionMatcher:
     """Which learned behavior an executed robot action was: that of its nearest learned action.
 
     The nearest member of the skill (not the nearest behavior by mean distance): a behavior
-    such as praise holds many wordings, and an executed action is one of them. Pruned actions
+    such as praise holds many wordings, and an executed action is one of them. Where words no
+    demonstration used leave two behaviors about as near (``expected_margin``), the one the
+    policy suggested for that step is read (see :meth:`nearest`). Pruned actions
     are left out, hidden ones kept (hiding only stops the robot from performing them).
 
     When the learner compared joints in a body frame (rest posture, forearm units), executed
