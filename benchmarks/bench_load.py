@@ -30,6 +30,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import gc
 import json
 import math
 import os
@@ -358,6 +359,11 @@ def main(argv: list[str] | None = None) -> int:
             f"{args.clients} clients x {args.seconds:.0f} s, {args.rate:g} suggestions a second "
             "each ..."
         )
+        # This process learned the model and holds its libraries (torch, the embedder): GC
+        # passes over that heap paused the clients for up to ~10 ms, counted as the service's
+        # latency. Frozen, a collection only looks at what the load run itself allocates.
+        gc.collect()
+        gc.freeze()
         load_before = os.getloadavg()[0]
         cpu_before = server.cpu_s()
         latencies, errors, wall = asyncio.run(
