@@ -173,7 +173,10 @@ def _savgol_operator(
         rows = scale * pos[:, None] ** np.maximum(powers - deriv, 0)
         return rows @ fit / delta**deriv
 
-    return taps, at(t[:half]), at(t[window - half :])
+    maps = (taps, at(t[:half]), at(t[window - half :]))
+    for m in maps:
+        m.flags.writeable = False  # shared by every caller through the cache
+    return maps
 
 
 def savgol(
