@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import json
+from typing import Any
 
 import numpy as np
 import pytest
@@ -200,9 +201,9 @@ def test_each_executed_action_is_read_with_the_suggestion_made_for_it(
     seen: list[int | None] = []
     read = ExecutedActionMatcher.behavior_of
 
-    def spy(self: ExecutedActionMatcher, *args: object, **kw: object) -> int:
-        seen.append(kw.get("expected"))  # type: ignore[arg-type]
-        return read(self, *args, **kw)  # type: ignore[arg-type]
+    def spy(self: ExecutedActionMatcher, *args: Any, **kw: Any) -> int:
+        seen.append(kw.get("expected"))
+        return read(self, *args, **kw)
 
     monkeypatch.setattr(ExecutedActionMatcher, "behavior_of", spy)
     records: list[dict] = []

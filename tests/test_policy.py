@@ -515,7 +515,6 @@ def test_a_near_tie_is_read_as_the_suggested_behavior(
     # it is read as the second; with a margin below it, or nothing expected, as the nearest.
     from backend.learning.evaluation import _trial_of
 
-    names = oracle.params["oracle"]["behaviors"]
     skill_id = {s: i for i, s in enumerate(oracle.params["oracle"]["skills"])}
 
     def matcher(margin: float) -> ExecutedActionMatcher:
@@ -554,15 +553,12 @@ def test_a_near_tie_is_read_as_the_suggested_behavior(
                 continue
             ties += 1
             ratio = second / first
-            by = {
-                (m, x): names[matcher(m).behavior_of(skill, a, e, expected=x)]
-                for m, x in ((ratio * 1.01, ranked[1]), (ratio * 0.99, ranked[1]), (2.0, None))
-            }
-            assert by[(ratio * 1.01, ranked[1])] == names[ranked[1]]
-            assert by[(ratio * 0.99, ranked[1])] == names[ranked[0]]
-            assert by[(2.0, None)] == names[ranked[0]]
+            wide, narrow = matcher(ratio * 1.01), matcher(ratio * 0.99)
+            assert wide.behavior_of(skill, a, e, expected=ranked[1]) == ranked[1]
+            assert narrow.behavior_of(skill, a, e, expected=ranked[1]) == ranked[0]
+            assert wide.behavior_of(skill, a, e, expected=None) == ranked[0]
             # The paper's reading (margin 1): the distance alone, whatever is expected.
-            assert names[plain.behavior_of(skill, a, e, expected=ranked[1])] == names[ranked[0]]
+            assert plain.behavior_of(skill, a, e, expected=ranked[1]) == ranked[0]
     assert ties >= 3, ties
     assert PolicyParams().executed_expected_margin == 1.5
     assert PolicyParams(preset="paper").executed_expected_margin == 1.0

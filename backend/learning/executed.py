@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from backend.learning.distance import ActionDistance, ActionSet
+from backend.learning.params import check_range
 from backend.learning.recordings import PRUNED, Action, BehaviorModel, TrialRecording
 from backend.learning.segmentation import interpolate_lost
 from backend.learning.states import (
@@ -125,8 +126,7 @@ class ExecutedActionMatcher:
         rewards: Sequence[str | None] | None = None,
         expected_margin: float = 1.0,
     ) -> None:
-        if not expected_margin >= 1.0:
-            raise ValueError(f"expected_margin must be at least 1, got {expected_margin!r}")
+        check_range("expected_margin", expected_margin, lo=1.0)
         self.model = model
         self.distance = distance
         self.embedder = embedder

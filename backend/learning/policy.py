@@ -1437,7 +1437,7 @@ class KNNPolicy:
                 embedder=self._embedder,
                 # PolicyParams refused anything but a number or None here.
                 gesture_weight=cast(float | None, self.params_.executed_gesture_weight),
-                expected_margin=float(self.params_.executed_expected_margin or 1.0),
+                expected_margin=cast(float, self.params_.executed_expected_margin),
                 prompted=self._prompted,
                 rewards=self._rewards,
             )
