@@ -170,7 +170,19 @@ def test_repair_page_end_to_end(server: dict[str, Any], browser: Any, tmp_path: 
     page.wait_for_selector("#repair-detail .uplot canvas")
     page.click('[data-focus="detail-replay"]')
     _msg(page, "Robot view not running")
-    page.evaluate("document.getElementById('repair-tree').scrollTop = 0")
+    # the cluster map of the skill the moved action is in, drawn beside its behaviors
+    home_skill = next(
+        s["id"]
+        for s in _draft(api, mid)["skills"]
+        if any(a_drag in b["actions"] for b in s["behaviors"])
+    )
+    page.click(f'[data-focus="map-{home_skill}"]')
+    page.wait_for_selector(f'.skill-map[data-map-skill="{home_skill}"] .map-dot.is-selected')
+    page.evaluate(
+        "s => { const t = document.getElementById('repair-tree'); t.scrollTop ="
+        " t.querySelector(`section.skill[data-skill='${s}']`).offsetTop - t.offsetTop; }",
+        home_skill,
+    )
     # TLFD_REPAIR_SCREENSHOT=docs/repair.png refreshes the README's picture
     page.screenshot(path=os.environ.get("TLFD_REPAIR_SCREENSHOT") or str(tmp_path / "repair.png"))
 
@@ -323,4 +335,52 @@ def test_a_researcher_reads_the_model_but_cannot_repair_it(
     page.keyboard.press("Enter")
     page.wait_for_selector("#repair-detail .uplot canvas")
     assert api.get(f"{M}/{mid}").json() == before
+    ctx.close()
+
+
+def test_a_skills_cluster_map_shows_its_actions_by_behavior(
+    server: dict[str, Any], browser: Any
+) -> None:
+    api, mid = server["api"], server["small"]
+    ctx = browser.new_context(viewport={"width": 1280, "height": 800})
+    page = ctx.new_page()
+    errors: list[str] = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    _login(page, server["base"], mid)
+    shown = int(page.evaluate("new URLSearchParams(location.search).get('model')"))
+    res = api.get(f"{M}/{shown}/draft")
+    view = res.json() if res.status_code == 200 else api.get(f"{M}/{shown}").json()
+    skill = max(view["skills"], key=lambda s: len(s["behaviors"]))
+    members = [a for b in skill["behaviors"] for a in b["actions"]]
+    page.click(f'[data-focus="map-{skill["id"]}"]')
+    dots = f'.skill-map[data-map-skill="{skill["id"]}"] .map-dot'
+    page.wait_for_selector(dots)
+    assert page.locator(dots).count() == len(members)
+    legend = page.locator(f'.skill-map[data-map-skill="{skill["id"]}"] .map-legend li')
+    assert legend.count() == len(skill["behaviors"])
+    # one colour per behavior, as the legend says
+    colours = page.eval_on_selector_all(
+        dots,
+        "els => els.map(e => [e.dataset.mapAction, e.getAttribute('stroke') === '#fff' ? e.getAttribute('fill') : e.getAttribute('stroke')])",
+    )
+    behavior_of = {a: b["id"] for b in skill["behaviors"] for a in b["actions"]}
+    by_behavior: dict[int, set[str]] = {}
+    for action, colour in colours:
+        by_behavior.setdefault(behavior_of[int(action)], set()).add(colour)
+    assert all(len(c) == 1 for c in by_behavior.values())
+    assert len({next(iter(c)) for c in by_behavior.values()}) == len(by_behavior)
+    # clicking a dot opens that action, and marks it on the map
+    first = page.locator(dots).first
+    action = first.get_attribute("data-map-action")
+    first.click()
+    page.wait_for_function(
+        "a => document.getElementById('repair-detail').textContent.includes('Action ' + a)",
+        arg=action,
+    )
+    assert "is-selected" in (
+        page.locator(f'[data-map-action="{action}"]').get_attribute("class") or ""
+    )
+    page.click(f'[data-focus="map-{skill["id"]}"]')
+    page.wait_for_selector(".skill-map", state="detached")
+    assert not errors, errors
     ctx.close()

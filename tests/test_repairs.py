@@ -512,3 +512,47 @@ def test_two_saves_at_once_make_one_version(settings: Settings, model_id: int) -
             select(ModelVersion.version).where(ModelVersion.lineage_id == model_id)
         ).all()
     assert sorted(versions) == [1, 2]
+
+
+def test_a_skills_map_lays_out_its_actions_and_follows_the_draft(
+    client: Any, model_id: int, client_as: Any
+) -> None:
+    tree = _ok(client.get(f"{M}/{model_id}"))
+    by_skill = {s["id"]: s for s in _ok(client.post(f"{M}/{model_id}/drafts"), 201)["skills"]}
+    assert set(by_skill) == {s["id"] for s in tree["skills"]}
+    src_skill, dst_skill = sorted(by_skill)[:2]
+    maps = {s: _ok(client.get(f"{M}/{model_id}/skills/{s}/map")) for s in by_skill}
+    behavior_of: dict[int, int] = {}
+    for s, m in maps.items():
+        members = {a for b in by_skill[s]["behaviors"] for a in b["actions"]}
+        assert {p["action"] for p in m["points"]} == members
+        xy = np.array([[p["x"], p["y"]] for p in m["points"]])
+        assert np.isfinite(xy).all() and np.ptp(xy, axis=0).max() == pytest.approx(2.0, abs=1e-3)
+        assert np.abs(xy.max(axis=0) + xy.min(axis=0)).max() < 1e-3  # centred
+        assert 0 <= m["stress"] < 0.5 and m["median_distance"] > 0
+        assert m["fit"] in ("excellent", "good", "fair", "poor")
+        behavior_of |= {a: b["id"] for b in by_skill[s]["behaviors"] for a in b["actions"]}
+    # The picture shows the clusters: (true) behaviors sit apart from one another.
+    within, across = [], []
+    for m in maps.values():
+        pts = m["points"]
+        for i, p in enumerate(pts):
+            for q in pts[i + 1 :]:
+                gap = float(np.hypot(p["x"] - q["x"], p["y"] - q["y"]))
+                same = behavior_of[p["action"]] == behavior_of[q["action"]]
+                (within if same else across).append(gap)
+    assert np.median(within) < 0.6 * np.median(across)
+
+    # An action moved to another skill's behavior leaves this skill's map for that one's.
+    moved = by_skill[src_skill]["behaviors"][0]["actions"][0]
+    target = by_skill[dst_skill]["behaviors"][0]["id"]
+    _op(client, model_id, 0, {"type": "reassign", "action": moved, "behavior": target})
+    src_now = _ok(client.get(f"{M}/{model_id}/skills/{src_skill}/map"))
+    dst_now = _ok(client.get(f"{M}/{model_id}/skills/{dst_skill}/map"))
+    assert moved not in {p["action"] for p in src_now["points"]}
+    assert moved in {p["action"] for p in dst_now["points"]}
+    # a therapist's reader (the read-only page) may look; unknown skills and models are 404s
+    assert client_as("wizard").get(f"{M}/{model_id}/skills/{src_skill}/map").status_code == 200
+    res = client.get(f"{M}/{model_id}/skills/999/map")
+    assert res.status_code == 404 and "skill 999" in res.json()["detail"]
+    assert client.get(f"{M}/9999/skills/0/map").status_code == 404

@@ -99,6 +99,7 @@ ACCESS: dict[Key, Access] = dict(
         allow("GET", "/api/v1/models", *READERS),
         allow("GET", "/api/v1/models/{model_id}", *READERS),
         allow("GET", "/api/v1/models/{model_id}/actions/{action_id}", *READERS),
+        allow("GET", "/api/v1/models/{model_id}/skills/{skill}/map", *READERS),
         allow("POST", "/api/v1/models", RESEARCHER, THERAPIST),
         # which version the console (live therapy) uses is the therapist's call
         allow("POST", "/api/v1/models/{model_id}/activate", THERAPIST),

@@ -354,6 +354,22 @@ def _pack_actions(acts: Sequence[Action], matcher: ExecutedActionMatcher) -> Act
     return matcher.distance.prepare(joints, [vecs.get(a.phrase) for a in acts])
 
 
+def action_distances(
+    model: BehaviorModel,
+    indices: Sequence[int] | np.ndarray,
+    *,
+    distance: ActionDistance,
+    embedder: Any,
+) -> np.ndarray:
+    """D_a (eq. 3) between the model's actions ``indices``, in the model's joint units:
+    ``(len(indices), len(indices))``."""
+    acts = [model.actions[int(i)] for i in indices]
+    if not acts:
+        return np.zeros((0, 0))
+    matcher = ExecutedActionMatcher(model, distance=distance, embedder=embedder)
+    return distance.pairwise(_pack_actions(acts, matcher))
+
+
 def typical_actions(
     model: BehaviorModel, behavior: int, *, distance: ActionDistance, embedder: Any, n: int = 1
 ) -> list[int]:
@@ -371,10 +387,7 @@ def typical_actions(
         return []
     if len(idx) == 1:
         return [int(idx[0])]
-    acts = [model.actions[i] for i in idx]
-    d = distance.pairwise(
-        _pack_actions(acts, ExecutedActionMatcher(model, distance=distance, embedder=embedder))
-    )
+    d = action_distances(model, idx, distance=distance, embedder=embedder)
     mean = d.sum(axis=1) / (len(idx) - 1)
     order = np.argsort(mean, kind="stable")[:n]
     return [int(idx[o]) for o in order]

@@ -13,6 +13,7 @@ version than the draft's base (someone else saved first). A refused save keeps t
 
 from __future__ import annotations
 
+import threading
 import time
 from collections import Counter
 from collections.abc import Sequence
@@ -26,6 +27,10 @@ from sqlalchemy import CursorResult, func, select, update
 from sqlalchemy.orm import Session
 
 from backend.db.models import AuditEntry, ModelAction, ModelDraft, ModelVersion, utcnow
+from backend.learning.distance import ActionDistance
+from backend.learning.evaluation import fit_distance
+from backend.learning.executed import action_distances
+from backend.learning.layout import ActionMap
 from backend.learning.recordings import (
     PRUNED,
     BehaviorModel,
@@ -496,6 +501,82 @@ def draft_tree(base: BaseActions, state: DraftState) -> dict[str, Any]:
         "actions": actions,
         "deleted_actions": deleted_ids,
         "pruned_actions": pruned_ids,
+    }
+
+
+# --------------------------------------------------------------------------- the cluster map
+
+
+MAP_MAX_ACTIONS = 800
+"""Most actions one skill's map lays out: D_a between them and the layout are quadratic
+(2 s at 500 actions, 13 s at 1500 on 2 cores); a typical skill holds 30-60."""
+
+_distances: dict[int, ActionDistance] = {}  # fitted D_a by version id (versions never change)
+_distances_lock = threading.Lock()
+
+
+def _version_distance(row: ModelVersion, model: BehaviorModel, embedder: Any) -> ActionDistance:
+    with _distances_lock:
+        hit = _distances.get(row.id)
+    if hit is not None:
+        return hit
+    if row.distance_state:
+        metric = ActionDistance.from_dict(row.distance_state)
+    else:  # a model stored without its D_a (an annotated oracle): fitted on its own actions
+        metric = fit_distance(model, embedder=embedder)
+    with _distances_lock:
+        if len(_distances) >= 8:
+            _distances.pop(next(iter(_distances)))
+        return _distances.setdefault(row.id, metric)
+
+
+def skill_map(db: Session, model_id: int, skill: int, *, embedder: Any) -> dict[str, Any]:
+    """A picture of one skill's clusters: its actions in the plane, D_a kept as well as two
+    dimensions allow (:class:`~backend.learning.layout.ActionMap`).
+
+    The actions are those the skill holds in the open draft (the version's own when none is
+    open), hidden ones included, deleted and unassigned ones not. Coordinates are centred and
+    scaled into [-1, 1] (one factor for both axes, so distances keep their proportions,
+    ``scale`` D_a units to one map unit). The points carry no behavior: the page colours
+    them from the draft it already has.
+    """
+    row = get_version(db, model_id, with_actions=True)
+    base = load_base(db, model_id)
+    draft = _open_draft(db, model_id)
+    state = (
+        apply_ops(base, draft.ops[: draft.applied]) if draft is not None else DraftState.of(base)
+    )
+    if skill not in state.skills():
+        raise RepairNotFoundError(f"model {model_id} has no skill {skill}")
+    members = np.flatnonzero((state.skill == skill) & state.live())
+    if len(members) > MAP_MAX_ACTIONS:
+        raise RepairInvalidError(
+            f"skill {skill} holds {len(members)} actions; a map lays out at most "
+            f"{MAP_MAX_ACTIONS}: split the skill first"
+        )
+    model, _deleted = behavior_model_of(row)
+    metric = _version_distance(row, model, embedder)
+    d = action_distances(model, members, distance=metric, embedder=embedder)
+    layout = ActionMap().fit(d)
+    xy, half = layout.embedding_, 0.0
+    if len(xy):  # centre the picture, fit its longer side to [-1, 1]
+        lo, hi = xy.min(axis=0), xy.max(axis=0)
+        half = float((hi - lo).max()) / 2
+        xy = (xy - (lo + hi) / 2) / half if half > 0 else xy - lo
+    return {
+        "model_id": model_id,
+        "skill": skill,
+        "method": "metric MDS (SMACOF from the classical layout) of D_a between the skill's actions",
+        "scale": round(half, 4) if half > 0 else None,
+        "stress": round(layout.stress_, 4),
+        "fit": layout.fit_word_,
+        "median_distance": round(float(np.median(d[np.triu_indices(len(d), 1)])), 4)
+        if len(d) > 1
+        else None,
+        "points": [
+            {"action": int(a), "x": round(float(x), 4), "y": round(float(y), 4)}
+            for a, (x, y) in zip(members, xy, strict=True)
+        ],
     }
 
 
@@ -1102,7 +1183,6 @@ def measure_impact(
       session has them.
     """
     from backend.db.session import session_scope
-    from backend.learning.distance import ActionDistance
     from backend.learning.policy import PolicyParams
     from backend.services.embedding import shared_embedder
     from backend.services.sessions import load_demonstrations
@@ -1139,8 +1219,6 @@ def measure_impact(
     params = PolicyParams.from_dict((policy_params or {}).get("params") or None)
     distance = ActionDistance.from_dict(distance_state) if distance_state else None
     if distance is None:
-        from backend.learning.evaluation import fit_distance
-
         distance = fit_distance(raw, embedder=embedder)
     to_repaired = _majority_map(raw, fixed)
     tallies: dict[str, dict[str, list[bool]]] = {

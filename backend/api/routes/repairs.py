@@ -16,6 +16,7 @@ from backend.api.deps import ActorDep, DbDep, SettingsDep
 from backend.api.errors import STATUS_OF_ERROR
 from backend.api.schemas import ErrorOut, JobStarted
 from backend.services import repairs as service
+from backend.services.embedding import shared_embedder
 from backend.services.models import version_summary
 
 # The repair service's errors, in the one table every route answers from.
@@ -265,3 +266,14 @@ def get_impact(model_id: int, db: DbDep) -> dict[str, Any]:
 )
 def audit(model_id: int, db: DbDep, limit: int = 500) -> list[dict[str, Any]]:
     return service.audit_trail(db, model_id, limit=max(1, min(limit, 5000)))
+
+
+@router.get(
+    "/{model_id}/skills/{skill}/map",
+    responses={404: {"model": ErrorOut}, 422: {"model": ErrorOut}},
+    summary="A picture of one skill's clusters: its actions in the plane, D_a kept "
+    "(classical MDS; the open draft's membership)",
+)
+def skill_map(model_id: int, skill: int, db: DbDep, settings: SettingsDep) -> dict[str, Any]:
+    embedder = shared_embedder(settings.embedding_model)
+    return service.skill_map(db, model_id, skill, embedder=embedder)

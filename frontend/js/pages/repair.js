@@ -4,6 +4,7 @@
 import { repairApi } from "../repair/client.js";
 import { renderDetail } from "../repair/detail.js";
 import { h, pct, quoted } from "../dom.js";
+import { markSelected } from "../repair/map.js";
 import { pick } from "../repair/picker.js";
 import { PAGE, renderTree } from "../repair/tree.js";
 
@@ -121,12 +122,13 @@ export async function render(root) {
   linkStyles();
   const { page, els } = layout();
   root.replaceChildren(page);
-  const ui = { selected: null, collapsed: new Set(), shown: new Map(), checked: new Set() };
+  const ui = { selected: null, collapsed: new Set(), shown: new Map(), checked: new Set(), maps: new Set() };
   let models = [];
   let modelId = null;
   let view = null;
   let busy = false;
   const joints = new Map();
+  const maps = new Map(); // "model:skill:action ids" -> the layout's promise
 
   const say = (text, kind = "info") => {
     els.msg.className = `msg msg-${kind}`;
@@ -297,7 +299,23 @@ export async function render(root) {
         el.classList.add("is-selected");
         el.setAttribute("aria-current", "true");
       }
+      markSelected(els.tree, id);
       renderDetail(els.detail, view, ctl);
+    },
+    toggleMap(id) {
+      if (ui.maps.has(id)) ui.maps.delete(id);
+      else ui.maps.add(id);
+      draw({ focus: `focus:map-${id}` });
+    },
+    skillMap(skill) {
+      // The layout depends only on which actions the skill holds: moves in or out redo it.
+      const ids = skill.behaviors.flatMap((b) => b.actions).sort((a, b) => a - b);
+      const key = `${modelId}:${skill.id}:${ids.join(",")}`;
+      if (!maps.has(key)) maps.set(key, repairApi.skillMap(modelId, skill.id).catch((e) => {
+        maps.delete(key);
+        throw e;
+      }));
+      return maps.get(key);
     },
     toggleChecked(id) {
       if (ui.checked.has(id)) ui.checked.delete(id);

@@ -30,6 +30,7 @@ export const repairApi = {
     api(`${M}/${model}/draft`, { method: "DELETE", headers: { "If-Match": String(revision) } }),
   activate: (model) => api(`${M}/${model}/activate`, { method: "POST" }),
   action: (model, action) => api(`${M}/${model}/actions/${action}`),
+  skillMap: (model, skill) => api(`${M}/${model}/skills/${skill}/map`),
   audit: (model, limit = 100) => api(`${M}/${model}/audit?limit=${limit}`),
   measureImpact: (model) => api(`${M}/${model}/draft/impact`, { method: "POST" }),
   impact: (model) => api(`${M}/${model}/draft/impact`),

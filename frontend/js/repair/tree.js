@@ -1,6 +1,7 @@
 // Skills -> behaviors -> action cards. Cards are paged per behavior (PAGE at a time), so a
 // model of thousands of actions puts only a few hundred cards in the DOM.
 import { h, quoted } from "../dom.js";
+import { renderSkillMap } from "./map.js";
 
 export const PAGE = 12;
 
@@ -157,6 +158,13 @@ function skillSection(s, view, ctl) {
     open ? "▾" : "▸",
   );
   toggle.addEventListener("click", () => ctl.toggleSkill(s.id));
+  const mapped = open && ctl.ui.maps.has(s.id);
+  const mapButton = h(
+    "button",
+    { type: "button", class: "small", "aria-pressed": String(mapped), dataset: { focus: `map-${s.id}` } },
+    mapped ? "Hide map" : "Map",
+  );
+  mapButton.addEventListener("click", () => ctl.toggleMap(s.id));
   const section = h(
     "section",
     { class: "skill", dataset: { skill: s.id }, "aria-labelledby": `skill-name-${s.id}` },
@@ -171,8 +179,17 @@ function skillSection(s, view, ctl) {
         `${s.behaviors.length} behavior${s.behaviors.length === 1 ? "" : "s"} · ${s.n_actions} actions · ${s.n_trials} trials` +
           (typical ? ` · typically ${quoted(typical.phrase)}` : ""),
       ),
+      open ? mapButton : null,
     ),
   );
+  if (mapped) {
+    const box = h("div", { class: "skill-map", dataset: { mapSkill: s.id } }, h("p", { class: "muted" }, "Laying out the actions…"));
+    section.append(box);
+    ctl
+      .skillMap(s)
+      .then((m) => box.isConnected && renderSkillMap(box, s, view, ctl, m))
+      .catch((e) => box.replaceChildren(h("p", { class: "msg msg-error" }, `No map: ${e.message}`)));
+  }
   if (open) {
     const body = h("div", { class: "behaviors" });
     for (const b of s.behaviors) body.append(behaviorSection(s, b, view, ctl));
