@@ -91,3 +91,43 @@ def test_the_map_of_points_in_the_plane_is_exact() -> None:
         assert ActionMap().fit(np.zeros((n, n))).embedding_.shape == (n, 2)
     with pytest.raises(ValueError, match="square"):
         ActionMap().fit(np.zeros((2, 3)))
+
+
+def test_a_learned_skill_is_drawn_in_the_geometry_its_behaviors_were_cut_on() -> None:
+    """The default preset's stage 3 reweighs D_a's gesture part per skill so the S^D stands
+    apart; the map's distances are those, and the S^D does stand apart better in them."""
+    from sklearn.metrics import silhouette_score
+
+    from backend.learning.clustering import GESTURE_WEIGHTS
+    from backend.learning.embedding import PhraseEmbedder
+    from backend.learning.executed import action_distances, trial_openings
+    from backend.learning.layout import skill_distances
+    from backend.learning.pipeline import learn_behavior_model
+    from backend.learning.recordings import trial_recordings
+    from backend.simulation import simulate_dataset
+    from backend.simulation.config import SimulationConfig
+
+    config = SimulationConfig(skills=("imitation_wave", "wh_cow"))
+    demos = simulate_dataset(
+        n_participants=2, n_sessions=2, n_trials=6, random_state=3, config=config
+    )
+    emb = PhraseEmbedder()
+    res = learn_behavior_model([t for d in demos for t in trial_recordings(d)], embedder=emb)
+    model, metric = res.model, res.distance
+    opens = trial_openings(model)
+    weights = []
+    for skill in sorted(set(model.skill_of_action) - {-1}):
+        idx = np.flatnonzero(model.skill_of_action == skill)
+        plain, none = skill_distances(model, idx, distance=metric, embedder=emb, reweigh=False)
+        assert none is None
+        assert np.allclose(plain, action_distances(model, idx, distance=metric, embedder=emb))
+        cut_on, weight = skill_distances(model, idx, distance=metric, embedder=emb, reweigh=True)
+        assert weight in GESTURE_WEIGHTS
+        weights.append(weight)
+        labels = opens[idx].astype(int)
+        if 2 <= labels.sum() <= len(idx) - 2:
+            assert (
+                silhouette_score(cut_on, labels, metric="precomputed")
+                >= silhouette_score(plain, labels, metric="precomputed") - 1e-9
+            )
+    assert len(weights) >= 2

@@ -531,6 +531,7 @@ def test_a_skills_map_lays_out_its_actions_and_follows_the_draft(
         assert np.abs(xy.max(axis=0) + xy.min(axis=0)).max() < 1e-3  # centred
         assert 0 <= m["stress"] < 0.5 and m["median_distance"] > 0
         assert m["fit"] in ("excellent", "good", "fair", "poor")
+        assert m["gesture_weight"] is None  # an oracle model was cut on no learned weights
         behavior_of |= {a: b["id"] for b in by_skill[s]["behaviors"] for a in b["actions"]}
     # The picture shows the clusters: (true) behaviors sit apart from one another.
     within, across = [], []

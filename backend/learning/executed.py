@@ -101,6 +101,19 @@ def session_body_frames(
     return out
 
 
+def trial_openings(model: BehaviorModel) -> np.ndarray:
+    """Per learned action: it opened its trial (the earliest of its trial's actions; DTT: the
+    S^D)."""
+    first: dict[tuple[str, int], int] = {}
+    for i, a in enumerate(model.actions):
+        j = first.get(a.trial_key)
+        if j is None or a.start_s < model.actions[j].start_s:
+            first[a.trial_key] = i
+    opens = np.zeros(len(model.actions), dtype=bool)
+    opens[list(first.values())] = True
+    return opens
+
+
 class ExecutedActionMatcher:
     """Which learned behavior an executed robot action was: that of its nearest learned action.
 
@@ -138,14 +151,7 @@ class ExecutedActionMatcher:
             if prompted is None
             else np.asarray(prompted, dtype=bool)
         )
-        # Per learned action: it opened its trial (the first of its trial's actions).
-        first: dict[tuple[str, int], int] = {}
-        for i, a in enumerate(model.actions):
-            j = first.get(a.trial_key)
-            if j is None or a.start_s < model.actions[j].start_s:
-                first[a.trial_key] = i
-        self.opens = np.zeros(len(model.actions), dtype=bool)
-        self.opens[list(first.values())] = True
+        self.opens = trial_openings(model)
         # Per learned action: the reward the wizard's reward button named for it ("": none).
         self.rewards = np.array(
             [r or "" for r in rewards] if rewards is not None else [""] * len(model.actions),
@@ -368,6 +374,26 @@ def action_distances(
         return np.zeros((0, 0))
     matcher = ExecutedActionMatcher(model, distance=distance, embedder=embedder)
     return distance.pairwise(_pack_actions(acts, matcher))
+
+
+def action_distance_parts(
+    model: BehaviorModel,
+    indices: Sequence[int] | np.ndarray,
+    *,
+    distance: ActionDistance,
+    embedder: Any,
+) -> tuple[np.ndarray, np.ndarray]:
+    """D_a's two weighted parts (``alpha * gesture``, ``beta * verbal``, eq. 3-4) between the
+    model's actions ``indices``, diagonals zero; ``distance.combine_parts`` of them is D_a."""
+    acts = [model.actions[int(i)] for i in indices]
+    if not acts:
+        return np.zeros((0, 0)), np.zeros((0, 0))
+    matcher = ExecutedActionMatcher(model, distance=distance, embedder=embedder)
+    gest, verbal, alpha, beta = distance.terms(_pack_actions(acts, matcher))
+    parts = (alpha * gest, beta * verbal)
+    for part in parts:
+        np.fill_diagonal(part, 0.0)
+    return parts
 
 
 def typical_actions(

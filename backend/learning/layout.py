@@ -23,8 +23,15 @@ order with Spearman 0.96.)
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 from sklearn.manifold import smacof
+
+from backend.learning.clustering import reweigh_by_opening
+from backend.learning.distance import ActionDistance
+from backend.learning.executed import action_distance_parts, trial_openings
+from backend.learning.recordings import BehaviorModel
 
 
 class ClassicalMDS:
@@ -133,3 +140,32 @@ class ActionMap:
         self.stress_ = float(np.sqrt(((drawn - want) ** 2).sum() / denom)) if denom > 0 else 0.0
         self.fit_word_ = next((w for lim, w in STRESS_WORDS if self.stress_ <= lim), "poor")
         return self
+
+
+def skill_distances(
+    model: BehaviorModel,
+    indices: np.ndarray,
+    *,
+    distance: ActionDistance,
+    embedder: Any,
+    reweigh: bool,
+) -> tuple[np.ndarray, float | None]:
+    """The distances between a skill's actions ``indices`` that its behaviors were cut on.
+
+    With ``reweigh`` (the default preset's ``behavior_modality="opening"``, eq. 3 summed):
+    D_a with its gesture part reweighed against its verbal part as
+    :func:`~backend.learning.clustering.reweigh_by_opening` chooses for these actions (the
+    trial-opening ones, the S^D, standing apart best), which is the geometry stage 3
+    clustered on: on three learned simulated datasets a picture of it puts an action's
+    nearest dot in its own behavior 0.84-0.86 of the time, against 0.83 for plain D_a.
+    Without, plain D_a. Returns the matrix and the gesture weight (None: not reweighed).
+    """
+    gest, verbal = action_distance_parts(model, indices, distance=distance, embedder=embedder)
+    if reweigh and distance.combine == "sum":
+        opens = trial_openings(model)[np.asarray(indices, dtype=np.int64)]
+        d, weight = reweigh_by_opening(gest, verbal, opens)
+        return d, weight
+    d = distance.combine_parts(gest, verbal)
+    d = 0.5 * (d + d.T)
+    np.fill_diagonal(d, 0.0)
+    return d, None

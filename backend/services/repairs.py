@@ -29,8 +29,7 @@ from sqlalchemy.orm import Session
 from backend.db.models import AuditEntry, ModelAction, ModelDraft, ModelVersion, utcnow
 from backend.learning.distance import ActionDistance
 from backend.learning.evaluation import fit_distance
-from backend.learning.executed import action_distances
-from backend.learning.layout import ActionMap
+from backend.learning.layout import ActionMap, skill_distances
 from backend.learning.recordings import (
     PRUNED,
     BehaviorModel,
@@ -531,8 +530,9 @@ def _version_distance(row: ModelVersion, model: BehaviorModel, embedder: Any) ->
 
 
 def skill_map(db: Session, model_id: int, skill: int, *, embedder: Any) -> dict[str, Any]:
-    """A picture of one skill's clusters: its actions in the plane, D_a kept as well as two
-    dimensions allow (:class:`~backend.learning.layout.ActionMap`).
+    """A picture of one skill's clusters: its actions in the plane, the distances its
+    behaviors were cut on (:func:`~backend.learning.layout.skill_distances`) kept as well as
+    two dimensions allow (:class:`~backend.learning.layout.ActionMap`).
 
     The actions are those the skill holds in the open draft (the version's own when none is
     open), hidden ones included, deleted and unassigned ones not. Coordinates are centred and
@@ -556,7 +556,10 @@ def skill_map(db: Session, model_id: int, skill: int, *, embedder: Any) -> dict[
         )
     model, _deleted = behavior_model_of(row)
     metric = _version_distance(row, model, embedder)
-    d = action_distances(model, members, distance=metric, embedder=embedder)
+    reweigh = (row.learning_params or {}).get("behavior_modality") == "opening"
+    d, gesture_weight = skill_distances(
+        model, members, distance=metric, embedder=embedder, reweigh=reweigh
+    )
     layout = ActionMap().fit(d)
     xy, half = layout.embedding_, 0.0
     if len(xy):  # centre the picture, fit its longer side to [-1, 1]
@@ -566,7 +569,11 @@ def skill_map(db: Session, model_id: int, skill: int, *, embedder: Any) -> dict[
     return {
         "model_id": model_id,
         "skill": skill,
-        "method": "metric MDS (SMACOF from the classical layout) of D_a between the skill's actions",
+        "method": "metric MDS (SMACOF from the classical layout) of the distances the skill's "
+        "behaviors were cut on: D_a, its gesture part reweighed as stage 3 chose"
+        if gesture_weight is not None
+        else "metric MDS (SMACOF from the classical layout) of D_a between the skill's actions",
+        "gesture_weight": gesture_weight,
         "scale": round(half, 4) if half > 0 else None,
         "stress": round(layout.stress_, 4),
         "fit": layout.fit_word_,

@@ -67,6 +67,9 @@ export function renderSkillMap(box, skill, view, ctl, map) {
         "p",
         { class: "muted" },
         "Each dot is an action; alike actions (D_a: gesture and words) sit close. " +
+          (map.gesture_weight !== null && map.gesture_weight !== 1
+            ? `Gestures count ×${map.gesture_weight} against words here, as the clustering weighed them for this skill. `
+            : "") +
           `Hollow: hidden. Click a dot to open it. How well the flat picture keeps the distances: ${map.fit} (stress ${map.stress.toFixed(2)}).`,
       ),
     ),
