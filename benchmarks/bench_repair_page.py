@@ -7,7 +7,9 @@
    cards), ``--runs`` page loads on a warm server: ``performance.now()`` at the moment the
    tree is drawn (from navigation start), and the draft fetch + draw part of it.
 2. Edit latency on that model: key press (H, then Ctrl+Z) to the page's confirmation.
-3. A model learned by the real pipeline from simulated sessions: a move and a hide from the
+3. Cluster maps: click on a skill's Map to its dots drawn (the server lays out the skill's
+   actions), on the large model's first skill and on the learned model's.
+4. A model learned by the real pipeline from simulated sessions: a move and a hide from the
    keyboard, then "Measure accuracy" (the impact job: policy accuracy before/after with each
    participant held out) timed from click to result; ``--screenshot`` saves the page then.
 """
@@ -60,6 +62,16 @@ def _wait_msg(page, words: str) -> None:  # type: ignore[no-untyped-def]
     page.wait_for_function(
         "w => document.getElementById('repair-msg').textContent.includes(w)", arg=words
     )
+
+
+def _open_map(page) -> dict[str, int]:  # type: ignore[no-untyped-def]
+    """Open the first skill's cluster map: click to drawn dots (ms), and how many."""
+    skill = page.get_attribute("#repair-tree section.skill", "data-skill")
+    dots = f'.skill-map[data-map-skill="{skill}"] .map-dot'
+    t1 = time.perf_counter()
+    page.click(f'[data-focus="map-{skill}"]')
+    page.wait_for_selector(dots)
+    return {"ms": round(1000 * (time.perf_counter() - t1)), "actions": page.locator(dots).count()}
 
 
 def main() -> int:
@@ -128,6 +140,7 @@ def main() -> int:
                 t = page.evaluate("window.__repairTimings")
                 renders.append(t["first_render_ms"])
                 draws.append(t["draft_fetch_and_draw_ms"])
+            map_ms = {"large model": _open_map(page)}
             first = page.get_attribute("#repair-tree [data-action]", "data-action")
             edits = []
             for key, words in (("h", "Done: hid"), ("Control+z", "Undone")):
@@ -146,6 +159,8 @@ def main() -> int:
 
             page.goto(f"{base}/repair?model={learned.id}")
             page.wait_for_function("window.__repairTimings !== undefined")
+            map_ms["learned model"] = _open_map(page)
+            out["map_click_to_dots_ms"] = map_ms
             cards = page.eval_on_selector_all(
                 "#repair-tree [data-action]", "els => els.map(e => e.dataset.action)"
             )

@@ -18,6 +18,8 @@ from sqlalchemy.orm import Session, selectinload
 from backend.config import Settings
 from backend.db.models import ModelAction, ModelVersion
 from backend.db.session import session_scope
+from backend.learning.distance import ActionDistance
+from backend.learning.evaluation import fit_distance
 from backend.learning.recordings import (
     PRUNED,
     Action,
@@ -280,6 +282,16 @@ def behavior_model_of(row: ModelVersion) -> tuple[BehaviorModel, np.ndarray]:
         params=dict(row.learning_params),
     )
     return model, deleted
+
+
+def version_distance(
+    distance_state: dict[str, Any] | None, model: BehaviorModel, *, embedder: Any
+) -> ActionDistance:
+    """A version's fitted D_a; a model stored without one (an annotated oracle) gets D_a
+    fitted on its own actions."""
+    if distance_state:
+        return ActionDistance.from_dict(distance_state)
+    return fit_distance(model, embedder=embedder)
 
 
 def load_behavior_model(db: Session, model_id: int) -> BehaviorModel:

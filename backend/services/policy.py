@@ -23,7 +23,6 @@ from sqlalchemy.orm import Session
 from backend.config import Settings
 from backend.db.models import Decision, ModelVersion, OnlineEntry, SuggestionRecord, utcnow
 from backend.db.session import JSONText, encode_json
-from backend.learning.distance import ActionDistance
 from backend.learning.embedding import PhraseEmbedder
 from backend.learning.executed import ActionRotation
 from backend.learning.policy import KNNPolicy, PolicyParams
@@ -38,7 +37,12 @@ from backend.learning.states import (
 )
 from backend.services.audit import record_audit
 from backend.services.embedding import shared_embedder
-from backend.services.models import ModelNotFoundError, behavior_model_of, get_version
+from backend.services.models import (
+    ModelNotFoundError,
+    behavior_model_of,
+    get_version,
+    version_distance,
+)
 from backend.services.sessions import load_demonstrations
 
 log = logging.getLogger(__name__)
@@ -129,11 +133,7 @@ class PolicyRegistry:
         model, _deleted = behavior_model_of(row)
         demos = load_demonstrations(db, row.session_keys, include_annotations=False)
         trials = [t for d in demos for t in trial_recordings(d)]
-        distance = ActionDistance.from_dict(row.distance_state) if row.distance_state else None
-        if distance is None:
-            from backend.learning.evaluation import fit_distance
-
-            distance = fit_distance(model, embedder=self.embedder)
+        distance = version_distance(row.distance_state, model, embedder=self.embedder)
         params = PolicyParams.from_dict(
             row.policy_params.get("params") if row.policy_params else None
         )

@@ -13,7 +13,6 @@ version than the draft's base (someone else saved first). A refused save keeps t
 
 from __future__ import annotations
 
-import threading
 import time
 from collections import Counter
 from collections.abc import Sequence
@@ -27,8 +26,6 @@ from sqlalchemy import CursorResult, func, select, update
 from sqlalchemy.orm import Session
 
 from backend.db.models import AuditEntry, ModelAction, ModelDraft, ModelVersion, utcnow
-from backend.learning.distance import ActionDistance
-from backend.learning.evaluation import fit_distance
 from backend.learning.layout import ActionMap, skill_distances
 from backend.learning.recordings import (
     PRUNED,
@@ -42,6 +39,7 @@ from backend.services.models import (
     behavior_model_of,
     get_version,
     store_model,
+    version_distance,
     version_summary,
 )
 
@@ -510,24 +508,6 @@ MAP_MAX_ACTIONS = 800
 """Most actions one skill's map lays out: D_a between them and the layout are quadratic
 (2 s at 500 actions, 13 s at 1500 on 2 cores); a typical skill holds 30-60."""
 
-_distances: dict[int, ActionDistance] = {}  # fitted D_a by version id (versions never change)
-_distances_lock = threading.Lock()
-
-
-def _version_distance(row: ModelVersion, model: BehaviorModel, embedder: Any) -> ActionDistance:
-    with _distances_lock:
-        hit = _distances.get(row.id)
-    if hit is not None:
-        return hit
-    if row.distance_state:
-        metric = ActionDistance.from_dict(row.distance_state)
-    else:  # a model stored without its D_a (an annotated oracle): fitted on its own actions
-        metric = fit_distance(model, embedder=embedder)
-    with _distances_lock:
-        if len(_distances) >= 8:
-            _distances.pop(next(iter(_distances)))
-        return _distances.setdefault(row.id, metric)
-
 
 def skill_map(db: Session, model_id: int, skill: int, *, embedder: Any) -> dict[str, Any]:
     """A picture of one skill's clusters: its actions in the plane, the distances its
@@ -555,7 +535,7 @@ def skill_map(db: Session, model_id: int, skill: int, *, embedder: Any) -> dict[
             f"{MAP_MAX_ACTIONS}: split the skill first"
         )
     model, _deleted = behavior_model_of(row)
-    metric = _version_distance(row, model, embedder)
+    metric = version_distance(row.distance_state, model, embedder=embedder)
     reweigh = (row.learning_params or {}).get("behavior_modality") == "opening"
     d, gesture_weight = skill_distances(
         model, members, distance=metric, embedder=embedder, reweigh=reweigh
@@ -1224,9 +1204,7 @@ def measure_impact(
         )
     embedder = shared_embedder(settings.embedding_model)
     params = PolicyParams.from_dict((policy_params or {}).get("params") or None)
-    distance = ActionDistance.from_dict(distance_state) if distance_state else None
-    if distance is None:
-        distance = fit_distance(raw, embedder=embedder)
+    distance = version_distance(distance_state, raw, embedder=embedder)
     to_repaired = _majority_map(raw, fixed)
     tallies: dict[str, dict[str, list[bool]]] = {
         c: {"all": [], "certain": [], "uncertain": []} for c in ("before", "after")
