@@ -380,6 +380,11 @@ def test_a_skills_cluster_map_shows_its_actions_by_behavior(
     assert "is-selected" in (
         page.locator(f'[data-map-action="{action}"]').get_attribute("class") or ""
     )
+    # and lines join it to its nearest actions, as the map's distances say
+    layout = api.get(f"{M}/{shown}/skills/{skill['id']}/map").json()
+    nearest = next(p["nearest"] for p in layout["points"] if p["action"] == int(action))
+    linked = page.eval_on_selector_all(".map-link", "els => els.map(e => e.dataset.linkTo)")
+    assert sorted(map(int, linked)) == sorted(n["action"] for n in nearest) and nearest
     page.click(f'[data-focus="map-{skill["id"]}"]')
     page.wait_for_selector(".skill-map", state="detached")
     assert not errors, errors

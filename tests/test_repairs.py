@@ -533,6 +533,11 @@ def test_a_skills_map_lays_out_its_actions_and_follows_the_draft(
         assert m["fit"] in ("excellent", "good", "fair", "poor")
         assert m["gesture_weight"] is None  # an oracle model was cut on no learned weights
         behavior_of |= {a: b["id"] for b in by_skill[s]["behaviors"] for a in b["actions"]}
+        for p in m["points"]:  # its nearest actions, in the same skill, nearest first
+            near = p["nearest"]
+            assert len(near) == min(3, len(members) - 1)
+            assert {n["action"] for n in near} <= members - {p["action"]}
+            assert [n["distance"] for n in near] == sorted(n["distance"] for n in near)
     # The picture shows the clusters: (true) behaviors sit apart from one another.
     within, across = [], []
     for m in maps.values():

@@ -504,6 +504,9 @@ def draft_tree(base: BaseActions, state: DraftState) -> dict[str, Any]:
 # --------------------------------------------------------------------------- the cluster map
 
 
+MAP_NEIGHBORS = 3
+"""How many nearest actions each point of a skill's map names."""
+
 MAP_MAX_ACTIONS = 800
 """Most actions one skill's map lays out: D_a between them and the layout are quadratic
 (2 s at 500 actions, 13 s at 1500 on 2 cores); a typical skill holds 30-60."""
@@ -517,8 +520,9 @@ def skill_map(db: Session, model_id: int, skill: int, *, embedder: Any) -> dict[
     The actions are those the skill holds in the open draft (the version's own when none is
     open), hidden ones included, deleted and unassigned ones not. Coordinates are centred and
     scaled into [-1, 1] (one factor for both axes, so distances keep their proportions,
-    ``scale`` D_a units to one map unit). The points carry no behavior: the page colours
-    them from the draft it already has.
+    ``scale`` D_a units to one map unit). Each point names its ``MAP_NEIGHBORS`` nearest
+    actions in the skill, with their distances. The points carry no behavior: the page
+    colours them from the draft it already has.
     """
     row = get_version(db, model_id, with_actions=True)
     base = load_base(db, model_id)
@@ -541,6 +545,11 @@ def skill_map(db: Session, model_id: int, skill: int, *, embedder: Any) -> dict[
         model, members, distance=metric, embedder=embedder, reweigh=reweigh
     )
     layout = ActionMap().fit(d)
+    # Each action's nearest actions in those distances (not in the flat picture): the page
+    # draws them from the selected action, the evidence that ties it to its neighbours.
+    k = min(MAP_NEIGHBORS, len(members) - 1)
+    off = np.where(np.eye(len(d), dtype=bool), np.inf, d)
+    nearest = np.argsort(off, axis=1, kind="stable")[:, : max(k, 0)]
     xy, half = layout.embedding_, 0.0
     if len(xy):  # centre the picture, fit its longer side to [-1, 1]
         lo, hi = xy.min(axis=0), xy.max(axis=0)
@@ -561,8 +570,16 @@ def skill_map(db: Session, model_id: int, skill: int, *, embedder: Any) -> dict[
         if len(d) > 1
         else None,
         "points": [
-            {"action": int(a), "x": round(float(x), 4), "y": round(float(y), 4)}
-            for a, (x, y) in zip(members, xy, strict=True)
+            {
+                "action": int(a),
+                "x": round(float(x), 4),
+                "y": round(float(y), 4),
+                "nearest": [
+                    {"action": int(members[j]), "distance": round(float(d[i, j]), 4)}
+                    for j in nearest[i]
+                ],
+            }
+            for i, (a, (x, y)) in enumerate(zip(members, xy, strict=True))
         ],
     }
 

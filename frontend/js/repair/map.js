@@ -1,6 +1,7 @@
 // A picture of one skill's clusters: each action a dot, placed so that actions alike in D_a
-// sit close (classical MDS, GET /api/v1/models/{id}/skills/{skill}/map), coloured by the
-// behavior the draft gives it. A dot among another colour's dots is a likely repair.
+// sit close (metric MDS, GET /api/v1/models/{id}/skills/{skill}/map), coloured by the
+// behavior the draft gives it. A dot among another colour's dots is a likely repair; lines
+// join the selected action to its nearest actions.
 import { h, quoted } from "../dom.js";
 
 const SVG = "http://www.w3.org/2000/svg";
@@ -24,6 +25,8 @@ export function renderSkillMap(box, skill, view, ctl, map) {
     "aria-label": `Map of the ${map.points.length} actions of ${skill.name}, coloured by behavior`,
   });
   plot.append(svg("rect", { x: -1.1, y: -1.1, width: 2.2, height: 2.2, class: "map-bg" }));
+  const links = svg("g", { class: "map-links" });
+  plot.append(links);
   for (const p of map.points) {
     const a = view.actions[p.action];
     if (!a) continue;
@@ -57,6 +60,9 @@ export function renderSkillMap(box, skill, view, ctl, map) {
       h("li", {}, h("span", { class: "swatch", style: `background:${color.get(b.id)}` }), `${b.name} (${counts.get(b.id) || 0})`),
     ),
   );
+  box.__map = map;
+  box.__links = links;
+  drawLinks(box, ctl.ui.selected);
   box.replaceChildren(
     plot,
     h(
@@ -70,13 +76,36 @@ export function renderSkillMap(box, skill, view, ctl, map) {
           (map.gesture_weight !== null && map.gesture_weight !== 1
             ? `Gestures count ×${map.gesture_weight} against words here, as the clustering weighed them for this skill. `
             : "") +
-          `Hollow: hidden. Click a dot to open it. How well the flat picture keeps the distances: ${map.fit} (stress ${map.stress.toFixed(2)}).`,
+          "Hollow: hidden. Click a dot to open it; lines join it to its nearest actions. " +
+          `How well the flat picture keeps the distances: ${map.fit} (stress ${map.stress.toFixed(2)}).`,
       ),
     ),
   );
 }
 
+// Lines from the selected action to its nearest actions (in the distances, not the picture).
+function drawLinks(box, id) {
+  const { __map: map, __links: group } = box;
+  if (!map || !group) return;
+  group.replaceChildren();
+  const at = new Map(map.points.map((p) => [p.action, p]));
+  const from = at.get(id);
+  if (!from) return;
+  for (const n of from.nearest) {
+    const to = at.get(n.action);
+    if (!to) continue;
+    group.append(
+      svg(
+        "line",
+        { x1: from.x, y1: -from.y, x2: to.x, y2: -to.y, class: "map-link", "data-link-to": n.action },
+        svg("title", {}, `Action ${n.action}: distance ${n.distance.toFixed(2)}`),
+      ),
+    );
+  }
+}
+
 export function markSelected(root, id) {
+  for (const box of root.querySelectorAll(".skill-map")) drawLinks(box, id);
   for (const el of root.querySelectorAll(".map-dot.is-selected")) {
     el.classList.remove("is-selected");
     el.setAttribute("r", R);
