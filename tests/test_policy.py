@@ -100,6 +100,27 @@ def test_a_demonstrated_state_gets_its_own_behavior_certainly(fitted_policy: KNN
         assert own[0].session_id == entry.session_id and own[0].trial_index == entry.trial_index
 
 
+def test_a_neighbors_evidence_is_the_same_every_time_it_is_shown(
+    fitted_policy: KNNPolicy,
+) -> None:
+    skill = max(fitted_policy.skills_, key=lambda s: len(fitted_policy.table(s)))
+    state = _state_of(fitted_policy.table(skill)[1])
+    first = fitted_policy.suggest(state)
+    shown = {n.entry_id: dict(n.joint_summary) for n in first.neighbors}
+    for n in first.neighbors:  # what a caller does with one suggestion's evidence ...
+        n.joint_summary["role"] = "scribbled"
+    again = fitted_policy.suggest(state)  # ... never reaches the next suggestion's
+    assert {n.entry_id: n.joint_summary for n in again.neighbors} == shown
+    # and it is what the entry's own state and the fitted models say
+    entries = {e.entry_id: e for e in fitted_policy.table(skill)}
+    for n in again.neighbors:
+        if n.entry_id in entries:
+            summary = n.joint_summary
+            assert {k: summary[k] for k in entries[n.entry_id].child.joint_summary()} == (
+                entries[n.entry_id].child.joint_summary()
+            )
+
+
 def test_suggestion_lists_alternatives_of_the_skill_and_is_json(fitted_policy: KNNPolicy) -> None:
     skill = fitted_policy.skills_[0]
     entry = fitted_policy.table(skill)[0]

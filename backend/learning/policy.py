@@ -672,6 +672,7 @@ class KNNPolicy:
         ``history_penalty="auto"``): the combination with the most right answers.
         """
         self.params_ = params if params is not None else PolicyParams()
+        self._entry_summaries: dict[str, dict[str, float | int | str]] = {}
         self._distance = distance
         self._model = model
         self._embedder = embedder
@@ -1131,15 +1132,21 @@ class KNNPolicy:
         return [(name, np.asarray(ix, dtype=np.int64)) for name, ix in levels if ix]
 
     def _neighbor(self, entry: TableEntry, dist: float, match: HistoryMatch) -> Neighbor:
-        summary: dict[str, float | int | str] = dict(entry.child.joint_summary())
-        if self.params_.response_features:
-            summary |= self._response.summary(entry.skill, self._response(entry.skill, entry.child))
-        rm = self._role_model
-        if rm is not None:
-            summary["role"] = rm.roles[entry.skill].get(entry.behavior, "prompt")
-            if rm.context_role(entry.skill, entry.history) is not None:
-                f = rm.features_of(entry.skill, entry, exclude=self._role_group(entry))
-                summary |= rm.summary(entry.skill, f)
+        # An entry's evidence depends only on the entry and the fitted models: computed once
+        # (a suggestion names ~7 neighbors; recomputing their features was a fifth of it).
+        summary = self._entry_summaries.get(entry.entry_id)
+        if summary is None:
+            summary = dict(entry.child.joint_summary())
+            if self.params_.response_features:
+                f = self._response(entry.skill, entry.child)
+                summary |= self._response.summary(entry.skill, f)
+            rm = self._role_model
+            if rm is not None:
+                summary["role"] = rm.roles[entry.skill].get(entry.behavior, "prompt")
+                if rm.context_role(entry.skill, entry.history) is not None:
+                    f = rm.features_of(entry.skill, entry, exclude=self._role_group(entry))
+                    summary |= rm.summary(entry.skill, f)
+            self._entry_summaries[entry.entry_id] = summary
         return Neighbor(
             entry_id=entry.entry_id,
             session_id=entry.session_id,
@@ -1147,7 +1154,7 @@ class KNNPolicy:
             start_s=entry.start_s,
             end_s=entry.end_s,
             phrases=entry.child.texts,
-            joint_summary=summary,
+            joint_summary=dict(summary),
             behavior=entry.behavior,
             distance=dist,
             history_match=match,
