@@ -384,10 +384,14 @@ class RoleModel:
         self.phrase_banks = phrase_banks
         self.roles: dict[int, dict[int, str]] = {}
         self.openers: dict[int, int | None] = {s: _opener(model, s) for s in tables}
-        self._correct: dict[int, list[tuple[Any, np.ndarray, np.ndarray | None]]] = {}
+        # Per skill, each rewarded answer: (group, its motion and mirror, its active part,
+        # that part's rest cost); per skill, each modelled gesture and its rest cost.
+        self._correct: dict[
+            int, list[tuple[Any, tuple[np.ndarray, np.ndarray], np.ndarray | None, float]]
+        ] = {}
         self._wrong_phrases: dict[int, list[tuple[Any, np.ndarray]]] = {}
         self._correct_phrases: dict[int, list[tuple[Any, np.ndarray]]] = {}
-        self._modelled: dict[int, list[np.ndarray]] = {}
+        self._modelled: dict[int, list[tuple[np.ndarray, float]]] = {}
         for s, entries in tables.items():
             self.roles[s] = behavior_roles(entries, self.openers[s])
             cor, cor_p, wrong_p = [], [], []
@@ -399,7 +403,8 @@ class RoleModel:
                 if role == "consequence":
                     if kinds[s] == "motion":
                         rel = _body_relative(e.child.joints, e.child.rate_hz)
-                        cor.append((g, rel, active_part(rel, reach=_ACTIVE_FOREARMS)))
+                        act = active_part(rel, reach=_ACTIVE_FOREARMS)
+                        cor.append((g, _with_mirror(rel), act, _rest_cost(act)))
                     cor_p += [(g, v) for _, v in e.child.phrases]
                 elif role == "opener":
                     wrong_p += [(g, v) for _, v in e.child.phrases]
@@ -407,7 +412,9 @@ class RoleModel:
             self._correct_phrases[s] = cor_p
             self._wrong_phrases[s] = wrong_p
             if kinds[s] == "motion":
-                self._modelled[s] = _modelled_gestures(model, s, self.roles[s])
+                self._modelled[s] = [
+                    (t, _rest_cost(t)) for t in _modelled_gestures(model, s, self.roles[s])
+                ]
         # The wizard's give-up point: the prompts a trial had when it ended without a
         # consequence (most often), pooled over skills; None if no trial was given up.
         given_up = [
@@ -476,17 +483,20 @@ class RoleModel:
             travel = hand_reach(rel)
             moved = min(float(travel.max()) / 2.0, 1.0) if len(travel) else 0.0
             act = active_part(rel, reach=_ACTIVE_FOREARMS)
-            cor = [(r, a) for g, r, a in self._correct.get(skill, []) if g != exclude]
+            views = _with_mirror(rel)
+            cor = [(r, a, ar) for g, r, a, ar in self._correct.get(skill, []) if g != exclude]
             # Both ways: the child's motion holds a rewarded answer, and a rewarded answer's
             # window holds the child's active motion (a longer motion than the answer misses).
-            to_cor = max((_gesture_similarity(a, rel) for _, a in cor), default=0.0)
+            to_cor = max((_gesture_similarity(a, views, ar) for _, a, ar in cor), default=0.0)
+            act_rest = _rest_cost(act)
             from_cor = (
-                max((_gesture_similarity(act, r) for r, _ in cor), default=0.0)
+                max((_gesture_similarity(act, r, act_rest) for r, _, _ in cor), default=0.0)
                 if act is not None
                 else 0.0
             )
             to_model = max(
-                (_gesture_similarity(t, rel) for t in self._modelled.get(skill, [])), default=0.0
+                (_gesture_similarity(t, views, tr) for t, tr in self._modelled.get(skill, [])),
+                default=0.0,
             )
             return np.array([spoke, moved, to_cor, from_cor, to_model, _still_share(rel)])
         f = np.zeros(5)
@@ -565,13 +575,26 @@ def _still_share(rel: np.ndarray) -> float:
     return min(still / _GESTURE_HZ / _QUIET_S, 1.0)
 
 
-def _gesture_similarity(template: np.ndarray | None, rel: np.ndarray) -> float:
-    """Share of ``template`` the motion ``rel`` reproduces somewhere (either hand): 1 - its
-    subsequence-DTW cost over the cost of staying at rest, floored at 0."""
-    if template is None or len(rel) < 2:
+def _with_mirror(rel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A motion and the same motion made with the other hand (a child facing the robot may
+    answer with either), made once for every template it is compared with."""
+    return rel, np.ascontiguousarray(mirror_arms(rel))
+
+
+def _rest_cost(template: np.ndarray | None) -> float:
+    """What matching ``template`` costs a child who stays at rest: its frames' mean reach."""
+    return 0.0 if template is None else float(np.linalg.norm(template, axis=1).mean())
+
+
+def _gesture_similarity(
+    template: np.ndarray | None, views: tuple[np.ndarray, np.ndarray], rest: float
+) -> float:
+    """Share of ``template`` the motion reproduces somewhere (``views``: the motion and its
+    mirror, :func:`_with_mirror`): 1 - its subsequence-DTW cost over ``rest``
+    (:func:`_rest_cost` of the template), floored at 0."""
+    if template is None or len(views[0]) < 2:
         return 0.0
-    rest = float(np.linalg.norm(template, axis=1).mean())
-    cost = min(_subsequence_dtw(template, v) for v in (rel, np.ascontiguousarray(mirror_arms(rel))))
+    cost = min(_subsequence_dtw(template, v) for v in views)
     return max(0.0, 1.0 - cost / max(rest, EPS))
 
 
