@@ -369,11 +369,8 @@ def action_distances(
 ) -> np.ndarray:
     """D_a (eq. 3) between the model's actions ``indices``, in the model's joint units:
     ``(len(indices), len(indices))``."""
-    acts = [model.actions[int(i)] for i in indices]
-    if not acts:
-        return np.zeros((0, 0))
-    matcher = ExecutedActionMatcher(model, distance=distance, embedder=embedder)
-    return distance.pairwise(_pack_actions(acts, matcher))
+    parts = action_distance_parts(model, indices, distance=distance, embedder=embedder)
+    return distance.combine_parts(*parts)
 
 
 def action_distance_parts(

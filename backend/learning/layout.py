@@ -165,7 +165,4 @@ def skill_distances(
         opens = trial_openings(model)[np.asarray(indices, dtype=np.int64)]
         d, weight = reweigh_by_opening(gest, verbal, opens)
         return d, weight
-    d = distance.combine_parts(gest, verbal)
-    d = 0.5 * (d + d.T)
-    np.fill_diagonal(d, 0.0)
-    return d, None
+    return distance.combine_parts(gest, verbal), None
