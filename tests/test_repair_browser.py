@@ -59,6 +59,15 @@ def browser(server: dict[str, Any]) -> Iterator[Any]:
         b.close()
 
 
+def _new_page(browser: Any) -> tuple[Any, Any, list[str]]:
+    """A 1280x800 page in a browser context of its own, and the page errors it reports."""
+    ctx = browser.new_context(viewport={"width": 1280, "height": 800})
+    page = ctx.new_page()
+    errors: list[str] = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    return ctx, page, errors
+
+
 def _login(page: Any, base: str, model: int, user: str = "ana") -> None:
     page.goto(f"{base}/login?next=/repair%3Fmodel%3D{model}")
     page.fill("#login-user", user)
@@ -94,10 +103,7 @@ def _msg(page: Any, words: str) -> str:
 
 def test_repair_page_end_to_end(server: dict[str, Any], browser: Any, tmp_path: Path) -> None:
     api, mid = server["api"], server["small"]
-    ctx = browser.new_context(viewport={"width": 1280, "height": 800})
-    page = ctx.new_page()
-    errors: list[str] = []
-    page.on("pageerror", lambda e: errors.append(str(e)))
+    ctx, page, errors = _new_page(browser)
     _login(page, server["base"], mid)
     print(f"\nfirst page on a fresh server: {json.dumps(page.evaluate('window.__repairTimings'))}")
     view = _draft(api, mid)
@@ -292,8 +298,7 @@ def test_learning_a_new_version_from_the_page(server: dict[str, Any], browser: A
 
 
 def test_first_render_of_4000_actions(server: dict[str, Any], browser: Any, tmp_path: Path) -> None:
-    ctx = browser.new_context(viewport={"width": 1280, "height": 800})
-    page = ctx.new_page()
+    ctx, page, _ = _new_page(browser)
     _login(page, server["base"], server["small"])  # log in once, then open the big model
     ctx.tracing.start(screenshots=False, snapshots=False)
     page.goto(f"{server['base']}/repair?model={server['large']}")
@@ -321,8 +326,7 @@ def test_a_researcher_reads_the_model_but_cannot_repair_it(
     server: dict[str, Any], browser: Any
 ) -> None:
     api, mid = server["api"], server["large"]
-    ctx = browser.new_context(viewport={"width": 1280, "height": 800})
-    page = ctx.new_page()
+    ctx, page, _ = _new_page(browser)
     _login(page, server["base"], mid, user="rita")
     _msg(page, "Read only")
     assert page.locator("#repair-tree [data-focus^=rename]").count() == 0
@@ -342,10 +346,7 @@ def test_a_skills_cluster_map_shows_its_actions_by_behavior(
     server: dict[str, Any], browser: Any
 ) -> None:
     api, mid = server["api"], server["small"]
-    ctx = browser.new_context(viewport={"width": 1280, "height": 800})
-    page = ctx.new_page()
-    errors: list[str] = []
-    page.on("pageerror", lambda e: errors.append(str(e)))
+    ctx, page, errors = _new_page(browser)
     _login(page, server["base"], mid)
     shown = int(page.evaluate("new URLSearchParams(location.search).get('model')"))
     res = api.get(f"{M}/{shown}/draft")

@@ -1,8 +1,8 @@
 """A picture of clusters: a skill's actions laid out in the plane so that D_a is kept.
 
 The repair page draws each skill's actions as points coloured by their behavior: an action
-that sits among another behavior's points is a likely repair. The layout is classical
-(Torgerson) multidimensional scaling of the D_a matrix (Torgerson 1952; Borg & Groenen,
+that sits among another behavior's points is a likely repair. The layout starts from
+classical (Torgerson) multidimensional scaling of the D_a matrix (Torgerson 1952; Borg & Groenen,
 *Modern Multidimensional Scaling*, ch. 12): with squared distances ``D2`` and the centring
 matrix ``J = I - 11^T / n``, ``B = -1/2 J D2 J`` is the Gram matrix of points that have those
 distances, and its top eigenvectors scaled by ``sqrt(eigenvalue)`` are the best
@@ -34,6 +34,20 @@ from backend.learning.executed import action_distance_parts, trial_openings
 from backend.learning.recordings import BehaviorModel
 
 
+def _symmetric(distances: np.ndarray) -> np.ndarray:
+    """A square, finite distance matrix, symmetrised (D_a is symmetric up to rounding) with a
+    zero diagonal; anything else is refused by name."""
+    d = np.asarray(distances, dtype=np.float64)
+    if d.ndim != 2 or d.shape[0] != d.shape[1]:
+        raise ValueError(f"distances must be a square matrix, got shape {d.shape}")
+    if not np.isfinite(d).all():
+        i, j = (int(v) for v in np.argwhere(~np.isfinite(d))[0])
+        raise ValueError(f"distances must be finite, got {d[i, j]} at ({i}, {j})")
+    d = 0.5 * (d + d.T)
+    np.fill_diagonal(d, 0.0)
+    return d
+
+
 class ClassicalMDS:
     """Classical MDS of a precomputed distance matrix.
 
@@ -59,17 +73,10 @@ class ClassicalMDS:
         self.n_components = n_components
 
     def fit(self, distances: np.ndarray) -> ClassicalMDS:
-        d = np.asarray(distances, dtype=np.float64)
-        if d.ndim != 2 or d.shape[0] != d.shape[1]:
-            raise ValueError(f"distances must be a square matrix, got shape {d.shape}")
-        if not np.isfinite(d).all():
-            i, j = (int(v) for v in np.argwhere(~np.isfinite(d))[0])
-            raise ValueError(f"distances must be finite, got {d[i, j]} at ({i}, {j})")
+        d = _symmetric(distances)
         if self.n_components < 1:
             raise ValueError(f"n_components must be at least 1, got {self.n_components}")
         n, k = len(d), self.n_components
-        d = 0.5 * (d + d.T)  # D_a is symmetric up to rounding
-        np.fill_diagonal(d, 0.0)
         if n == 0:
             self.embedding_ = np.zeros((0, k))
             self.eigenvalues_ = np.zeros(k)
@@ -121,10 +128,8 @@ class ActionMap:
         self.max_iter = max_iter
 
     def fit(self, distances: np.ndarray) -> ActionMap:
-        init = ClassicalMDS(n_components=2).fit(distances).embedding_  # checks the input
-        target = np.asarray(distances, dtype=np.float64)
-        target = 0.5 * (target + target.T)
-        np.fill_diagonal(target, 0.0)
+        target = _symmetric(distances)
+        init = ClassicalMDS(n_components=2).fit(target).embedding_
         n = len(target)
         if n > 2 and np.ptp(init) > 0:
             xy, _ = smacof(

@@ -524,12 +524,9 @@ def skill_map(db: Session, model_id: int, skill: int, *, embedder: Any) -> dict[
     actions in the skill, with their distances. The points carry no behavior: the page
     colours them from the draft it already has.
     """
-    row = get_version(db, model_id, with_actions=True)
-    base = load_base(db, model_id)
+    base = load_base(db, model_id)  # without the joint blobs: bad input is refused first
     draft = _open_draft(db, model_id)
-    state = (
-        apply_ops(base, draft.ops[: draft.applied]) if draft is not None else DraftState.of(base)
-    )
+    state = apply_ops(base, draft.ops[: draft.applied] if draft is not None else [])
     if skill not in state.skills():
         raise RepairNotFoundError(f"model {model_id} has no skill {skill}")
     members = np.flatnonzero((state.skill == skill) & state.live())
@@ -538,6 +535,7 @@ def skill_map(db: Session, model_id: int, skill: int, *, embedder: Any) -> dict[
             f"skill {skill} holds {len(members)} actions; a map lays out at most "
             f"{MAP_MAX_ACTIONS}: split the skill first"
         )
+    row = get_version(db, model_id, with_actions=True)
     model, _deleted = behavior_model_of(row)
     metric = version_distance(row.distance_state, model, embedder=embedder)
     reweigh = (row.learning_params or {}).get("behavior_modality") == "opening"

@@ -271,8 +271,9 @@ def audit(model_id: int, db: DbDep, limit: int = 500) -> list[dict[str, Any]]:
 @router.get(
     "/{model_id}/skills/{skill}/map",
     responses={404: {"model": ErrorOut}, 422: {"model": ErrorOut}},
-    summary="A picture of one skill's clusters: its actions in the plane, D_a kept "
-    "(classical MDS; the open draft's membership)",
+    summary="A picture of one skill's clusters: its actions in the plane, the distances its "
+    "behaviors were cut on kept (metric MDS; the open draft's membership), each with its "
+    "nearest actions",
 )
 def skill_map(model_id: int, skill: int, db: DbDep, settings: SettingsDep) -> dict[str, Any]:
     embedder = shared_embedder(settings.embedding_model)

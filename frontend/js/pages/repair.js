@@ -118,6 +118,17 @@ function readOnlyView(tree) {
   };
 }
 
+// One request per key while it is wanted again; a failed one is forgotten, so a retry asks anew.
+function cached(cache, key, load) {
+  if (!cache.has(key)) {
+    cache.set(key, load().catch((e) => {
+      cache.delete(key);
+      throw e;
+    }));
+  }
+  return cache.get(key);
+}
+
 export async function render(root) {
   linkStyles();
   const { page, els } = layout();
@@ -310,12 +321,7 @@ export async function render(root) {
     skillMap(skill) {
       // The layout depends only on which actions the skill holds: moves in or out redo it.
       const ids = skill.behaviors.flatMap((b) => b.actions).sort((a, b) => a - b);
-      const key = `${modelId}:${skill.id}:${ids.join(",")}`;
-      if (!maps.has(key)) maps.set(key, repairApi.skillMap(modelId, skill.id).catch((e) => {
-        maps.delete(key);
-        throw e;
-      }));
-      return maps.get(key);
+      return cached(maps, `${modelId}:${skill.id}:${ids.join(",")}`, () => repairApi.skillMap(modelId, skill.id));
     },
     toggleChecked(id) {
       if (ui.checked.has(id)) ui.checked.delete(id);
@@ -387,12 +393,7 @@ export async function render(root) {
       return op({ type: "split", behavior, actions });
     },
     loadJoints(action) {
-      const key = `${modelId}:${action}`;
-      if (!joints.has(key)) joints.set(key, repairApi.action(modelId, action).catch((e) => {
-        joints.delete(key);
-        throw e;
-      }));
-      return joints.get(key);
+      return cached(joints, `${modelId}:${action}`, () => repairApi.action(modelId, action));
     },
     async replay(action) {
       try {
