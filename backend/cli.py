@@ -155,14 +155,10 @@ def cmd_delete(args: argparse.Namespace, settings: Settings) -> int:
 
 
 def cmd_simulate(args: argparse.Namespace, settings: Settings) -> int:
-    from backend.simulation import simulate_dataset, write_dataset
+    from backend.simulation import write_dataset
+    from backend.simulation.__main__ import dataset_from_args
 
-    demos = simulate_dataset(
-        n_participants=args.participants,
-        n_sessions=args.sessions,
-        n_trials=args.trials,
-        random_state=args.seed,
-    )
+    demos = dataset_from_args(args)
     paths = [str(p) for p in write_dataset(Path(args.out), demos, gzip=args.gzip)]
     _out(args, paths, lambda: f"wrote {len(paths)} sessions to {args.out}")
     return EXIT_OK
@@ -614,6 +610,8 @@ def cmd_bridge(args: argparse.Namespace, settings: Settings) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from backend.simulation.__main__ import add_arguments as add_simulation_arguments
+
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument(
         "--json", action="store_true", help="print only JSON on stdout (progress on stderr)"
@@ -667,12 +665,7 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser(
         "simulate", parents=[common], help="write seeded simulated DTT sessions as bundles"
     )
-    s.add_argument("--out", "-o", required=True, help="directory to write the bundles to")
-    s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--participants", type=int, default=4)
-    s.add_argument("--sessions", type=int, default=4, help="sessions per participant")
-    s.add_argument("--trials", type=int, default=9, help="trials per session")
-    s.add_argument("--gzip", action="store_true")
+    add_simulation_arguments(s)
     s.set_defaults(func=cmd_simulate)
 
     s = sub.add_parser(

@@ -9,7 +9,9 @@ differently configured simulations (NAO-scale robot motion; a wizard with other 
 wizards with mixed wording), plus two held-out datasets (seed 7; seed 11 with two wizards)
 that were not looked at while the default preset was first designed, seven fresh ones
 (``FRESH``) that no setting was chosen on, and five of other protocols and rigs (4, 6 and 8
-skills; 30 / 15 Hz joints; a worse tracker and recogniser: ``VARIED``), each group averaged apart.
+skills; 30 / 15 Hz joints; a worse tracker and recogniser: ``VARIED``), and five whose
+gestures are real recordings (``RECORDED``: MSR Action3D takes, one recorded subject per
+simulated person), each group averaged apart.
 """
 
 from __future__ import annotations
@@ -63,6 +65,11 @@ VARIED: list[tuple[str, int, SimulationConfig | None]] = [
     for name, (seed, cfg) in clustering_sweep.VARIED.items()
 ]
 """Other protocols and rigs (``clustering_sweep.py --datasets varied``)."""
+RECORDED: list[tuple[str, int, SimulationConfig | None]] = [
+    (f"recorded: {name}", seed, cfg) for name, (seed, cfg) in clustering_sweep.RECORDED.items()
+]
+"""Real motion (``clustering_sweep.py --datasets recorded``): MSR Action3D takes for the
+gestures it has a class for, one recorded subject per simulated person."""
 
 
 def quality(embedder: PhraseEmbedder, seeds: list[int]) -> None:
@@ -85,6 +92,8 @@ def quality(embedder: PhraseEmbedder, seeds: list[int]) -> None:
     configs += FRESH
     n_fresh = len(configs)
     configs += VARIED
+    n_varied = len(configs)
+    configs += RECORDED
     means: dict[str, list[tuple[float, float, float]]] = {"default": [], "paper": []}
     for name, seed, cfg in configs:
         demos = simulate_dataset(random_state=seed, config=cfg)
@@ -103,8 +112,11 @@ def quality(embedder: PhraseEmbedder, seeds: list[int]) -> None:
             (f"{n_main} datasets", np.array(rows[:n_main])),
             ("2 held-out datasets", np.array(rows[n_main:n_held])),
             (f"{len(FRESH)} fresh datasets", np.array(rows[n_held:n_fresh])),
-            (f"{len(VARIED)} varied datasets", np.array(rows[n_fresh:])),
+            (f"{len(VARIED)} varied datasets", np.array(rows[n_fresh:n_varied])),
+            (f"{len(RECORDED)} recorded-gesture datasets", np.array(rows[n_varied:])),
         ):
+            if not len(a):
+                continue
             print(
                 f"mean over {label} [{preset}]: segF1 {a[:, 0].mean():.3f}  skills acc {a[:, 1].mean():.3f}  behaviors acc {a[:, 2].mean():.3f}"
             )

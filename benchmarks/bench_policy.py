@@ -13,6 +13,7 @@ Both presets are scored on the same learned model per fold.
     python benchmarks/bench_policy.py --data DIR      # bundles from DIR instead of simulating
     python benchmarks/bench_policy.py --seed 5        # another simulated dataset
     python benchmarks/bench_policy.py --wizards 2     # two wizards, each in their own style
+    python benchmarks/bench_policy.py --recorded-gestures  # real (MSR Action3D) gestures
 """
 
 from __future__ import annotations
@@ -45,6 +46,7 @@ from backend.learning.policy import KNNPolicy, PolicyParams
 from backend.learning.recordings import trial_recordings
 from backend.learning.states import PolicyState, child_state_from_trial, state_window_s
 
+MSR = Path(__file__).resolve().parents[2] / "shared" / "data" / "msr-action3d-arm-gestures.json"
 PRESETS = ("paper", "default")
 KINDS = ("all", "gestural", "verbal")
 CELLS = ("all", "certain", "uncertain")
@@ -87,7 +89,10 @@ def summary(pooled: dict) -> str:
 
 
 def simulate(
-    wording: str = "standard", random_state: int = 0, n_wizards: int = 1
+    wording: str = "standard",
+    random_state: int = 0,
+    n_wizards: int = 1,
+    recorded_gestures: Path | None = None,
 ) -> list[Demonstration]:
     from backend.simulation import SimulationConfig, simulate_dataset
 
@@ -96,7 +101,11 @@ def simulate(
         n_sessions=4,
         n_trials=9,
         random_state=random_state,
-        config=SimulationConfig(wording=wording, n_wizards=n_wizards),
+        config=SimulationConfig(
+            wording=wording,
+            n_wizards=n_wizards,
+            recorded_gestures=str(recorded_gestures) if recorded_gestures else None,
+        ),
     )
 
 
@@ -296,6 +305,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="wizards teaching the simulated participants (each in their own wording and "
         "gestures; the training folds then mix them)",
     )
+    ap.add_argument(
+        "--recorded-gestures",
+        type=Path,
+        nargs="?",
+        const=MSR,
+        help="draw the gestures a recording has a class for from this tlfd.gestures/1 file "
+        "(each simulated person moves as one recorded subject; default file: the real MSR "
+        "Action3D gestures in shared/data)",
+    )
     args = ap.parse_args(argv)
 
     t_all = time.perf_counter()
@@ -305,8 +323,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         demos = [read_bundle(p) for p in sorted(args.data.glob("*.json*"))]
         alt = None
     else:
-        demos = simulate("standard", args.seed, args.wizards)
-        alt = simulate("alternative", args.seed + 1, args.wizards)
+        demos = simulate("standard", args.seed, args.wizards, args.recorded_gestures)
+        alt = simulate("alternative", args.seed + 1, args.wizards, args.recorded_gestures)
     parts = sorted({d.session.participant for d in demos})
     folds = parts[-2:] if args.quick else parts
     figures: dict[str, Any] = {"folds": folds, "n_sessions": len(demos)}

@@ -118,6 +118,25 @@ WIZARDS_FRESH: dict[str, tuple[int, SimulationConfig | None]] = {
 }
 """Multi-wizard datasets no setting was chosen on (``--datasets wizards-fresh``): like
 ``fresh``, check an idea here last."""
+MSR = ROOT.parent / "shared" / "data" / "msr-action3d-arm-gestures.json"
+RECORDED: dict[str, tuple[int, SimulationConfig | None]] = (
+    {
+        f"rec{seed}": (
+            seed,
+            SimulationConfig(
+                recorded_gestures=str(MSR),
+                n_wizards=wizards,
+                wording="mixed" if wizards > 1 else "standard",
+            ),
+        )
+        for seed, wizards in ((0, 1), (3, 1), (5, 1), (40, 1), (41, 2))
+    }
+    if MSR.exists()
+    else {}
+)
+"""Real motion (``--datasets recorded``): the gestures MSR Action3D has a class for are its
+recordings, each simulated person moving as one recorded subject
+(``backend.simulation.recorded``). Like ``fresh``, no setting was chosen on them."""
 DATASETS |= FRESH | VARIED
 FOLDS: dict[str, tuple[int, str]] = {
     f"f{seed}{held}": (seed, held) for seed in range(6) for held in ("P01", "P02", "P03", "P04")
@@ -132,8 +151,9 @@ GROUPS = {
     "all": list(DATASETS),
     "wizards": ["m9", "mixed", "h11", *WIZARDS],
     "wizards-fresh": list(WIZARDS_FRESH),
+    "recorded": list(RECORDED),
 }
-DATASETS |= WIZARDS | WIZARDS_FRESH  # not in "all", which stays the 21 above
+DATASETS |= WIZARDS | WIZARDS_FRESH | RECORDED  # not in "all", which stays the 21 above
 
 CLUSTERING_FIELDS = frozenset(inspect.signature(TwoStageClustering).parameters) & frozenset(
     f.name for f in dataclasses.fields(LearningParams)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 SKILLS: tuple[str, ...] = (
     "emotion_sad", "emotion_happy", "emotion_angry", "manding",
@@ -58,6 +59,9 @@ class SimulationConfig:
     child_fidgets_per_min: float = 2.0
     max_corrections: int = 3  # prompts / error corrections before the trial is given up
     population_seed: int | None = None  # None: 0 in simulate_session, the seed in simulate_dataset
+    # A tlfd.gestures/1 file (e.g. shared/data/msr-action3d-arm-gestures.json): the gestures
+    # it has a class for are real recordings (backend.simulation.recorded); None: keyframed.
+    recorded_gestures: str | None = None
 
     def __post_init__(self) -> None:
         unknown = [s for s in self.skills if s not in SKILLS]
@@ -86,6 +90,8 @@ class SimulationConfig:
             raise ValueError("rates must be positive")
         if self.n_wizards < 1 or self.max_corrections < 1:
             raise ValueError("n_wizards and max_corrections must be at least 1")
+        if self.recorded_gestures is not None and not Path(self.recorded_gestures).is_file():
+            raise ValueError(f"recorded_gestures: no such file {self.recorded_gestures!r}")
         lo, hi = self.response_window_s
         if not 0.5 <= lo <= hi:
             raise ValueError("response_window_s must be (lo, hi) with 0.5 <= lo <= hi")

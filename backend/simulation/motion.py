@@ -17,6 +17,7 @@ from typing import cast
 import numpy as np
 
 from backend.demonstrations.bundle import N_CHANNELS
+from backend.simulation.recorded import RECORDED_CLASS, GestureRecordings
 
 LEFT, RIGHT = 1, -1  # side sign: the left arm lies at +x
 
@@ -110,10 +111,17 @@ Keyframe = tuple[float, ArmPose | None, ArmPose | None]
 
 
 class Body:
-    """A person's arm kinematics: turns keyframed poses into 12-channel frames."""
+    """A person's arm kinematics: turns keyframed poses into 12-channel frames.
 
-    def __init__(self, style: MotionStyle) -> None:
+    ``recorded``: the recordings this person's gestures are drawn from and the subject they
+    move as (:mod:`backend.simulation.recorded`); ``None``: every gesture keyframed.
+    """
+
+    def __init__(
+        self, style: MotionStyle, *, recorded: tuple[GestureRecordings, int] | None = None
+    ) -> None:
         self.style = style
+        self.recorded = recorded
         self.arm_m = style.arm_m
         self.upper_m = style.arm_m * style.upper_arm_share
         self.fore_m = style.arm_m - self.upper_m
@@ -397,7 +405,24 @@ def gesture_keyframes(
 def gesture_frames(
     body: Body, name: str, *, rate_hz: float, rng: np.random.Generator, side: int | None = None
 ) -> np.ndarray:
-    """One repetition of a gesture as clean ``(n, 12)`` frames, first and last at rest."""
+    """One repetition of a gesture as clean ``(n, 12)`` frames, first and last at rest: a
+    recording when the body has recordings of the gesture, else keyframed."""
+    if body.recorded is not None and name in RECORDED_CLASS:
+        recordings, subject = body.recorded
+        if side is None:
+            side = body.style.dominant_side if rng.random() < 0.9 else -body.style.dominant_side
+        frames = recordings.frames(
+            name,
+            subject=subject,
+            rest=body.rest_frames(1)[0],
+            forearm_m=body.fore_m,
+            side=side,
+            speed=body.style.speed,
+            rate_hz=rate_hz,
+            rng=rng,
+        )
+        if frames is not None:
+            return frames
     keys = gesture_keyframes(name, style=body.style, rng=rng, side=side)
     n = int(np.ceil(keys[-1][0] * rate_hz)) + 1
     return body.frames_from_keyframes(keys, n=n, rate_hz=rate_hz)

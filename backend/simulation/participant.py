@@ -17,6 +17,7 @@ import numpy as np
 from backend.demonstrations.bundle import JointStream, Phrase
 from backend.simulation.config import SKILLS, SimulationConfig, response_kind
 from backend.simulation.motion import Body, MotionStyle, gesture_frames
+from backend.simulation.recorded import recorded_person
 from backend.simulation.speech import REWARDS, child_answer, recognise, speech_duration_s
 from backend.simulation.streams import render_stream
 
@@ -106,7 +107,15 @@ class SimulatedParticipant:
             arm_m=cfg.child_arm_m,
             arm_spread=cfg.arm_spread,
         )
-        self.body = Body(self.style)
+        self.body = Body(
+            self.style,
+            recorded=recorded_person(
+                cfg.recorded_gestures,
+                role="participant",
+                name=name,
+                population_seed=population_seed,
+            ),
+        )
         rng = person_rng(f"participant/{name}/behavior", population_seed)
         self.p_correct = float(
             np.clip(rng.normal(cfg.share_correct, cfg.participant_spread), 0.0, 1.0)

@@ -25,6 +25,7 @@ from backend.simulation.participant import (
     SimulatedParticipant,
     person_rng,
 )
+from backend.simulation.recorded import recorded_person
 from backend.simulation.speech import WizardVoice, recognise
 from backend.simulation.streams import render_stream
 
@@ -60,7 +61,12 @@ class SimulatedWizard:
             # The NAO's own joints: the wizard's motion scaled to its 0.21 m arms.
             style = replace(style, arm_m=NAO_ARM_M * style.arm_m / config.wizard_arm_m)
         self.style = style
-        self.body = Body(style)
+        self.body = Body(
+            style,
+            recorded=recorded_person(
+                config.recorded_gestures, role="wizard", name=name, population_seed=population_seed
+            ),
+        )
         wording = config.wording
         if wording == "mixed":
             wording = "standard" if rng.random() < 0.5 else "alternative"
