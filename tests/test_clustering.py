@@ -20,6 +20,7 @@ from backend.learning.clustering import (
     linkage_tree,
     median_partition,
     nearest_indices,
+    prune_incidental_behaviors,
     redelivered_openings,
     reweigh_by_opening,
     shared_neighbor_distances,
@@ -904,3 +905,47 @@ def test_the_reward_button_names_each_consequence_behavior() -> None:
         Action("S-test", 0, 7.1, 8.5, "here is your song", np.zeros((0, 12))),
     ]
     assert rewards_of_actions(trial, acts) == [None, None, "song"]
+
+
+def test_rare_silent_behaviors_are_pruned_as_incidental_motion() -> None:
+    # Skill 0 has 6 trials (0-5), skill 1 has 3 (6-8). Behavior 2: silent, in 1 of 6
+    # trials (a scratch): pruned. Behavior 3: silent, in 3 of 6 (a gesture-only prompt):
+    # kept. Behavior 4: in 1 of 6 but spoken once: kept. Behavior 6: silent, in 1 of 3
+    # trials of skill 1: at the share (1/3), kept.
+    behavior = np.array([0, 0, 0, 0, 0, 0, 1, 2, 3, 3, 3, 4, 4, 5, 5, 5, 6])
+    skill = np.array([0] * 13 + [1] * 4)
+    trial = np.array([0, 1, 2, 3, 4, 5, 0, 2, 1, 3, 5, 4, 4, 6, 7, 8, 6])
+    silent = np.zeros(len(behavior), dtype=bool)
+    silent[[7, 8, 9, 10, 11, 16]] = True
+    out = prune_incidental_behaviors(behavior, skill, trial, silent=silent, min_share=1 / 3)
+    assert out[7] == -1
+    # The others keep their order, renumbered without the gap.
+    np.testing.assert_array_equal(out, [0, 0, 0, 0, 0, 0, 1, -1, 2, 2, 2, 3, 3, 4, 4, 4, 5])
+    # Off: nothing changes; already-pruned actions stay pruned.
+    same = prune_incidental_behaviors(behavior, skill, trial, silent=silent, min_share=0.0)
+    np.testing.assert_array_equal(same, behavior)
+    behavior[0] = -1
+    assert (
+        prune_incidental_behaviors(behavior, skill, trial, silent=silent, min_share=1 / 3)[0] == -1
+    )
+
+
+def test_the_default_prunes_the_wizards_stray_motion_and_no_true_action(embedder) -> None:
+    """The simulated wizard scratches, touches their nose or rests a hand on a hip between
+    actions (not actions). Measured when written on seed 0: 47 behaviors without the rule,
+    40 with it (38 true), behavior accuracy 0.975 both."""
+    from backend.simulation import simulate_dataset
+
+    demos = simulate_dataset(random_state=0)
+    trials = [t for d in demos for t in trial_recordings(d)]
+    on = learn_behavior_model(trials, embedder=embedder)
+    off = learn_behavior_model(
+        trials, params=LearningParams(min_silent_behavior_share=0.0), embedder=embedder
+    )
+    a, b = score_clustering(demos, on.model), score_clustering(demos, off.model)
+    assert a["behaviors"]["accuracy"] == b["behaviors"]["accuracy"]
+    assert a["behaviors"]["clusters"] <= b["behaviors"]["clusters"] - 4
+    pruned = np.flatnonzero(
+        (on.model.behavior_of_action == PRUNED) & (off.model.behavior_of_action != PRUNED)
+    )
+    assert len(pruned) and all(on.model.actions[i].phrase is None for i in pruned)

@@ -573,6 +573,13 @@ class TwoStageClustering:
     prompt_min_silhouette:
         With ``wording_roles``, the mean silhouette a cut of a skill's prompts (its actions
         worded neither like its S^D nor like its consequences) must exceed to split them.
+    min_silent_behavior_share:
+        A behavior made only of silent actions (no robot phrase) and seen in fewer than this
+        share of its skill's trials is incidental motion (the wizard scratching, adjusting
+        their arms between actions), not a demonstrated behavior: its actions are pruned,
+        so trial histories skip them. A behavior the wizard shows on purpose recurs: a
+        gesture-only prompt is given in many trials of its skill (needs ``phrases`` in
+        :meth:`fit`; ``0``: off).
     wording_roles:
         Stage 3 reads roles from where each wording comes in trials (:func:`worded_like`): a
         skill's S^D-worded actions are one behavior; its consequence-worded actions and its
@@ -636,6 +643,7 @@ class TwoStageClustering:
         join_wizard_halves: bool = False,
         gesture_split: bool = False,
         prompt_min_silhouette: float = MIN_SILHOUETTE,
+        min_silent_behavior_share: float = 0.0,
     ) -> None:
         # Refused here, not minutes into a fit: learning parameters arrive from the CLI and REST.
         for name, value, allowed in (
@@ -682,6 +690,7 @@ class TwoStageClustering:
         self.join_wizard_halves = join_wizard_halves
         self.gesture_split = gesture_split
         self.prompt_min_silhouette = prompt_min_silhouette
+        self.min_silent_behavior_share = min_silent_behavior_share
         self.opening_split = opening_split
         self.behavior_cap = behavior_cap
         self.behavior_cap_slack = behavior_cap_slack
@@ -989,6 +998,14 @@ class TwoStageClustering:
                     continue
                 behavior_of_action[idx] = lab + next_id
                 next_id += int(lab.max(initial=-1)) + 1
+        if self.min_silent_behavior_share > 0 and phrases is not None:
+            behavior_of_action = prune_incidental_behaviors(
+                behavior_of_action,
+                skill_of_action,
+                trial_of_action,
+                silent=np.array([not p for p in phrases], dtype=bool),
+                min_share=self.min_silent_behavior_share,
+            )
         self.skill_of_action_ = skill_of_action
         self.behavior_of_action_ = behavior_of_action
         return self
@@ -1156,6 +1173,35 @@ class TwoStageClustering:
         return copy.copy(self)._fit_skills(
             d, owner, trials, opens, gesture_part=gesture_part, wizards=wizards
         )
+
+
+def prune_incidental_behaviors(
+    behavior_of_action: np.ndarray,
+    skill_of_action: np.ndarray,
+    trial_of_action: np.ndarray,
+    *,
+    silent: np.ndarray,
+    min_share: float,
+) -> np.ndarray:
+    """Behavior labels with each all-``silent`` behavior seen in fewer than ``min_share`` of
+    its skill's trials pruned (``-1``); the others renumbered ``0..m-1`` in their order."""
+    out = np.asarray(behavior_of_action, dtype=np.int64).copy()
+    trials_of_skill: dict[int, set[int]] = {}
+    for s, k in zip(skill_of_action.tolist(), trial_of_action.tolist(), strict=True):
+        if s >= 0:
+            trials_of_skill.setdefault(s, set()).add(k)
+    for b in np.unique(out[out >= 0]):
+        members = np.flatnonzero(out == b)
+        if not silent[members].all():
+            continue
+        s = int(skill_of_action[members[0]])
+        seen = len(set(trial_of_action[members].tolist()))
+        if seen < min_share * len(trials_of_skill.get(s, ())):
+            out[members] = -1
+    kept = np.unique(out[out >= 0])
+    renumber = np.full(int(kept.max(initial=-1)) + 1, -1, dtype=np.int64)
+    renumber[kept] = np.arange(len(kept))
+    return np.where(out >= 0, renumber[np.maximum(out, 0)], -1)
 
 
 def cross_skill_spread(

@@ -163,6 +163,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "settle_trials": True,
         "join_wizard_halves": True,
         "prompt_min_silhouette": 0.7,
+        "min_silent_behavior_share": 1.0 / 3.0,
         "skill_views": True,
     },
 }
@@ -201,6 +202,7 @@ PRESETS["paper"] = {
     "settle_trials": False,
     "join_wizard_halves": False,
     "prompt_min_silhouette": 0.25,
+    "min_silent_behavior_share": 0.0,
     "skill_views": False,
 }
 
@@ -231,7 +233,10 @@ _RANGES: tuple[tuple[str, float, float], ...] = (
         )
     ),
     *((name, 1, math.inf) for name in ("min_skill_trials", "max_behaviors_per_skill")),
-    *((name, 0.0, 1.0) for name in ("min_skill_share", "skill_split_ratio")),
+    *(
+        (name, 0.0, 1.0)
+        for name in ("min_skill_share", "skill_split_ratio", "min_silent_behavior_share")
+    ),
     ("prompt_min_silhouette", -1.0, 1.0),  # a silhouette's range
 )
 """Where each number may lie (a bad one would fail deep in learning or cluster nonsense)."""
@@ -306,6 +311,7 @@ class LearningParams:
     join_wizard_halves: bool | None = None
     gesture_split: bool | None = None
     prompt_min_silhouette: float | None = None
+    min_silent_behavior_share: float | None = None
     skill_views: bool | None = None
     random_state: int = 0
     extra: dict[str, Any] = field(default_factory=dict)
