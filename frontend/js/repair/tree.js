@@ -224,7 +224,7 @@ export function renderTree(container, view, ctl) {
   const parts = view.skills.map((s) => skillSection(s, view, ctl));
   parts.push(
     bin("Deleted actions", view.deleted_actions, view, ctl, "deleted", "Excluded from the policy and never performed. Select one and press R (or Restore) to bring it back."),
-    bin("Unassigned actions", view.pruned_actions, view, ctl, "pruned", "Clustering left these out (tiny clusters). Drag one onto a behavior, or press M, to assign it."),
+    bin("Unassigned actions", view.pruned_actions, view, ctl, "pruned", "Clustering left these out: trials of a skill cluster too small to keep, and silent motion too rare to be a behavior (the wizard moving between actions). Drag one onto a behavior, or press M, to assign it."),
   );
   container.replaceChildren(...parts.filter(Boolean));
 }
