@@ -174,6 +174,27 @@ def test_a_skill_cut_in_two_by_its_two_wizards_is_joined() -> None:
         TwoStageClustering().fit(np.zeros((3, 3)), [0, 1, 2], wizards=["W1", "W2"])
 
 
+def test_a_wizards_own_wording_does_not_hide_a_skills_other_half() -> None:
+    from backend.learning.clustering import join_wizard_halves
+
+    # Two imitation skills A and B, told apart by gesture (x), each taught by W1 and W2 in
+    # their own words (y): W1's A and B lie nearer each other than A's two halves do, but
+    # across wizards each half's nearest is its own skill's other half.
+    rng = np.random.default_rng(2)
+    centres = [(0, 0), (20, 0), (0, 20), (3, 5), (5, 5), (3, 9), (5, 9)]
+    sizes = [12, 12, 12, 6, 6, 6, 6]  # three shared skills, then A1, B1 (W1), A2, B2 (W2)
+    pts = np.concatenate(
+        [rng.normal(c, 0.3, size=(n, 2)) for c, n in zip(centres, sizes, strict=True)]
+    )
+    d = np.linalg.norm(pts[:, None] - pts[None], axis=2)
+    labels = np.repeat(np.arange(7), sizes)
+    wizards = np.array((["W1", "W2"] * 6) * 3 + ["W1"] * 12 + ["W2"] * 12)
+    out = join_wizard_halves(labels, [d], wizards)
+    # A1 joins A2, B1 joins B2: five skills.
+    assert len(set(out.tolist())) == 5
+    assert out[labels == 3][0] == out[labels == 5][0] != out[labels == 4][0] == out[labels == 6][0]
+
+
 def test_nearest_indices_are_a_stable_argsorts_first_k() -> None:
     rng = np.random.default_rng(3)
     d = rng.integers(0, 6, size=(40, 50)).astype(float)  # many ties

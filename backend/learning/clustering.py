@@ -1539,9 +1539,9 @@ def join_wizard_halves(
     Every wizard teaches a protocol's skills, and a wizard's wording and gestures are their
     own, so one skill can come out as one cluster per wizard. Two clusters are joined when
     each draws at least ``min_share`` of its items from one wizard, not the same one, and
-    they are each other's nearest cluster (mean distance) in one of ``views`` (e.g. the skill
-    graph and D_B; the first view's pairs go first, and a cluster joins one other at
-    most). The rule only runs where the wizards share skills: at most half of the items lie
+    they are each other's nearest cluster of another wizard (mean distance) in one of
+    ``views`` (e.g. the skill graph and D_B; the first view's pairs go first, and a cluster
+    joins one other at most). The rule only runs where the wizards share skills: at most half of the items lie
     in clusters of one wizard (where all do, each wizard taught skills of their own).
     Labels ``0..k-1``.
     """
@@ -1566,6 +1566,14 @@ def join_wizard_halves(
         # Mean distance between every two clusters: M^T D M / (|a| |b|).
         between = onehot.T @ (0.5 * (view + view.T)) @ onehot / np.outer(sizes, sizes)
         np.fill_diagonal(between, np.inf)
+        # Halves are looked for among the other wizards' clusters: a wizard's own wording can
+        # bind two of their skills (imitation skills told apart by the gesture alone) closer
+        # than one skill's two halves, worded by two wizards.
+        own = np.array([o is not None for o in owner])
+        same = own[:, None] & (
+            np.array(owner, dtype=object)[:, None] == np.array(owner, dtype=object)[None, :]
+        )
+        between[same] = np.inf
         nearest = between.argmin(axis=1)
         for a in range(k):
             b = int(nearest[a])
