@@ -9,9 +9,9 @@ differently configured simulations (NAO-scale robot motion; a wizard with other 
 wizards with mixed wording), plus two held-out datasets (seed 7; seed 11 with two wizards)
 that were not looked at while the default preset was first designed, seven fresh ones
 (``FRESH``) that no setting was chosen on, and five of other protocols and rigs (4, 6 and 8
-skills; 30 / 15 Hz joints; a worse tracker and recogniser: ``VARIED``), and five whose
-gestures are real recordings (``RECORDED``: MSR Action3D takes, one recorded subject per
-simulated person), each group averaged apart.
+skills; 30 / 15 Hz joints; a worse tracker and recogniser: ``VARIED``), and seventeen whose
+gestures are real recordings (``RECORDED`` and ``RECORDED_FRESH``: MSR Action3D takes, one
+recorded subject per simulated person, mostly several wizards), each group averaged apart.
 """
 
 from __future__ import annotations
@@ -70,6 +70,11 @@ RECORDED: list[tuple[str, int, SimulationConfig | None]] = [
 ]
 """Real motion (``clustering_sweep.py --datasets recorded``): MSR Action3D takes for the
 gestures it has a class for, one recorded subject per simulated person."""
+RECORDED_FRESH: list[tuple[str, int, SimulationConfig | None]] = [
+    (f"recorded fresh: {name}", seed, cfg)
+    for name, (seed, cfg) in clustering_sweep.RECORDED_FRESH.items()
+]
+"""Real motion, mostly two to four wizards (``--datasets recorded-fresh``)."""
 
 
 def quality(embedder: PhraseEmbedder, seeds: list[int]) -> None:
@@ -94,6 +99,8 @@ def quality(embedder: PhraseEmbedder, seeds: list[int]) -> None:
     configs += VARIED
     n_varied = len(configs)
     configs += RECORDED
+    n_recorded = len(configs)
+    configs += RECORDED_FRESH
     means: dict[str, list[tuple[float, float, float]]] = {"default": [], "paper": []}
     for name, seed, cfg in configs:
         demos = simulate_dataset(random_state=seed, config=cfg)
@@ -113,7 +120,8 @@ def quality(embedder: PhraseEmbedder, seeds: list[int]) -> None:
             ("2 held-out datasets", np.array(rows[n_main:n_held])),
             (f"{len(FRESH)} fresh datasets", np.array(rows[n_held:n_fresh])),
             (f"{len(VARIED)} varied datasets", np.array(rows[n_fresh:n_varied])),
-            (f"{len(RECORDED)} recorded-gesture datasets", np.array(rows[n_varied:])),
+            (f"{len(RECORDED)} recorded-gesture datasets", np.array(rows[n_varied:n_recorded])),
+            (f"{len(RECORDED_FRESH)} fresh recorded-gesture datasets", np.array(rows[n_recorded:])),
         ):
             if not len(a):
                 continue

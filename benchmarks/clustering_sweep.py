@@ -32,6 +32,7 @@ import time
 from collections import Counter
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -119,24 +120,49 @@ WIZARDS_FRESH: dict[str, tuple[int, SimulationConfig | None]] = {
 """Multi-wizard datasets no setting was chosen on (``--datasets wizards-fresh``): like
 ``fresh``, check an idea here last."""
 MSR = ROOT.parent / "shared" / "data" / "msr-action3d-arm-gestures.json"
-RECORDED: dict[str, tuple[int, SimulationConfig | None]] = (
-    {
-        f"rec{seed}": (
-            seed,
-            SimulationConfig(
-                recorded_gestures=str(MSR),
-                n_wizards=wizards,
-                wording="mixed" if wizards > 1 else "standard",
-            ),
-        )
-        for seed, wizards in ((0, 1), (3, 1), (5, 1), (40, 1), (41, 2))
+_RECORDED_CONFIGS: dict[str, tuple[int, dict[str, Any]]] = {
+    "rec0": (0, {}),
+    "rec3": (3, {}),
+    "rec5": (5, {}),
+    "rec40": (40, {}),
+    "rec41": (41, {"n_wizards": 2, "wording": "mixed"}),
+    "rec42": (42, {"n_wizards": 2}),
+    "rec43": (43, {"n_wizards": 3, "wording": "mixed"}),
+    "rec44": (44, {"n_wizards": 2, "wording": "alternative"}),
+    "rec47": (47, {"n_wizards": 2, "wording": "mixed", "robot_scale": True}),
+}
+_RECORDED_FRESH_CONFIGS: dict[str, tuple[int, dict[str, Any]]] = {
+    "rf60": (60, {"n_wizards": 2}),
+    "rf61": (61, {"n_wizards": 2, "wording": "mixed"}),
+    "rf62": (62, {"n_wizards": 3}),
+    "rf63": (63, {"n_wizards": 4, "wording": "mixed"}),
+    "rf64": (64, {}),
+    "rf65": (65, {"n_wizards": 2, "wording": "alternative"}),
+    "rf66": (66, {"n_wizards": 2, "wording": "mixed", "robot_scale": True}),
+    "rf67": (67, {"n_wizards": 3, "wording": "mixed"}),
+}
+
+
+def _recorded(
+    configs: dict[str, tuple[int, dict[str, Any]]],
+) -> dict[str, tuple[int, SimulationConfig | None]]:
+    if not MSR.exists():
+        return {}
+    return {
+        name: (seed, SimulationConfig(recorded_gestures=str(MSR), **kw))
+        for name, (seed, kw) in configs.items()
     }
-    if MSR.exists()
-    else {}
-)
+
+
+RECORDED = _recorded(_RECORDED_CONFIGS)
 """Real motion (``--datasets recorded``): the gestures MSR Action3D has a class for are its
 recordings, each simulated person moving as one recorded subject
-(``backend.simulation.recorded``). Like ``fresh``, no setting was chosen on them."""
+(``backend.simulation.recorded``). Made in the fifteenth session, when two rules were chosen
+looking at them (incidental motion, joining wizards' parts of a skill)."""
+RECORDED_FRESH = _recorded(_RECORDED_FRESH_CONFIGS)
+"""More real-motion datasets, mostly of two to four wizards (``--datasets recorded-fresh``),
+each moving as their own subject: scored for the wizard-join rule's three versions and not
+otherwise looked at."""
 DATASETS |= FRESH | VARIED
 FOLDS: dict[str, tuple[int, str]] = {
     f"f{seed}{held}": (seed, held) for seed in range(6) for held in ("P01", "P02", "P03", "P04")
@@ -152,8 +178,9 @@ GROUPS = {
     "wizards": ["m9", "mixed", "h11", *WIZARDS],
     "wizards-fresh": list(WIZARDS_FRESH),
     "recorded": list(RECORDED),
+    "recorded-fresh": list(RECORDED_FRESH),
 }
-DATASETS |= WIZARDS | WIZARDS_FRESH | RECORDED  # not in "all", which stays the 21 above
+DATASETS |= WIZARDS | WIZARDS_FRESH | RECORDED | RECORDED_FRESH  # not in "all" (the 21 above)
 
 CLUSTERING_FIELDS = frozenset(inspect.signature(TwoStageClustering).parameters) & frozenset(
     f.name for f in dataclasses.fields(LearningParams)

@@ -970,3 +970,45 @@ def test_the_default_prunes_the_wizards_stray_motion_and_no_true_action(embedder
         (on.model.behavior_of_action == PRUNED) & (off.model.behavior_of_action != PRUNED)
     )
     assert len(pruned) and all(on.model.actions[i].phrase is None for i in pruned)
+
+
+def test_two_skills_split_by_two_wizards_are_joined_in_rounds() -> None:
+    from backend.learning.clustering import join_wizard_halves
+
+    # A1, B1 (W1) and A2, B2 (W2): A1 and A2 are mutual nearest; B2's nearest of W1's is A1,
+    # taken in the first round; in the second B1 and B2 are each other's nearest.
+    rng = np.random.default_rng(4)
+    centres = [(30, 0), (0, 30), (30, 30), (0, 0), (-1.2, 1.5), (1, 0), (-1.2, 0)]
+    sizes = [12, 12, 12, 6, 6, 6, 6]  # three shared skills, then A1, B1 (W1), A2, B2 (W2)
+    pts = np.concatenate(
+        [rng.normal(c, 0.05, size=(n, 2)) for c, n in zip(centres, sizes, strict=True)]
+    )
+    d = np.linalg.norm(pts[:, None] - pts[None], axis=2)
+    labels = np.repeat(np.arange(7), sizes)
+    wizards = np.array((["W1", "W2"] * 6) * 3 + ["W1"] * 12 + ["W2"] * 12)
+    out = join_wizard_halves(labels, [d], wizards)
+    assert len(set(out.tolist())) == 5
+    assert out[labels == 3][0] == out[labels == 5][0]  # A1 + A2
+    assert out[labels == 4][0] == out[labels == 6][0]  # B1 + B2
+
+
+def test_a_skill_three_wizards_taught_apart_is_joined_in_two_rounds() -> None:
+    from backend.learning.clustering import join_wizard_halves
+
+    rng = np.random.default_rng(5)
+    centres = [(30, 0), (0, 30), (30, 30), (0, 0), (1, 0), (2.5, 0)]
+    sizes = [12, 12, 12, 6, 6, 6]  # three shared skills, then one skill's W1, W2, W3 parts
+    pts = np.concatenate(
+        [rng.normal(c, 0.05, size=(n, 2)) for c, n in zip(centres, sizes, strict=True)]
+    )
+    d = np.linalg.norm(pts[:, None] - pts[None], axis=2)
+    labels = np.repeat(np.arange(6), sizes)
+    wizards = np.array((["W1", "W2", "W3"] * 4) * 3 + ["W1"] * 6 + ["W2"] * 6 + ["W3"] * 6)
+    out = join_wizard_halves(labels, [d], wizards)
+    assert len(set(out.tolist())) == 4
+    assert len(set(out[labels >= 3].tolist())) == 1
+    # A part two wizards share is not joined with either wizard's own part.
+    two = wizards.copy()
+    two[labels == 5] = np.array(["W1", "W2"] * 3)
+    joined = join_wizard_halves(labels, [d], two)
+    assert joined[labels == 5][0] not in set(joined[labels < 5].tolist())

@@ -1534,15 +1534,20 @@ def join_wizard_halves(
     *,
     min_share: float = 0.8,
 ) -> np.ndarray:
-    """Join the two halves of a skill that two wizards taught, each in their own style.
+    """Join the parts of a skill that several wizards taught, each in their own style.
 
     Every wizard teaches a protocol's skills, and a wizard's wording and gestures are their
-    own, so one skill can come out as one cluster per wizard. Two clusters are joined when
-    each draws at least ``min_share`` of its items from one wizard, not the same one, and
-    they are each other's nearest cluster of another wizard (mean distance) in one of
+    own, so one skill can come out as one cluster per wizard. A cluster's wizards are those
+    holding more than ``1 - min_share`` of its items. Two clusters with no wizard in common
+    are joined when each is the other's nearest such cluster (mean distance) in one of
     ``views`` (e.g. the skill graph and D_B; the first view's pairs go first, and a cluster
-    joins one other at most). The rule only runs where the wizards share skills: at most half of the items lie
-    in clusters of one wizard (where all do, each wizard taught skills of their own).
+    joins one other a round). A wizard's own clusters are never candidates: their wording
+    can bind two of the wizard's skills (imitation skills told apart by the gesture alone)
+    closer than one skill's parts, worded by two wizards. Rounds repeat on the joined
+    clusters until none joins: a skill three wizards taught joins in two, and two skills
+    split by two wizards (a ring: A1 and B2 both nearest A2, which joins A1) in two.
+    The rule only runs where the wizards share skills: at most half of the items lie in
+    clusters of one wizard (where all do, each wizard taught skills of their own).
     Labels ``0..k-1``.
     """
     lab = np.asarray(labels, dtype=np.int64)
@@ -1550,40 +1555,47 @@ def join_wizard_halves(
     k = int(lab.max(initial=-1)) + 1
     if k < 3 or len(set(wiz.tolist())) < 2:
         return lab
-    owner: list[str | None] = []
-    for c in range(k):
-        names, counts = np.unique(wiz[lab == c], return_counts=True)
-        top = int(np.argmax(counts))
-        owner.append(str(names[top]) if counts[top] >= min_share * counts.sum() else None)
-    if np.array([o is not None for o in owner])[lab].mean() > 0.5:
+    sets = _cluster_wizards(lab, wiz, min_share=min_share)
+    if np.array([len(w) == 1 for w in sets])[lab].mean() > 0.5:
         return lab
-    onehot = np.zeros((len(lab), k))
-    onehot[np.arange(len(lab)), lab] = 1.0
-    sizes = onehot.sum(axis=0)
-    out = lab.copy()
-    joined: set[int] = set()
-    for view in views:
-        # Mean distance between every two clusters: M^T D M / (|a| |b|).
-        between = onehot.T @ (0.5 * (view + view.T)) @ onehot / np.outer(sizes, sizes)
-        np.fill_diagonal(between, np.inf)
-        # Halves are looked for among the other wizards' clusters: a wizard's own wording can
-        # bind two of their skills (imitation skills told apart by the gesture alone) closer
-        # than one skill's two halves, worded by two wizards.
-        own = np.array([o is not None for o in owner])
-        same = own[:, None] & (
-            np.array(owner, dtype=object)[:, None] == np.array(owner, dtype=object)[None, :]
-        )
-        between[same] = np.inf
-        nearest = between.argmin(axis=1)
-        for a in range(k):
-            b = int(nearest[a])
-            pair = {a, b}
-            if a > b or nearest[b] != a or pair & joined:
-                continue
-            if owner[a] is not None and owner[b] is not None and owner[a] != owner[b]:
-                out[lab == b] = a
-                joined |= pair
-    return np.unique(out, return_inverse=True)[1].astype(np.int64)
+    out = lab
+    while True:
+        k = int(out.max(initial=-1)) + 1
+        sets = _cluster_wizards(out, wiz, min_share=min_share)
+        apart = np.array([[not (a & b) for b in sets] for a in sets], dtype=bool)
+        onehot = np.zeros((len(out), k))
+        onehot[np.arange(len(out)), out] = 1.0
+        sizes = onehot.sum(axis=0)
+        joined = out.copy()
+        taken: set[int] = set()
+        for view in views:
+            # Mean distance between every two clusters: M^T D M / (|a| |b|).
+            between = onehot.T @ (0.5 * (view + view.T)) @ onehot / np.outer(sizes, sizes)
+            between[~apart] = np.inf  # a cluster's own wizards' clusters (itself included)
+            done = sorted(taken)
+            between[done, :] = np.inf
+            between[:, done] = np.inf
+            nearest = between.argmin(axis=1)
+            for a in range(k):
+                b = int(nearest[a])
+                if a < b and nearest[b] == a and np.isfinite(between[a, b]):
+                    joined[out == b] = a
+                    taken |= {a, b}
+        if not taken:
+            return out
+        out = np.unique(joined, return_inverse=True)[1].astype(np.int64)
+
+
+def _cluster_wizards(
+    labels: np.ndarray, wizards: np.ndarray, *, min_share: float
+) -> list[frozenset[str]]:
+    """Per cluster, the wizards holding more than ``1 - min_share`` of its items."""
+    out = []
+    for c in range(int(labels.max(initial=-1)) + 1):
+        names, counts = np.unique(wizards[labels == c], return_counts=True)
+        keep = counts > (1.0 - min_share) * counts.sum()
+        out.append(frozenset(str(n) for n in names[keep]))
+    return out
 
 
 def settle_trials(
