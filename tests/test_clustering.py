@@ -174,6 +174,16 @@ def test_a_skill_cut_in_two_by_its_two_wizards_is_joined() -> None:
         TwoStageClustering().fit(np.zeros((3, 3)), [0, 1, 2], wizards=["W1", "W2"])
 
 
+def _point_clusters(
+    centres: list[tuple[float, float]], sizes: list[int], *, sd: float, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """Distances between points drawn around ``centres`` (``sizes`` each), and their labels."""
+    pts = np.concatenate(
+        [rng.normal(c, sd, size=(n, 2)) for c, n in zip(centres, sizes, strict=True)]
+    )
+    return np.linalg.norm(pts[:, None] - pts[None], axis=2), np.repeat(np.arange(len(sizes)), sizes)
+
+
 def test_a_wizards_own_wording_does_not_hide_a_skills_other_half() -> None:
     from backend.learning.clustering import join_wizard_halves
 
@@ -183,11 +193,7 @@ def test_a_wizards_own_wording_does_not_hide_a_skills_other_half() -> None:
     rng = np.random.default_rng(2)
     centres = [(0, 0), (20, 0), (0, 20), (3, 5), (5, 5), (3, 9), (5, 9)]
     sizes = [12, 12, 12, 6, 6, 6, 6]  # three shared skills, then A1, B1 (W1), A2, B2 (W2)
-    pts = np.concatenate(
-        [rng.normal(c, 0.3, size=(n, 2)) for c, n in zip(centres, sizes, strict=True)]
-    )
-    d = np.linalg.norm(pts[:, None] - pts[None], axis=2)
-    labels = np.repeat(np.arange(7), sizes)
+    d, labels = _point_clusters(centres, sizes, sd=0.3, rng=rng)
     wizards = np.array((["W1", "W2"] * 6) * 3 + ["W1"] * 12 + ["W2"] * 12)
     out = join_wizard_halves(labels, [d], wizards)
     # A1 joins A2, B1 joins B2: five skills.
@@ -980,11 +986,7 @@ def test_two_skills_split_by_two_wizards_are_joined_in_rounds() -> None:
     rng = np.random.default_rng(4)
     centres = [(30, 0), (0, 30), (30, 30), (0, 0), (-1.2, 1.5), (1, 0), (-1.2, 0)]
     sizes = [12, 12, 12, 6, 6, 6, 6]  # three shared skills, then A1, B1 (W1), A2, B2 (W2)
-    pts = np.concatenate(
-        [rng.normal(c, 0.05, size=(n, 2)) for c, n in zip(centres, sizes, strict=True)]
-    )
-    d = np.linalg.norm(pts[:, None] - pts[None], axis=2)
-    labels = np.repeat(np.arange(7), sizes)
+    d, labels = _point_clusters(centres, sizes, sd=0.05, rng=rng)
     wizards = np.array((["W1", "W2"] * 6) * 3 + ["W1"] * 12 + ["W2"] * 12)
     out = join_wizard_halves(labels, [d], wizards)
     assert len(set(out.tolist())) == 5
@@ -998,11 +1000,7 @@ def test_a_skill_three_wizards_taught_apart_is_joined_in_two_rounds() -> None:
     rng = np.random.default_rng(5)
     centres = [(30, 0), (0, 30), (30, 30), (0, 0), (1, 0), (2.5, 0)]
     sizes = [12, 12, 12, 6, 6, 6]  # three shared skills, then one skill's W1, W2, W3 parts
-    pts = np.concatenate(
-        [rng.normal(c, 0.05, size=(n, 2)) for c, n in zip(centres, sizes, strict=True)]
-    )
-    d = np.linalg.norm(pts[:, None] - pts[None], axis=2)
-    labels = np.repeat(np.arange(6), sizes)
+    d, labels = _point_clusters(centres, sizes, sd=0.05, rng=rng)
     wizards = np.array((["W1", "W2", "W3"] * 4) * 3 + ["W1"] * 6 + ["W2"] * 6 + ["W3"] * 6)
     out = join_wizard_halves(labels, [d], wizards)
     assert len(set(out.tolist())) == 4

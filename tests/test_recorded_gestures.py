@@ -48,19 +48,21 @@ def test_a_take_is_fitted_to_the_persons_body(recordings: GestureRecordings) -> 
     child = SimulatedParticipant("P02", config=_cfg())
     body = child.body
     assert body.recorded is not None
-    subject = body.recorded[1]
     rest = body.rest_frames(1)[0]
-    rng = np.random.default_rng(0)
-    f = recordings.frames(
-        "wave",
-        subject=subject,
-        rest=rest,
-        forearm_m=body.fore_m,
-        side=RIGHT,
-        speed=1.0,
-        rate_hz=20.0,
-        rng=rng,
-    )
+
+    def take(name: str, side: int) -> np.ndarray | None:
+        return recordings.frames(
+            name,
+            subject=body.recorded[1] if body.recorded else -1,
+            rest=rest,
+            forearm_m=body.fore_m,
+            side=side,
+            speed=1.0,
+            rate_hz=20.0,
+            rng=np.random.default_rng(0),
+        )
+
+    f = take("wave", RIGHT)
     assert f is not None and f.shape[1] == 12
     np.testing.assert_allclose(f[0], rest)  # starts and ends at the person's own rest
     np.testing.assert_allclose(f[-1], rest)
@@ -71,33 +73,12 @@ def test_a_take_is_fitted_to_the_persons_body(recordings: GestureRecordings) -> 
     # A high arm wave: the right hand goes above the shoulders, the left stays low.
     assert moving[:, 8].max() > 0.2 and moving[:, 2].max() < -0.2
     # With the left arm it is the mirror image.
-    left = recordings.frames(
-        "wave",
-        subject=subject,
-        rest=rest,
-        forearm_m=body.fore_m,
-        side=LEFT,
-        speed=1.0,
-        rate_hz=20.0,
-        rng=np.random.default_rng(0),
-    )
+    left = take("wave", LEFT)
     assert left is not None
     mid = left[len(left) // 4 : 3 * len(left) // 4]
     assert mid[:, 2].max() > 0.2 and mid[:, 8].max() < -0.2
     # A gesture without a recorded class is left to the keyframes.
-    assert (
-        recordings.frames(
-            "sad_face",
-            subject=subject,
-            rest=rest,
-            forearm_m=body.fore_m,
-            side=RIGHT,
-            speed=1.0,
-            rate_hz=20.0,
-            rng=rng,
-        )
-        is None
-    )
+    assert take("sad_face", RIGHT) is None
 
 
 def test_answers_are_recorded_takes_and_fidgets_stay_keyframed(
