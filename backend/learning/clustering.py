@@ -116,7 +116,17 @@ Refinements the default preset switches on (see :class:`TwoStageClustering`):
   the skill graph or D_B are joined (:func:`join_wizard_halves`; it stays off where every
   cluster is one wizard's). Two-wizard m9 15 -> 12 skills (0.841 -> 0.963); on 8 new
   multi-wizard datasets no setting was chosen on, skills 0.907 -> 0.926 (two better, none
-  worse); single-wizard data is unchanged.
+  worse); single-wizard data is unchanged. Since the fifteenth session a cluster's wizards
+  are those holding over a fifth of it, clusters with no wizard in common are the
+  candidates (a wizard's own wording can bind two of their skills closer than one skill's
+  parts), and rounds repeat on the joined clusters (a skill three wizards taught; two
+  skills split by two wizards): real-motion multi-wizard datasets 0.882 -> 0.919, keyframed
+  wizards 0.967 -> 0.972, the other groups identical.
+* ``min_silent_behavior_share``: an all-silent behavior seen in fewer than a third of its
+  skill's trials is the wizard's incidental motion (scratching, a hand on a hip between
+  actions), pruned so trial histories skip it (:func:`prune_incidental_behaviors`): on the
+  21 sweep datasets behavior accuracy is unchanged and the behavior count nearer the truth
+  (seed 0: 47 -> 40 for 38).
 * ``skill_partitions`` (:meth:`TwoStageClustering.fit`; the pipeline's ``skill_views``):
   the skills are also found on two variants of D_a (:func:`~backend.learning.pipeline.skill_view_parts`:
   the gesture term on each action's active part; G counting a gesture in either action),
