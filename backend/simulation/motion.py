@@ -225,6 +225,11 @@ def _jitter(pose: ArmPose, rng: np.random.Generator, sd: float, reach: float = 1
     return (target, hint)
 
 
+def _draw_side(style: MotionStyle, rng: np.random.Generator) -> int:
+    """The arm of a one-arm gesture: the dominant one, now and then the other."""
+    return style.dominant_side if rng.random() < 0.9 else -style.dominant_side
+
+
 def gesture_keyframes(
     name: str, *, style: MotionStyle, rng: np.random.Generator, side: int | None = None
 ) -> list[Keyframe]:
@@ -237,7 +242,7 @@ def gesture_keyframes(
     if name not in GESTURES:
         raise ValueError(f"unknown gesture {name!r}; known: {', '.join(GESTURES)}")
     if side is None:
-        side = style.dominant_side if rng.random() < 0.9 else -style.dominant_side
+        side = _draw_side(style, rng)
     speed = style.speed * float(np.clip(rng.normal(1.0, 0.08), 0.85, 1.2))
     amp = style.amplitude * float(np.clip(rng.normal(1.0, 0.12), 0.7, 1.35))
     reach = float(np.clip(rng.normal(1.0, 0.06), 0.82, 1.08))
@@ -410,7 +415,7 @@ def gesture_frames(
     if body.recorded is not None and name in RECORDED_CLASS:
         recordings, subject = body.recorded
         if side is None:
-            side = body.style.dominant_side if rng.random() < 0.9 else -body.style.dominant_side
+            side = _draw_side(body.style, rng)
         frames = recordings.frames(
             name,
             subject=subject,

@@ -72,7 +72,6 @@ class GestureRecordings:
     def __init__(self, takes: Sequence[RecordedTake]) -> None:
         if not takes:
             raise ValueError("recorded gestures: the file holds no takes")
-        self.takes = list(takes)
         self.subjects: tuple[int, ...] = tuple(sorted({t.subject for t in takes}))
         self._by: dict[tuple[str, int], list[RecordedTake]] = {}
         for t in takes:
