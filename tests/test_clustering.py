@@ -1005,6 +1005,11 @@ def test_a_skill_three_wizards_taught_apart_is_joined_in_two_rounds() -> None:
     out = join_wizard_halves(labels, [d], wizards)
     assert len(set(out.tolist())) == 4
     assert len(set(out[labels >= 3].tolist())) == 1
+    # A cluster spread thin over many wizards belongs to all of them, not to none.
+    many = wizards.copy()
+    many[labels == 0] = np.array([f"W{i}" for i in range(1, 7)] * 2)
+    assert (join_wizard_halves(labels, [d], many)[labels == 0] == out[labels == 0]).all()
+    assert len(set(join_wizard_halves(labels, [d], many).tolist())) == 4
     # A part two wizards share is not joined with either wizard's own part.
     two = wizards.copy()
     two[labels == 5] = np.array(["W1", "W2"] * 3)

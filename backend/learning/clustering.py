@@ -1581,7 +1581,8 @@ def join_wizard_halves(
         for view in views:
             # Mean distance between every two clusters: M^T D M / (|a| |b|).
             between = onehot.T @ (0.5 * (view + view.T)) @ onehot / np.outer(sizes, sizes)
-            between[~apart] = np.inf  # a cluster's own wizards' clusters (itself included)
+            between[~apart] = np.inf  # clusters sharing a wizard
+            np.fill_diagonal(between, np.inf)
             done = sorted(taken)
             between[done, :] = np.inf
             between[:, done] = np.inf
@@ -1599,12 +1600,13 @@ def join_wizard_halves(
 def _cluster_wizards(
     labels: np.ndarray, wizards: np.ndarray, *, min_share: float
 ) -> list[frozenset[str]]:
-    """Per cluster, the wizards holding more than ``1 - min_share`` of its items."""
+    """Per cluster, the wizards holding more than ``1 - min_share`` of its items (all its
+    wizards when none does: a cluster spread over many wizards is theirs, not nobody's)."""
     out = []
     for c in range(int(labels.max(initial=-1)) + 1):
         names, counts = np.unique(wizards[labels == c], return_counts=True)
         keep = counts > (1.0 - min_share) * counts.sum()
-        out.append(frozenset(str(n) for n in names[keep]))
+        out.append(frozenset(str(n) for n in names[keep if keep.any() else counts > 0]))
     return out
 
 
