@@ -40,7 +40,7 @@ from backend.simulation import SimulationConfig, simulate_dataset
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import clustering_sweep  # its FRESH datasets
 
-MSR = Path(__file__).resolve().parents[2] / "shared" / "data" / "msr-action3d-arm-gestures.json"
+MSR = clustering_sweep.MSR  # shared/data beside the checkout
 
 
 def _trials(demos: list) -> list:

@@ -1571,7 +1571,6 @@ def join_wizard_halves(
     out = lab
     while True:
         k = int(out.max(initial=-1)) + 1
-        sets = _cluster_wizards(out, wiz, min_share=min_share)
         apart = np.array([[not (a & b) for b in sets] for a in sets], dtype=bool)
         onehot = np.zeros((len(out), k))
         onehot[np.arange(len(out)), out] = 1.0
@@ -1595,6 +1594,7 @@ def join_wizard_halves(
         if not taken:
             return out
         out = np.unique(joined, return_inverse=True)[1].astype(np.int64)
+        sets = _cluster_wizards(out, wiz, min_share=min_share)
 
 
 def _cluster_wizards(
