@@ -88,6 +88,19 @@ def test_every_test_action_after_the_first_and_end_is_scored(oracle_run, test_de
     assert len(certain) == result["policy"]["all"]["certain"]["n"]
 
 
+def test_response_steps_carry_the_pooled_evidence(oracle_run) -> None:
+    # For error analysis: after the S^D or a prompt, the decision line holds what the pooled
+    # response vote read from the child and how it voted.
+    _, records = oracle_run
+    steps = [r for r in records if r.get("response_evidence")]
+    assert steps and {r["response_evidence"]["after"] for r in steps} >= {"opener"}
+    for r in steps:
+        roles = r["response_evidence"]["roles"]
+        assert abs(sum(roles.values()) - 1.0) < 1e-3
+        assert r["response_evidence"]["features"] and r["response_evidence"]["examples"]
+    json.dumps(steps, allow_nan=False)
+
+
 def test_state_windows_follow_the_spec(oracle_run, test_demos) -> None:
     _, records = oracle_run
     demo = test_demos[0]

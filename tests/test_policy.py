@@ -339,6 +339,34 @@ def test_pooling_the_response_decision_beats_each_skill_alone() -> None:
         assert np.mean(pooled) > np.mean(own) + 0.1, (kind, np.mean(pooled), np.mean(own))
 
 
+def test_a_wrong_gesture_is_read_as_wrong_where_few_examples_share_its_context() -> None:
+    from backend.learning.response import ROLES, RoleModel
+
+    # Pooled examples after one prompt: right gestures (then a consequence) and wrong ones (the
+    # S^D again). After two prompts only three right ones were demonstrated. A wrong gesture
+    # there is as far from those as from the wrong ones a context away, so a vote over
+    # features and context together took it for right; whether an answer is right is read from
+    # the features alone.
+    right = [0.0, 1.0, 0.9, 0.9, 0.8, 0.1]
+    wrong = [0.0, 1.0, 0.25, 0.25, 0.2, 0.45]
+    one_prompt = [1.0, 0.0, 1 / 3, 1 / 4, 0.0]
+    two_prompts = [1.0, 0.0, 2 / 3, 2 / 4, 0.0]
+    feats = np.array([right] * 10 + [wrong] * 10 + [right] * 3)
+    ctx = np.array([one_prompt] * 20 + [two_prompts] * 3)
+    labels = np.array([0] * 10 + [1] * 10 + [0] * 3)  # ROLES: consequence, opener
+    rm = RoleModel.__new__(RoleModel)
+    rm.kinds = {0: "motion"}
+    rm._packed = {"motion": (feats, ctx, labels, [f"P{i % 4}" for i in range(len(labels))])}
+    p, voters = rm.probabilities(0, np.array(wrong), np.array(two_prompts))
+    assert ROLES[int(np.argmax(p))] == "opener" and p[0] < 0.2, p
+    assert abs(p.sum() - 1.0) < 1e-9 and voters
+    p, _ = rm.probabilities(0, np.array(right), np.array(two_prompts))
+    assert ROLES[int(np.argmax(p))] == "consequence"
+    # Leaving a participant out leaves out their examples from both votes.
+    _, voters = rm.probabilities(0, np.array(wrong), np.array(two_prompts), exclude="P1")
+    assert all(o % 4 != 1 for o, _ in voters)
+
+
 def test_response_step_shows_the_pooled_evidence() -> None:
     from tests.policy_fixtures import _policy
 

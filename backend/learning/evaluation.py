@@ -441,6 +441,7 @@ def _replay(
                         "threshold": s.threshold,
                         "history_match": s.history_match,
                         "neighbors": [n.to_dict() for n in s.neighbors],
+                        "response_evidence": s.response,
                         "correct": right,
                     }
             if sink is not None:

@@ -534,22 +534,47 @@ class RoleModel:
         exclude: Any = None,
     ) -> tuple[np.ndarray, list[tuple[int, float]]]:
         """Role probabilities (``ROLES`` order) and the pooled examples that voted (index into
-        ``examples[kind]``, distance)."""
+        ``examples[kind]``, distance).
+
+        A weighted KNN over the features and the context (:data:`_CONTEXT_WEIGHT`). For skills
+        answered by moving, after the S^D or a prompt, the vote is split in two: whether the
+        answer was right (a consequence follows) is read from the features alone, over the
+        examples of every response context; what the wizard did about a wrong or missing answer
+        (the S^D again, a prompt, ``End``) from the features and the context, over those
+        examples only. A wrong gesture then counts as wrong after two prompts too, where few
+        examples share the context and the joint vote fell back to right answers from nearby
+        contexts (DEVELOPERS.md; answers in words keep the joint vote, which did better there).
+        """
         feats, ctx, labels, groups = self._packed[self.kinds[skill]]
-        p = np.full(len(ROLES), 1.0 / len(ROLES))
+        uniform = np.full(len(ROLES), 1.0 / len(ROLES))
         if len(labels) == 0:
-            return p, []
-        d = np.sqrt(((feats - features) ** 2).sum(axis=1))
-        d = d + _CONTEXT_WEIGHT * np.abs(ctx - context).sum(axis=1)
+            return uniform, []
+        d_features = np.sqrt(((feats - features) ** 2).sum(axis=1))
+        d_context = _CONTEXT_WEIGHT * np.abs(ctx - context).sum(axis=1)
+        usable = np.ones(len(labels), dtype=bool)
         if exclude is not None:
-            d = np.where(np.array([g == exclude for g in groups]), np.inf, d)
-        order = [int(o) for o in np.argsort(d, kind="stable")[:_ROLE_K] if np.isfinite(d[o])]
-        if not order:
-            return p, []
-        w = np.zeros(len(ROLES))
-        for o in order:
-            w[labels[o]] += 1.0 / (float(d[o]) + 0.05)
-        return w / w.sum(), [(o, float(d[o])) for o in order]
+            usable = np.array([g != exclude for g in groups], dtype=bool)
+        if self.kinds[skill] != "motion" or context[1] != 0.0:
+            w, voters = _weighted_vote(np.where(usable, d_features + d_context, np.inf), labels)
+            return (w / w.sum(), voters) if voters else (uniform, [])
+        cons = _ROLE_INDEX["consequence"]
+        answers = usable & (ctx[:, 1] == 0.0)  # examples after the S^D or a prompt
+        right, right_voters = _weighted_vote(np.where(answers, d_features, np.inf), labels)
+        if not right_voters:
+            return uniform, []
+        p_right = float(right[cons] / right.sum())
+        other, other_voters = _weighted_vote(
+            np.where(answers & (labels != cons), d_features + d_context, np.inf), labels
+        )
+        if other.sum() > 0:
+            probs = (1.0 - p_right) * other / other.sum()
+        else:
+            probs = np.full(len(ROLES), (1.0 - p_right) / (len(ROLES) - 1))
+        probs[cons] = p_right
+        nearest: dict[int, float] = {}
+        for o, dist in right_voters + other_voters:
+            nearest[o] = min(dist, nearest.get(o, np.inf))
+        return probs, sorted(nearest.items(), key=lambda x: x[1])
 
     def summary(self, skill: int, f: np.ndarray) -> dict[str, float | int]:
         """The features by name, as the console shows them (stillness in seconds)."""
@@ -565,6 +590,20 @@ class RoleModel:
         return np.array(
             [1.0 - probs[_ROLE_INDEX[roles.get(e.behavior, "prompt")]] for e in entries]
         )
+
+
+def _weighted_vote(
+    distances: np.ndarray, labels: np.ndarray
+) -> tuple[np.ndarray, list[tuple[int, float]]]:
+    """Per role, the summed 1 / (d + 0.05) of the :data:`_ROLE_K` nearest finite examples, and
+    those examples (index, distance)."""
+    order = [
+        int(o) for o in np.argsort(distances, kind="stable")[:_ROLE_K] if np.isfinite(distances[o])
+    ]
+    w = np.zeros(len(ROLES))
+    for o in order:
+        w[labels[o]] += 1.0 / (float(distances[o]) + 0.05)
+    return w, [(o, float(distances[o])) for o in order]
 
 
 def _still_share(rel: np.ndarray) -> float:
