@@ -297,6 +297,8 @@ ROLE_WEIGHT = 3.0  # D_a units: as much as the largest history penalty, so the r
 # comes) changes with the prompts already given.
 _CONTEXT_WEIGHT = 4.0
 
+_AFTER_CONSEQUENCE = 1  # the context's entry saying the last behavior was a consequence
+
 _QUIET_S = 3.0
 """Seconds without movement after which a child has not answered (the short end of DTT's
 3-5 s response window): a wizard praises a right gesture while it is made, corrects a wrong
@@ -365,7 +367,8 @@ class RoleModel:
     After a consequence the same
     pooled vote says what the demonstrations did next (the trial ended), so one skill's sparse
     table cannot make a nearer state of another history win there. A pooled weighted KNN maps
-    (features, context) to role probabilities; demonstrations are scored with their own
+    (features, context) to role probabilities (for answers by moving, rightness from the
+    features alone: :meth:`probabilities`); demonstrations are scored with their own
     participant left out, as a new participant would be.
     """
 
@@ -467,7 +470,7 @@ class RoleModel:
         return np.array(
             [
                 float(roles.get(last) == "prompt"),
-                float(roles.get(last) == "consequence"),
+                float(roles.get(last) == "consequence"),  # _AFTER_CONSEQUENCE
                 float(min(history.count(last), 3)) / 3.0,
                 float(min(n_prompts, 4)) / 4.0,
                 float(self.give_up_prompts is not None and n_prompts >= self.give_up_prompts),
@@ -554,11 +557,11 @@ class RoleModel:
         usable = np.ones(len(labels), dtype=bool)
         if exclude is not None:
             usable = np.array([g != exclude for g in groups], dtype=bool)
-        if self.kinds[skill] != "motion" or context[1] != 0.0:
+        if self.kinds[skill] != "motion" or context[_AFTER_CONSEQUENCE] != 0.0:
             w, voters = _weighted_vote(np.where(usable, d_features + d_context, np.inf), labels)
             return (w / w.sum(), voters) if voters else (uniform, [])
         cons = _ROLE_INDEX["consequence"]
-        answers = usable & (ctx[:, 1] == 0.0)  # examples after the S^D or a prompt
+        answers = usable & (ctx[:, _AFTER_CONSEQUENCE] == 0.0)  # after the S^D or a prompt
         right, right_voters = _weighted_vote(np.where(answers, d_features, np.inf), labels)
         if not right_voters:
             return uniform, []
