@@ -934,6 +934,44 @@ def test_the_reward_button_names_each_consequence_behavior() -> None:
     assert rewards_of_actions(trial, acts) == [None, None, "song"]
 
 
+def test_a_named_reward_is_never_folded_into_shared_praise() -> None:
+    # Two skills of 6 trials: manding (S^D, then the game or the video the child asked for)
+    # and another (S^D, praise). "here is your game" sits as near the other skill's praise
+    # as its own skill's rewards, so its neighbours look shared; the reward button still
+    # names it, and each reward stays a behavior of its own.
+    rng = np.random.default_rng(3)
+    kinds, trial_of, phrases, rewards = [], [], [], []
+    for k in range(12):
+        manding = k < 6
+        r = ("game", "video")[k % 2]
+        kinds += ["sd_m", f"reward_{r}"] if manding else ["sd_o", "praise"]
+        trial_of += [k, k]
+        phrases += (
+            ["what do you want", f"here is your {r}"] if manding else ["what is this", "good job"]
+        )
+        rewards += [None, r if manding else None]
+    kind = np.array(kinds)
+    ending = ~np.char.startswith(kind, "sd")
+    d = np.where(kind[:, None] == kind[None, :], 0.1, 1.0)
+    d = np.where(ending[:, None] & ending[None, :], 0.15, d)
+    d = d + rng.uniform(0, 0.02, d.shape)
+    d = 0.5 * (d + d.T)
+    np.fill_diagonal(d, 0.0)
+    clus = TwoStageClustering(
+        skill_cut="n_clusters",
+        n_skills=2,
+        min_skill_trials=1,
+        wording_roles=True,
+        shared_behaviors=True,
+    )
+    clus.fit(d, trial_of, phrases=phrases, rewards=rewards)
+    manding = np.arange(len(kind)) < 12
+    assert adjusted_rand_score(kind[manding], clus.behavior_of_action_[manding]) == 1.0
+    # Most rewards' neighbours do lie mostly in the other skill: by that rule alone those
+    # would have been one shared behavior, game and video together.
+    assert (clus.cross_skill_spread_[np.char.startswith(kind, "reward")] >= 0.5).sum() >= 4
+
+
 def test_rare_silent_behaviors_are_pruned_as_incidental_motion() -> None:
     # Skill 0 has 6 trials (0-5), skill 1 has 3 (6-8). Behavior 2: silent, in 1 of 6
     # trials (a scratch): pruned. Behavior 3: silent, in 3 of 6 (a gesture-only prompt):

@@ -985,8 +985,10 @@ class TwoStageClustering:
         self.opening_worded_ = sd_worded
         self.closing_worded_ = end_worded
         # A trial opens with its S^D, never with a consequence: an S^D is not shared praise
-        # even when its words are shared by sibling skills ("do this").
-        shared &= ~sd_worded
+        # even when its words are shared by sibling skills ("do this"). A consequence the
+        # reward button named gave that reward: it is the skill's own, one behavior per
+        # reward, however near other skills' praise its words sit ("here is your game").
+        shared &= ~sd_worded & (reward_of_action == "")
         behavior_of_action = np.full(n, -1, dtype=np.int64)
         self.behavior_gesture_weight_: dict[int, float] = {}
         next_id = 0
