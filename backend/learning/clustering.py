@@ -82,7 +82,8 @@ Refinements the default preset switches on (see :class:`TwoStageClustering`):
   presses dropped at random the unguarded rule cost 0.945 -> 0.923). 45 datasets and folds:
   behaviors 0.947 -> 0.953 on the sweep, 0.938 -> 0.947 on the folds, none lower.
   With ``rewards`` (the wizard's reward button, :func:`~backend.learning.recordings.rewards_of_actions`)
-  a skill's consequences given with the same reward are one behavior, another reward another.
+  a skill's consequences given with the same reward are one behavior, another reward another
+  (never the shared praise, however near other skills' praise their words sit).
 * ``skill_cut_tolerance``: the skill cut is the finest whose silhouette is within half a
   standard error of the best (``silhouette_cut(tolerance_se=...)``); ``min_skill_share``: a
   "skill" of fewer than half the median skill's trials gives its trials to their nearest
