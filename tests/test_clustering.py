@@ -1053,3 +1053,22 @@ def test_a_skill_three_wizards_taught_apart_is_joined_in_two_rounds() -> None:
     two[labels == 5] = np.array(["W1", "W2"] * 3)
     joined = join_wizard_halves(labels, [d], two)
     assert joined[labels == 5][0] not in set(joined[labels < 5].tolist())
+
+
+def test_one_session_of_distinct_skills_learned_as_one_skill_is_flagged(embedder) -> None:
+    from backend.simulation import simulate_dataset
+
+    # One session: nine trials, each a different skill, none taught twice.
+    (session,) = simulate_dataset(n_participants=1, n_sessions=1, random_state=0)
+    trials = trial_recordings(session)
+    assert len({t["skill"] for t in session.annotations["trials"]}) == len(trials) == 9
+    res = learn_behavior_model(trials, embedder=embedder)
+    assert len(res.model.skills()) == 1
+    (flag,) = [w for w in res.warnings if "learned as one skill" in w]
+    assert flag.startswith("all 9 trials") and "n_skills" in flag
+    # Given the count, every cluster is a skill, however small (none is pruned), and nothing
+    # is flagged.
+    given = learn_behavior_model(trials, params=LearningParams(n_skills=9), embedder=embedder)
+    assert len(given.model.skills()) == 9 and PRUNED not in given.model.trial_skill.values()
+    assert not any("learned as one skill" in w or "pruned" in w for w in given.warnings)
+    assert score_clustering([session], given.model)["skills"]["accuracy"] >= 0.9  # measured 1.0

@@ -555,7 +555,8 @@ class TwoStageClustering:
     discriminative:
         Weight behaviors by inverse trial frequency in D_B (see the module docstring).
     min_skill_trials:
-        Skill clusters with fewer trials are pruned (their actions get ``PRUNED``).
+        Skill clusters with fewer trials are pruned (their actions get ``PRUNED``), unless
+        the count was given (``skill_cut="n_clusters"``).
     max_behaviors_per_skill:
         Upper bound of the silhouette search in stage 3.
     skill_cut_tolerance:
@@ -926,7 +927,9 @@ class TwoStageClustering:
             skill = np.asarray(
                 [skill, *skill_partitions][self.skill_partition_], dtype=np.int64
             ).copy()
-        skill = _prune_and_relabel(skill, self.min_skill_trials)
+        # A count the therapist gave names every cluster a skill, however small.
+        given = self.skill_cut == "n_clusters"
+        skill = _prune_and_relabel(skill, 1 if given else self.min_skill_trials)
         self.trial_skill_ = skill
 
         # Stage 3: re-cluster each skill's actions into its behaviors.
@@ -1212,6 +1215,8 @@ def prune_incidental_behaviors(
         if seen < min_share * len(trials_of_skill.get(s, ())):
             out[members] = -1
     kept = np.unique(out[out >= 0])
+    if not len(kept):  # nothing left (e.g. every skill was pruned)
+        return np.full_like(out, -1)
     renumber = np.full(int(kept.max(initial=-1)) + 1, -1, dtype=np.int64)
     renumber[kept] = np.arange(len(kept))
     return np.where(out >= 0, renumber[np.maximum(out, 0)], -1)

@@ -403,6 +403,8 @@ ACTIVE_REACH_FOREARMS = 0.5
 """A hand this far from its rest posture (in forearms) is gesturing, for :func:`skill_view_parts`."""
 ACTIVE_PAD_FRAMES = 2
 """Frames kept either side of the active part (the start and end of the reach)."""
+ONE_SKILL_WARNING_TRIALS = 4
+"""From this many trials on, learning them all as one skill is worth a warning."""
 
 
 def skill_view_parts(
@@ -682,6 +684,16 @@ def learn_behavior_model(
             )
     skill_of_action = np.where(clus.skill_of_action_ >= 0, clus.skill_of_action_, PRUNED)
     behavior_of_action = np.where(clus.behavior_of_action_ >= 0, clus.behavior_of_action_, PRUNED)
+    n_live = len({int(t) for t in trial_of_action})
+    n_found = len({s for s in trial_skill.values() if s != PRUNED})
+    if clus.skill_cut == "silhouette" and n_found == 1 and n_live >= ONE_SKILL_WARNING_TRIALS:
+        # The silhouette cannot score singletons: one session of distinct skills, each
+        # taught once, looks like no structure at all and comes out as a single skill.
+        warnings.append(
+            f"all {n_live} trials were learned as one skill: no split of them into skills was "
+            "substantial. If they teach several skills, demonstrate each in at least two "
+            "trials (more sessions), or give the count (n_skills)"
+        )
 
     timing["total"] = time.perf_counter() - t_start
     model = BehaviorModel(
