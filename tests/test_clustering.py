@@ -1064,8 +1064,8 @@ def test_one_session_of_distinct_skills_learned_as_one_skill_is_flagged(embedder
     assert len({t["skill"] for t in session.annotations["trials"]}) == len(trials) == 9
     res = learn_behavior_model(trials, embedder=embedder)
     assert len(res.model.skills()) == 1
-    (flag,) = [w for w in res.warnings if "learned as one skill" in w]
-    assert flag.startswith("all 9 trials") and "n_skills" in flag
+    flag = res.warnings[0]  # first: it concerns the whole model
+    assert flag.startswith("all 9 trials were learned as one skill") and "n_skills" in flag
     # Given the count, every cluster is a skill, however small (none is pruned), and nothing
     # is flagged.
     given = learn_behavior_model(trials, params=LearningParams(n_skills=9), embedder=embedder)

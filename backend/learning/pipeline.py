@@ -689,10 +689,12 @@ def learn_behavior_model(
     if clus.skill_cut == "silhouette" and n_found == 1 and n_live >= ONE_SKILL_WARNING_TRIALS:
         # The silhouette cannot score singletons: one session of distinct skills, each
         # taught once, looks like no structure at all and comes out as a single skill.
-        warnings.append(
+        # First in the list: it concerns the whole model (the Repair page shows the first).
+        warnings.insert(
+            0,
             f"all {n_live} trials were learned as one skill: no split of them into skills was "
             "substantial. If they teach several skills, demonstrate each in at least two "
-            "trials (more sessions), or give the count (n_skills)"
+            "trials (more sessions), or give the count (n_skills)",
         )
 
     timing["total"] = time.perf_counter() - t_start
