@@ -173,9 +173,9 @@ def learning_curve(
     folds: Sequence[str],
     sizes: Sequence[int],
 ) -> dict:
-    from backend.learning.pipeline import learn_behavior_model
+    from backend.learning.pipeline import LearningParams, learn_behavior_model
 
-    out: dict[str, dict[int, list[dict]]] = {"unrepaired": {}, "repaired": {}}
+    out: dict[str, dict[int, list[dict]]] = {"unrepaired": {}, "count given": {}, "repaired": {}}
     for held in folds:
         pool_train = [d for d in demos if d.session.participant != held]
         # Round-robin over participants so that n sessions span as many people as possible.
@@ -190,8 +190,15 @@ def learning_curve(
                 continue
             trials = [t for d in train for t in trial_recordings(d)]
             learned = learn_behavior_model(trials, embedder=embedder)
+            # What a therapist who enters how many skills they taught gets (tlfd learn --set
+            # n_skills=N): with one session, where no skill was taught twice, the only way.
+            taught = {t["skill"] for d in train for t in (d.annotations or {}).get("trials", [])}
+            counted = learn_behavior_model(
+                trials, params=LearningParams(n_skills=len(taught)), embedder=embedder
+            )
             for cond, model, distance in (
                 ("unrepaired", learned.model, learned.distance),
+                ("count given", counted.model, counted.distance),
                 ("repaired", annotated_model(train), None),
             ):
                 sink = out[cond].setdefault(n, [])
@@ -203,7 +210,10 @@ def learning_curve(
                     embedder=embedder,
                     decisions=sink.append,
                 )
-            log(f"curve fold {held} n={n}: unrepaired {summary(pool(out['unrepaired'][n]))}")
+            log(
+                f"curve fold {held} n={n}: unrepaired {summary(pool(out['unrepaired'][n]))}; "
+                f"count given {summary(pool(out['count given'][n]))}"
+            )
     return out
 
 
@@ -267,16 +277,16 @@ def latency(
             policy.suggest(st)
             times.append((time.perf_counter() - t0) * 1e3)
             cpu.append((time.process_time() - c0) * 1e3)
-    t, c = np.asarray(times), np.asarray(cpu)
+    wall_ms, cpu_ms = np.asarray(times), np.asarray(cpu)
     # Wall time depends on what else the machine runs: report its load and the CPU time too.
     return {
         "preset": preset,
-        "n_calls": len(t),
-        "p50_ms": float(np.percentile(t, 50)),
-        "p99_ms": float(np.percentile(t, 99)),
-        "max_ms": float(t.max()),
-        "cpu_p50_ms": float(np.percentile(c, 50)),
-        "cpu_p99_ms": float(np.percentile(c, 99)),
+        "n_calls": len(wall_ms),
+        "p50_ms": float(np.percentile(wall_ms, 50)),
+        "p99_ms": float(np.percentile(wall_ms, 99)),
+        "max_ms": float(wall_ms.max()),
+        "cpu_p50_ms": float(np.percentile(cpu_ms, 50)),
+        "cpu_p99_ms": float(np.percentile(cpu_ms, 99)),
         "load_avg_1min": os.getloadavg()[0],
         "table_entries": int(np.mean([len(policy.table(s)) for s in policy.skills_])),
     }
@@ -362,17 +372,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         sizes = (1, 4, 12) if args.quick else (1, 2, 4, 8, 12)
         curve = learning_curve(demos, embedder, folds[-1:] if args.quick else folds[-2:], sizes)
         print("\n== Learning curve (default preset; accuracy on held-out participants) ==")
-        print("sessions  unrepaired          repaired")
+        conds = ("unrepaired", "count given", "repaired")
+        print("sessions  " + "".join(f"{c:<20}" for c in conds))
         figures["curve"] = {}
         for n in sizes:
-            u, r = curve["unrepaired"].get(n), curve["repaired"].get(n)
-            if not u:
+            if not curve["unrepaired"].get(n):
                 continue
-            pu, pr = pool(u)["policy"]["all"]["all"], pool(r)["policy"]["all"]["all"]
-            print(
-                f"{n:>8}  {pu['accuracy']:.3f} (n={pu['n']})   {pr['accuracy']:.3f} (n={pr['n']})"
-            )
-            figures["curve"][n] = {"unrepaired": pu, "repaired": pr}
+            cells = {c: pool(curve[c][n])["policy"]["all"]["all"] for c in conds}
+            texts = [f"{x['accuracy']:.3f} (n={x['n']})" for x in cells.values()]
+            print(f"{n:>8}  " + "".join(f"{t:<20}" for t in texts))
+            figures["curve"][n] = cells
 
     if "latency" not in args.skip:
         print("\n== Latency of one suggestion (phrases pre-embedded, in-process) ==")
