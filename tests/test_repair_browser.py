@@ -16,6 +16,8 @@ import pytest
 
 from backend.config import Settings
 from backend.db.migrate import upgrade_to_head
+from backend.db.models import ModelVersion
+from backend.db.session import session_scope
 from backend.simulation import simulate_dataset
 from backend.simulation.config import SimulationConfig
 from tests.conftest import make_user
@@ -45,7 +47,7 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]
     make_user(settings, "rita", "researcher")
     with serve(settings) as base:
         api = httpx.Client(base_url=base, headers={"Authorization": f"Bearer {token}"})
-        yield {"base": base, "small": small, "large": large, "api": api}
+        yield {"base": base, "small": small, "large": large, "api": api, "settings": settings}
         api.close()
 
 
@@ -390,3 +392,40 @@ def test_a_skills_cluster_map_shows_its_actions_by_behavior(
     page.wait_for_selector(".skill-map", state="detached")
     assert not errors, errors
     ctx.close()
+
+
+def test_what_learning_warned_shows_above_the_tree(server: dict[str, Any], browser: Any) -> None:
+    """A model learning warned about says so above its tree, every warning listed; one
+    without warnings shows no such box."""
+    warned = [
+        "all 8 trials were learned as one skill: no split of them into skills was substantial.",
+        "trial S-P01-1#2: only one action found",
+    ]
+    with session_scope(server["settings"]) as db:
+        row = db.get(ModelVersion, server["small"])
+        assert row is not None
+        kept, row.warnings = list(row.warnings), warned
+    ctx, page, errors = _new_page(browser)
+    try:
+        _login(page, server["base"], server["small"])
+        box = page.locator("#model-warnings")
+        box.wait_for(state="visible")
+        assert (
+            box.locator("summary")
+            .text_content()
+            .startswith("Learning warned 2 times: all 8 trials were learned as one skill")
+        )
+        box.locator("summary").click()
+        assert box.locator("li").all_text_contents() == warned[1:]
+        page.select_option("#repair-model", str(server["large"]))
+        page.wait_for_function(
+            f"new URLSearchParams(location.search).get('model') === '{server['large']}'"
+        )
+        box.wait_for(state="hidden")
+        assert not errors, errors
+    finally:
+        ctx.close()
+        with session_scope(server["settings"]) as db:
+            row = db.get(ModelVersion, server["small"])
+            assert row is not None
+            row.warnings = kept

@@ -694,7 +694,7 @@ def learn_behavior_model(
             0,
             f"all {n_live} trials were learned as one skill: no split of them into skills was "
             "substantial. If they teach several skills, demonstrate each in at least two "
-            "trials (more sessions), or give the count (n_skills)",
+            "trials (more sessions), or give the number of skills taught (n_skills)",
         )
 
     timing["total"] = time.perf_counter() - t_start

@@ -30,6 +30,7 @@ function layout() {
     discard: button("Discard draft", "discard", { disabled: true }),
     msg: h("div", { class: "msg", id: "repair-msg", role: "status", "aria-live": "polite" }),
     stale: h("div", { class: "stale", hidden: true, role: "region", "aria-label": "Newer version" }),
+    warnings: h("details", { class: "model-warnings", id: "model-warnings", hidden: true }),
     tree: h("div", { class: "tree", id: "repair-tree", role: "region", "aria-label": "Skills, behaviors and actions" }),
     detail: h("aside", { class: "detail", id: "repair-detail", "aria-label": "Selected action" }),
     audit: h("ol", { class: "audit-list" }),
@@ -75,6 +76,7 @@ function layout() {
     h("div", { class: "repair-status" }, els.changes, h("div", { class: "impact-box" }, els.measure, els.impact)),
     els.msg,
     els.stale,
+    els.warnings,
     h("div", { class: "repair-main" }, els.tree, els.detail),
     els.auditBox,
     els.learnBox,
@@ -546,6 +548,18 @@ export async function render(root) {
     );
   }
 
+  // What learning warned about this model (a trial it could not use, all trials one skill):
+  // the reasons a tree may look wrong before any repair.
+  function showWarnings(summary) {
+    const warnings = (summary && summary.warnings) || [];
+    els.warnings.hidden = warnings.length === 0;
+    const [first, ...rest] = warnings;
+    els.warnings.replaceChildren(
+      h("summary", {}, rest.length ? `Learning warned ${warnings.length} times: ${first}` : `Learning warned: ${first || ""}`),
+      ...(rest.length ? [h("ul", {}, ...rest.map((w) => h("li", {}, w)))] : []),
+    );
+  }
+
   async function switchModel(id, { keepMessage = false } = {}) {
     modelId = id;
     ui.selected = null;
@@ -560,6 +574,7 @@ export async function render(root) {
     try {
       models = await repairApi.models();
       fillModels();
+      showWarnings(models.find((m) => m.id === id));
       try {
         view = await repairApi.start(id);
         ctl.readOnly = false;
