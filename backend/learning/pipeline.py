@@ -684,15 +684,20 @@ def learn_behavior_model(
             )
     skill_of_action = np.where(clus.skill_of_action_ >= 0, clus.skill_of_action_, PRUNED)
     behavior_of_action = np.where(clus.behavior_of_action_ >= 0, clus.behavior_of_action_, PRUNED)
-    n_live = len({int(t) for t in trial_of_action})
-    n_found = len({s for s in trial_skill.values() if s != PRUNED})
-    if clus.skill_cut == "silhouette" and n_found == 1 and n_live >= ONE_SKILL_WARNING_TRIALS:
+    n_live = len({int(t) for t in trial_of_action})  # trials with actions
+    kept = [s for s in trial_skill.values() if s != PRUNED]
+    if (
+        clus.skill_cut == "silhouette"
+        and len(set(kept)) == 1
+        and len(kept) >= ONE_SKILL_WARNING_TRIALS
+    ):
         # The silhouette cannot score singletons: one session of distinct skills, each
         # taught once, looks like no structure at all and comes out as a single skill.
         # First in the list: it concerns the whole model (the Repair page shows the first).
+        which = f"all {n_live}" if len(kept) == n_live else f"{len(kept)} of the {n_live}"
         warnings.insert(
             0,
-            f"all {n_live} trials were learned as one skill: no split of them into skills was "
+            f"{which} trials were learned as one skill: no split of them into skills was "
             "substantial. If they teach several skills, demonstrate each in at least two "
             "trials (more sessions), or give the number of skills taught (n_skills)",
         )
