@@ -538,6 +538,21 @@ def test_a_known_number_of_skills_is_the_cut(small_dataset, embedder) -> None:
     assert res.skill_partitions == [] and res.model.params["skill_partition"] == "D_a"
 
 
+def test_a_given_count_survives_joining_wizards_halves(embedder) -> None:
+    from backend.simulation import SimulationConfig, simulate_dataset
+
+    # Two wizards: joining a skill's two wizard halves used to leave 11 skills of the 12
+    # asked for (accuracy 0.872); the cut is now made finer until the joined count is met.
+    demos = simulate_dataset(
+        n_participants=4, n_sessions=2, random_state=2, config=SimulationConfig(n_wizards=2)
+    )
+    trials = [t for d in demos for t in trial_recordings(d)]
+    res = learn_behavior_model(trials, params=LearningParams(n_skills=12), embedder=embedder)
+    skills = score_clustering(demos, res.model)["skills"]
+    assert skills["clusters"] == 12
+    assert skills["accuracy"] >= 0.88  # measured 0.900
+
+
 def test_an_sd_and_its_prompt_said_back_to_back_stay_two_actions(embedder) -> None:
     # Four trials say the S^D and the prompt apart; one says them 0.2 s apart (as error
     # correction does); one has the S^D split by the recogniser (0.1 s pause).

@@ -122,7 +122,12 @@ Refinements the default preset switches on (see :class:`TwoStageClustering`):
   candidates (a wizard's own wording can bind two of their skills closer than one skill's
   parts), and rounds repeat on the joined clusters (a skill three wizards taught; two
   skills split by two wizards): real-motion multi-wizard datasets 0.882 -> 0.919, keyframed
-  wizards 0.967 -> 0.972, the other groups identical.
+  wizards 0.967 -> 0.972, the other groups identical. With the count given (``n_skills``),
+  joining used to leave fewer skills than asked for; the cut is now made finer until the
+  joined clusters number the count (seventeenth session; count 12 given, group means:
+  recorded 0.922 -> 0.956, recorded-fresh 0.889 -> 0.933, wizards 0.962 -> 0.973, fresh
+  0.959 -> 0.972, wizards-fresh 0.931 -> 0.938, main unchanged; 12 of the 13 datasets that
+  were short of the count up, rec47 0.886 -> 0.882).
 * ``min_silent_behavior_share``: an all-silent behavior seen in fewer than a third of its
   skill's trials is the wizard's incidental motion (scratching, a hand on a hip between
   actions), pruned so trial histories skip it (:func:`prune_incidental_behaviors`): on the
@@ -581,7 +586,8 @@ class TwoStageClustering:
     join_wizard_halves:
         After the cut, two clusters each of one wizard's trials (not the same wizard's) that
         are each other's nearest in D_B or the skill graph are one skill
-        (:func:`join_wizard_halves`; needs ``wizards`` in :meth:`fit`).
+        (:func:`join_wizard_halves`; needs ``wizards`` in :meth:`fit`). With ``n_skills``
+        given, the cut is made finer until the joined clusters number ``n_skills``.
     prompt_min_silhouette:
         With ``wording_roles``, the mean silhouette a cut of a skill's prompts (its actions
         worded neither like its S^D nor like its consequences) must exceed to split them.
@@ -1164,9 +1170,17 @@ class TwoStageClustering:
             if self.skill_cut == "silhouette" and self.min_skill_share > 0:
                 lab = absorb_small_clusters(lab, sub, min_share=self.min_skill_share)
             if self.join_wizard_halves and wizards is not None:
-                lab = join_wizard_halves(
-                    lab, [sub, orig], np.asarray(wizards, dtype=str)[:k_trials][live]
-                )
+                wiz = np.asarray(wizards, dtype=str)[:k_trials][live]
+                lab = join_wizard_halves(lab, [sub, orig], wiz)
+                if self.skill_cut == "n_clusters" and self.n_skills is not None:
+                    # Joining a skill's wizard halves must not cost the count the therapist
+                    # gave: cut finer until the joined clusters number at least that many.
+                    k = target = int(self.n_skills)
+                    while len(np.unique(lab)) < target and k < len(live):
+                        k += 1
+                        lab = join_wizard_halves(
+                            labels_at(tree, len(live), n_clusters=k), [sub, orig], wiz
+                        )
             if self.settle_trials and graph:
                 lab = settle_trials(lab, orig, sub)
             skill[live] = lab
