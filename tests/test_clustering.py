@@ -551,6 +551,24 @@ def test_a_given_count_survives_joining_wizards_halves(embedder) -> None:
     skills = score_clustering(demos, res.model)["skills"]
     assert skills["clusters"] == 12
     assert skills["accuracy"] >= 0.88  # measured 0.900
+    # The data alone found 11 here, so the count was the cut.
+    assert res.model.params["skill_count"] == "cut"
+
+
+def test_a_given_count_the_data_agrees_with_keeps_the_skills_found(embedder) -> None:
+    from backend.simulation import SimulationConfig, simulate_dataset
+
+    demos = simulate_dataset(
+        n_participants=4, n_sessions=2, random_state=0, config=SimulationConfig(n_wizards=2)
+    )
+    trials = [t for d in demos for t in trial_recordings(d)]
+    found = learn_behavior_model(trials, embedder=embedder).model
+    given = learn_behavior_model(trials, params=LearningParams(n_skills=12), embedder=embedder)
+    assert len(found.skills()) == 12 and found.params["skill_count"] is None
+    # The skills found from the data (D_a's variants voting) have the count: they are kept.
+    assert given.model.params["skill_count"] == "found"
+    assert given.model.trial_skill == found.trial_skill
+    assert given.model.params["learning"]["n_skills"] == 12
 
 
 def test_an_sd_and_its_prompt_said_back_to_back_stay_two_actions(embedder) -> None:
@@ -1085,5 +1103,6 @@ def test_one_session_of_distinct_skills_learned_as_one_skill_is_flagged(embedder
     # is flagged.
     given = learn_behavior_model(trials, params=LearningParams(n_skills=9), embedder=embedder)
     assert len(given.model.skills()) == 9 and PRUNED not in given.model.trial_skill.values()
+    assert given.model.params["skill_count"] == "cut"
     assert not any("learned as one skill" in w or "pruned" in w for w in given.warnings)
     assert score_clustering([session], given.model)["skills"]["accuracy"] >= 0.9  # measured 1.0

@@ -76,7 +76,7 @@ import inspect
 import math
 import time
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
 import numpy as np
@@ -253,9 +253,12 @@ class LearningParams:
     :class:`~backend.learning.clustering.TwoStageClustering`.
     ``skill_views`` (needs ``normalize_body``) also finds the skills on two variants of D_a
     and keeps the partition of the three the others agree with most
-    (:func:`skill_view_parts`). With the skill cut given (``n_skills``, a threshold) it is
-    off: the variants mostly fix a count found wrong (given the true count, on
-    ``clustering_sweep.py``'s fresh datasets 0.954 with them, 0.959 without).
+    (:func:`skill_view_parts`). With a threshold as the skill cut it is off. With the count
+    given (``n_skills``), the skills are first found from the data as without it (the
+    preset's cut, the variants voting) and kept when they number the count; otherwise the
+    count is the cut, without the variants (given the true count, on
+    ``clustering_sweep.py``'s fresh datasets they scored 0.954 with, 0.959 without). The
+    model's ``params["skill_count"]`` says which: ``"found"`` or ``"cut"``.
     """
 
     preset: str = "default"
@@ -321,8 +324,8 @@ class LearningParams:
         if self.preset not in PRESETS:
             raise ValueError(f"unknown preset {self.preset!r}; known: {', '.join(PRESETS)}")
         if self.n_skills is not None and self.skill_cut is None:
-            # A therapist who knows how many target skills were taught says so: that count
-            # is the skill cut (the data-driven cut is the fallback, not an override of it).
+            # A therapist who knows how many target skills were taught says so: the skills
+            # are those found from the data where they number it, else that count is the cut.
             if self.n_skills < 1:
                 raise ValueError(f"n_skills must be at least 1, got {self.n_skills}")
             self.skill_cut = "n_clusters"
@@ -609,6 +612,12 @@ def learn_behavior_model(
     g_shares = shares if params.weighting == "unit_free" else None  # eq. 4's G, unit-free
     wizards = [t.wizard for t in trials]
     skill_partitions: list[np.ndarray] = []
+    # A count the therapist gave (n_skills) is first checked against the skills found from
+    # the data (the preset's own cut, D_a's variants voting): where they agree, those are
+    # kept; otherwise the count is the cut.
+    found = params
+    if params.skill_views and params.skill_cut == "n_clusters" and params.n_skills is not None:
+        found = replace(params, n_skills=None, skill_cut=PRESETS[params.preset]["skill_cut"])
     report("distances", 0.0)
     if actions:
         packed = metric.prepare(joints, embeddings, gesture_share=g_shares)
@@ -623,13 +632,13 @@ def learn_behavior_model(
         distances = metric.combine_parts(*parts)
         # The variants vote on where to cut; an explicit cut (a skill count) leaves no vote.
         if (
-            params.skill_views
-            and params.normalize_body
-            and params.skill_cut not in ("n_clusters", "threshold")
+            found.skill_views
+            and found.normalize_body
+            and found.skill_cut not in ("n_clusters", "threshold")
         ):
             report("distances", 0.5)
             owner = np.asarray(trial_of_action, dtype=np.int64)
-            view_clustering = params.clustering()
+            view_clustering = found.clustering()
             for view in skill_view_parts(
                 metric,
                 packed,
@@ -659,17 +668,26 @@ def learn_behavior_model(
 
     # Two-stage clustering.
     t0 = time.perf_counter()
-    clus = params.clustering()
-    clus.fit(
-        distances,
-        np.asarray(trial_of_action, dtype=np.int64) if actions else np.zeros(0, np.int64),
-        modality_terms=parts if params.combine == "sum" else None,
-        phrases=[a.phrase for a in actions],
-        rewards=rewards,
-        prompted=prompted,
-        wizards=wizards,
-        skill_partitions=skill_partitions,
-    )
+
+    def cluster(p: LearningParams, partitions: list[np.ndarray]) -> TwoStageClustering:
+        return p.clustering().fit(
+            distances,
+            np.asarray(trial_of_action, dtype=np.int64) if actions else np.zeros(0, np.int64),
+            modality_terms=parts if params.combine == "sum" else None,
+            phrases=[a.phrase for a in actions],
+            rewards=rewards,
+            prompted=prompted,
+            wizards=wizards,
+            skill_partitions=partitions,
+        )
+
+    clus = cluster(found, skill_partitions)
+    count_source = None
+    if found is not params:
+        n_found = len({int(s) for s in clus.trial_skill_ if s >= 0})
+        count_source = "found" if n_found == params.n_skills else "cut"
+        if count_source == "cut":
+            clus, skill_partitions = cluster(params, []), []
     report("clustering", 1.0)
     timing["clustering"] = time.perf_counter() - t0
 
@@ -687,7 +705,8 @@ def learn_behavior_model(
     n_live = len({int(t) for t in trial_of_action})  # trials with actions
     kept = [s for s in trial_skill.values() if s != PRUNED]
     if (
-        clus.skill_cut == "silhouette"
+        params.n_skills is None
+        and clus.skill_cut == "silhouette"
         and len(set(kept)) == 1
         and len(kept) >= ONE_SKILL_WARNING_TRIALS
     ):
@@ -730,6 +749,9 @@ def learn_behavior_model(
             else "D_a",
             "sessions": sorted({t.session_id for t in trials}),
             "n_trials": len(trials),
+            # With a count given: whether the skills found from the data had it ("found") or
+            # the count was the cut ("cut"); None when no count was given.
+            "skill_count": count_source,
         },
     )
     return LearningResult(
