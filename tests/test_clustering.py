@@ -551,8 +551,9 @@ def test_a_given_count_survives_joining_wizards_halves(embedder) -> None:
     skills = score_clustering(demos, res.model)["skills"]
     assert skills["clusters"] == 12
     assert skills["accuracy"] >= 0.88  # measured 0.900
-    # The data alone found 11 here, so the count was the cut.
+    # The data alone found 11 here, so the count was the cut, and learning says so.
     assert res.model.params["skill_count"] == "cut"
+    assert "the data alone found 11 skills, not the 12 given: the count was the cut" in res.warnings
 
 
 def test_a_given_count_the_data_agrees_with_keeps_the_skills_found(embedder) -> None:
@@ -568,6 +569,7 @@ def test_a_given_count_the_data_agrees_with_keeps_the_skills_found(embedder) -> 
     # The skills found from the data (D_a's variants voting) have the count: they are kept.
     assert given.model.params["skill_count"] == "found"
     assert given.model.trial_skill == found.trial_skill
+    assert not any("the data alone found" in w for w in given.warnings)
     assert given.model.params["learning"]["n_skills"] == 12
 
 
@@ -1105,4 +1107,5 @@ def test_one_session_of_distinct_skills_learned_as_one_skill_is_flagged(embedder
     assert len(given.model.skills()) == 9 and PRUNED not in given.model.trial_skill.values()
     assert given.model.params["skill_count"] == "cut"
     assert not any("learned as one skill" in w or "pruned" in w for w in given.warnings)
+    assert "the data alone found 1 skill, not the 9 given: the count was the cut" in given.warnings
     assert score_clustering([session], given.model)["skills"]["accuracy"] >= 0.9  # measured 1.0

@@ -688,6 +688,13 @@ def learn_behavior_model(
         count_source = "found" if n_found == params.n_skills else "cut"
         if count_source == "cut":
             clus, skill_partitions = cluster(params, []), []
+            # Worth a look: where the data and the therapist disagree, a skill may be split
+            # or two merged in the cut.
+            warnings.append(
+                f"the data alone found {n_found} skill{'' if n_found == 1 else 's'}, not the "
+                f"{params.n_skills} given: "
+                "the count was the cut"
+            )
     report("clustering", 1.0)
     timing["clustering"] = time.perf_counter() - t0
 
