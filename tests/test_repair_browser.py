@@ -395,8 +395,8 @@ def test_a_skills_cluster_map_shows_its_actions_by_behavior(
 
 
 def test_what_learning_warned_shows_above_the_tree(server: dict[str, Any], browser: Any) -> None:
-    """A model learning warned about says so above its tree, every warning listed; one
-    without warnings shows no such box."""
+    """A model learning warned about says so above its tree (the first warning in the box's
+    summary, the others listed in it); one without warnings shows no such box."""
     warned = [
         "all 8 trials were learned as one skill: no split of them into skills was substantial.",
         "trial S-P01-1#2: only one action found",

@@ -692,8 +692,7 @@ def learn_behavior_model(
             # or two merged in the cut.
             warnings.append(
                 f"the data alone found {n_found} skill{'' if n_found == 1 else 's'}, not the "
-                f"{params.n_skills} given: "
-                "the count was the cut"
+                f"{params.n_skills} given: the count was the cut"
             )
     report("clustering", 1.0)
     timing["clustering"] = time.perf_counter() - t0
