@@ -1067,6 +1067,41 @@ def test_two_skills_split_by_two_wizards_are_joined_in_rounds() -> None:
     assert out[labels == 4][0] == out[labels == 6][0]  # B1 + B2
 
 
+def test_joins_made_in_two_views_swap_partners_where_both_views_agree() -> None:
+    from backend.learning.clustering import join_wizard_halves
+
+    # A1, B1 (W1) and A2, B2 (W2), as in real motion: W1's wave (A1) is nearest W2's
+    # touch-head (B2) in the first view, so they join; B1 and A2, left over, join in the
+    # second. Both views put A1 + A2 and B1 + B2 nearer in sum: those are the joins.
+    labels = np.repeat(np.arange(7), [12, 12, 12, 6, 6, 6, 6])
+    wizards = np.array(["W1", "W2"] * 18 + ["W1"] * 12 + ["W2"] * 12)
+
+    def items(between: np.ndarray) -> np.ndarray:
+        d = between[np.ix_(labels, labels)].copy()
+        d[labels[:, None] == labels[None, :]] = 0.1
+        np.fill_diagonal(d, 0.0)
+        return d
+
+    def between(*, a1a2: float, a1b2: float, b1a2: float, b1b2: float) -> np.ndarray:
+        m = np.full((7, 7), 10.0)  # S0, S1, S2 (both wizards'), A1, B1, A2, B2
+        for (i, j), v in {(3, 5): a1a2, (3, 6): a1b2, (4, 5): b1a2, (4, 6): b1b2}.items():
+            m[i, j] = m[j, i] = v
+        m[3, 4] = m[4, 3] = m[5, 6] = m[6, 5] = 0.5  # a wizard's own two: never joined
+        return m
+
+    first = between(a1a2=1.1, a1b2=1.0, b1a2=1.6, b1b2=1.3)
+    second = between(a1a2=0.9, a1b2=1.0, b1a2=1.0, b1b2=0.9)
+    out = join_wizard_halves(labels, [items(first), items(second)], wizards)
+    assert len(set(out.tolist())) == 5
+    assert out[labels == 3][0] == out[labels == 5][0]  # A1 + A2
+    assert out[labels == 4][0] == out[labels == 6][0]  # B1 + B2
+    # Where the second view disagrees (B1 + A2 nearer there in sum), the first joins stand.
+    second = between(a1a2=0.9, a1b2=1.0, b1a2=0.5, b1b2=0.9)
+    out = join_wizard_halves(labels, [items(first), items(second)], wizards)
+    assert out[labels == 3][0] == out[labels == 6][0]  # A1 + B2
+    assert out[labels == 4][0] == out[labels == 5][0]  # B1 + A2
+
+
 def test_a_skill_three_wizards_taught_apart_is_joined_in_two_rounds() -> None:
     from backend.learning.clustering import join_wizard_halves
 

@@ -1597,11 +1597,14 @@ def join_wizard_halves(
         onehot = np.zeros((len(out), k))
         onehot[np.arange(len(out)), out] = 1.0
         sizes = onehot.sum(axis=0)
-        joined = out.copy()
         taken: set[int] = set()
-        for view in views:
-            # Mean distance between every two clusters: M^T D M / (|a| |b|).
-            between = onehot.T @ (0.5 * (view + view.T)) @ onehot / np.outer(sizes, sizes)
+        pairs: list[tuple[int, int]] = []
+        # Mean distance between every two clusters, per view: M^T D M / (|a| |b|).
+        betweens = [
+            onehot.T @ (0.5 * (view + view.T)) @ onehot / np.outer(sizes, sizes) for view in views
+        ]
+        for between in betweens:
+            between = between.copy()
             between[~apart] = np.inf  # clusters sharing a wizard
             np.fill_diagonal(between, np.inf)
             done = sorted(taken)
@@ -1611,12 +1614,49 @@ def join_wizard_halves(
             for a in range(k):
                 b = int(nearest[a])
                 if a < b and nearest[b] == a and np.isfinite(between[a, b]):
-                    joined[out == b] = a
+                    pairs.append((a, b))
                     taken |= {a, b}
         if not taken:
             return out
+        pairs = _repair_pairs(pairs, betweens, apart)
+        joined = out.copy()
+        for a, b in pairs:
+            joined[out == b] = a
         out = np.unique(joined, return_inverse=True)[1].astype(np.int64)
         sets = _cluster_wizards(out, wiz, min_share=min_share)
+
+
+def _repair_pairs(
+    pairs: list[tuple[int, int]], betweens: Sequence[np.ndarray], apart: np.ndarray
+) -> list[tuple[int, int]]:
+    """Swap partners between two joins where every view puts the swapped pairs nearer in sum.
+
+    Mutual nearest pairs are taken one at a time: W1's wave may be nearest W2's touch-head
+    (two people gesture differently; the wording "do this" is shared), so they join, and W1's
+    touch-head and W2's wave are left to join each other, though the two right pairs were
+    nearer in sum. Each swap lowers the summed distance, so the loop ends.
+    """
+    out = list(pairs)
+    swapped = True
+    while swapped:
+        swapped = False
+        for i in range(len(out)):
+            for j in range(i + 1, len(out)):
+                (a, b), (c, d) = out[i], out[j]
+                for x, y in (((a, d), (c, b)), ((a, c), (b, d))):
+                    if not (apart[x] and apart[y]):
+                        continue
+                    now = [m[a, b] + m[c, d] for m in betweens]
+                    then = [m[x] + m[y] for m in betweens]
+                    if all(t < n for t, n in zip(then, now, strict=True)):
+                        out[i], out[j] = (min(x), max(x)), (min(y), max(y))
+                        swapped = True
+                        break
+                if swapped:
+                    break
+            if swapped:
+                break
+    return out
 
 
 def _cluster_wizards(
