@@ -556,6 +556,29 @@ def test_a_given_count_survives_joining_wizards_halves(embedder) -> None:
     assert "the data alone found 11 skills, not the 12 given: the count was the cut" in res.warnings
 
 
+def test_a_trial_whose_sd_was_not_recorded_is_named_in_a_warning(embedder) -> None:
+    from backend.learning.metrics import true_action_labels
+    from backend.simulation import simulate_dataset
+
+    # Seed 2: the recogniser dropped two S^Ds that had no gesture, so those two trials hold
+    # only their praise, and nothing robot-side says which skill they taught.
+    demos = simulate_dataset(random_state=2)
+    res = learn_behavior_model([t for d in demos for t in trial_recordings(d)], embedder=embedder)
+    labels = true_action_labels(demos, res.model)
+    with_sd = {
+        a.trial_key
+        for a, label in zip(res.model.actions, labels, strict=True)
+        if label and label.endswith("/sd")
+    }
+    without = {k for k in res.model.trial_skill if k not in with_sd}
+    assert len(without) == 2
+    warned = {w.split(":")[0] for w in res.warnings if "holds only consequences" in w}
+    assert warned == {f"trial {s}#{i}" for s, i in without}
+    assert "trial S-P01-3#0: it holds only consequences ('awesome'), no S^D or prompt" in "".join(
+        res.warnings
+    )
+
+
 def test_a_given_count_the_data_agrees_with_keeps_the_skills_found(embedder) -> None:
     from backend.simulation import SimulationConfig, simulate_dataset
 

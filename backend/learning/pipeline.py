@@ -699,12 +699,24 @@ def learn_behavior_model(
 
     trial_skill: dict[tuple[str, int], int] = {}
     k_clustered = len(clus.trial_skill_)
+    actions_of_trial: dict[int, list[int]] = {}
+    for i, t in enumerate(trial_of_action):
+        actions_of_trial.setdefault(t, []).append(i)
     for k, trial in enumerate(trials):
         s = int(clus.trial_skill_[k]) if k < k_clustered else PRUNED
         trial_skill[trial.key] = s if s >= 0 else PRUNED
-        if s < 0 and any(t == k for t in trial_of_action):
+        own = actions_of_trial.get(k, [])
+        if s < 0 and own:
             warnings.append(
                 f"trial {trial.session_id}#{trial.trial_index}: its skill cluster was too small and was pruned"
+            )
+        if s >= 0 and own and all(clus.closing_worded_[own] & ~clus.opening_worded_[own]):
+            # The S^D names the skill; praise is shared by all. A dropped S^D (the recogniser
+            # missed it, and it had no gesture) leaves the skill to the praise: a guess.
+            said = ", ".join(f"'{actions[i].phrase}'" for i in own if actions[i].phrase)
+            warnings.append(
+                f"trial {trial.session_id}#{trial.trial_index}: it holds only consequences "
+                f"({said}), no S^D or prompt: its skill was placed by them alone, check it"
             )
     skill_of_action = np.where(clus.skill_of_action_ >= 0, clus.skill_of_action_, PRUNED)
     behavior_of_action = np.where(clus.behavior_of_action_ >= 0, clus.behavior_of_action_, PRUNED)
