@@ -579,6 +579,55 @@ def test_a_trial_whose_sd_was_not_recorded_is_named_in_a_warning(embedder) -> No
     )
 
 
+def test_a_praise_only_trial_moves_to_the_skill_its_spoken_answer_names() -> None:
+    from backend.learning.clustering import place_by_spoken_answer
+
+    # Skills 0 ("a pilot") and 1 ("the cow"), three answers each; trial 6 holds only praise
+    # and sits in skill 0, but its child said "cow": the three nearest answers are skill 1's.
+    pilot, cow, hi = np.eye(3)
+    answers = [pilot, pilot, pilot, cow, cow, cow, cow, None, hi]
+    skills = np.array([0, 0, 0, 1, 1, 1, 0, 1, 0])
+    unplaced = np.zeros(9, dtype=bool)
+    unplaced[[6, 7]] = True
+    out = place_by_spoken_answer(skills, answers, unplaced)
+    assert out.tolist() == [0, 0, 0, 1, 1, 1, 1, 1, 0]  # trial 7 was silent: it stays
+    # Neighbours that disagree leave the trial where it was.
+    split = [pilot, pilot, cow, cow, cow, pilot, 0.6 * pilot + 0.8 * cow, None, None]
+    mixed = np.array([0, 0, 0, 1, 1, 1, 0, 1, 1])
+    assert place_by_spoken_answer(mixed, split, unplaced)[6] == 0
+    # A trial alone in its skill keeps it: a given count stays whole.
+    alone = skills.copy()
+    alone[6] = 2
+    assert place_by_spoken_answer(alone, answers, unplaced)[6] == 2
+
+
+def test_a_praise_only_trial_with_a_spoken_answer_is_placed_by_it(embedder) -> None:
+    from backend.learning.metrics import true_action_labels
+    from backend.simulation import SimulationConfig, simulate_dataset
+
+    # Seed 350 with a recogniser that misses one utterance in twenty: a wh-question's S^D
+    # is lost, and the trial holds only its praise. The child's answer ("a pilot") names
+    # the skill the praise rewarded.
+    demos = simulate_dataset(random_state=350, config=SimulationConfig(stt_drop_rate=0.05))
+    trials = [t for d in demos for t in trial_recordings(d)]
+    res = learn_behavior_model(trials, embedder=embedder)
+    placed = [w for w in res.warnings if "placed by the participant's answer" in w]
+    assert placed == [
+        "trial S-P01-4#2: it holds only consequences ('yes that's right'), no S^D or prompt: "
+        "its skill was placed by the participant's answer before them ('a pilot'), check it"
+    ]
+    labels = true_action_labels(demos, res.model)
+    skill = res.model.trial_skill[("S-P01-4", 2)]
+    others = [
+        label.split("/")[0]
+        for a, label in zip(res.model.actions, labels, strict=True)
+        if label and a.trial_key != ("S-P01-4", 2) and res.model.trial_skill[a.trial_key] == skill
+    ]
+    assert max(set(others), key=others.count) == "wh_plane"
+    i = next(i for i, a in enumerate(res.model.actions) if a.trial_key == ("S-P01-4", 2))
+    assert int(res.model.skill_of_action[i]) == skill  # its praise moved with it
+
+
 def test_a_given_count_the_data_agrees_with_keeps_the_skills_found(embedder) -> None:
     from backend.simulation import SimulationConfig, simulate_dataset
 

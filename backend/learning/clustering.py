@@ -1672,6 +1672,50 @@ def _cluster_wizards(
     return out
 
 
+SPOKEN_ANSWER_NEIGHBORS = 3
+"""How many other trials' rewarded spoken answers must agree to place a praise-only trial."""
+
+
+def place_by_spoken_answer(
+    trial_skill: np.ndarray,
+    answers: Sequence[np.ndarray | None],
+    unplaced: np.ndarray,
+    *,
+    n_neighbors: int = SPOKEN_ANSWER_NEIGHBORS,
+) -> np.ndarray:
+    """Skills for the ``unplaced`` trials (praise only: the S^D went unrecorded) from the
+    child's answer that the praise rewarded.
+
+    Praise follows a right answer, and a right spoken answer names the skill ("a pilot",
+    "the cow"), whoever taught it and in whatever words. ``answers[k]``: the unit meaning of
+    the child's words before trial ``k``'s final consequence (``None``: silent). An unplaced
+    trial that spoke moves to the skill where its ``n_neighbors`` nearest answers (cosine)
+    among the placed trials all lie; a silent one, or one whose neighbours disagree, keeps
+    its skill (a gesture is not used: imitation and instruction of one gesture share it).
+    A trial alone in its skill keeps it (a given count stays whole). Returns a copy.
+    """
+    out = np.asarray(trial_skill, dtype=np.int64).copy()
+    unplaced = np.asarray(unplaced, dtype=bool)
+    refs = [k for k, a in enumerate(answers) if a is not None and out[k] >= 0 and not unplaced[k]]
+    if len(refs) < n_neighbors:
+        return out
+    bank = np.stack([a for k in refs if (a := answers[k]) is not None])
+    bank_skill = out[refs]
+    sizes = np.bincount(out[out >= 0])
+    for k in np.flatnonzero(unplaced).tolist():
+        answer = answers[k]
+        if answer is None or out[k] < 0 or sizes[out[k]] < 2:
+            continue
+        nearest = np.argsort(-(bank @ answer), kind="stable")[:n_neighbors]
+        voted = set(bank_skill[nearest].tolist())
+        if len(voted) == 1:
+            new = int(voted.pop())
+            sizes[out[k]] -= 1
+            sizes[new] += 1
+            out[k] = new
+    return out
+
+
 def settle_trials(
     labels: np.ndarray, distances: np.ndarray, graph_distances: np.ndarray
 ) -> np.ndarray:

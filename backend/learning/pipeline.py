@@ -82,7 +82,7 @@ from typing import Any
 import numpy as np
 
 from backend.demonstrations.bundle import Phrase
-from backend.learning.clustering import TwoStageClustering
+from backend.learning.clustering import TwoStageClustering, place_by_spoken_answer
 from backend.learning.distance import ActionDistance, ActionSet, active_part
 from backend.learning.embedding import PhraseEmbedder
 from backend.learning.params import check_field_types, check_range
@@ -105,6 +105,7 @@ from backend.learning.segmentation import (
     trace_trial,
     usable_phrases,
 )
+from backend.learning.states import window_texts
 
 PRESETS: dict[str, dict[str, Any]] = {
     "default": {
@@ -694,6 +695,7 @@ def learn_behavior_model(
                 f"the data alone found {n_found} skill{'' if n_found == 1 else 's'}, not the "
                 f"{params.n_skills} given: the count was the cut"
             )
+    placed = _place_praise_only_trials(clus, trials, actions, trial_of_action, distances, embedder)
     report("clustering", 1.0)
     timing["clustering"] = time.perf_counter() - t0
 
@@ -712,11 +714,17 @@ def learn_behavior_model(
             )
         if s >= 0 and own and all(clus.closing_worded_[own] & ~clus.opening_worded_[own]):
             # The S^D names the skill; praise is shared by all. A dropped S^D (the recogniser
-            # missed it, and it had no gesture) leaves the skill to the praise: a guess.
+            # missed it, and it had no gesture) leaves the skill to the child's answer, if
+            # spoken, or else to the praise: a guess.
             said = ", ".join(f"'{actions[i].phrase}'" for i in own if actions[i].phrase)
+            how = (
+                f"by the participant's answer before them ({placed[k]})"
+                if k in placed
+                else "by them alone"
+            )
             warnings.append(
                 f"trial {trial.session_id}#{trial.trial_index}: it holds only consequences "
-                f"({said}), no S^D or prompt: its skill was placed by them alone, check it"
+                f"({said}), no S^D or prompt: its skill was placed {how}, check it"
             )
     skill_of_action = np.where(clus.skill_of_action_ >= 0, clus.skill_of_action_, PRUNED)
     behavior_of_action = np.where(clus.behavior_of_action_ >= 0, clus.behavior_of_action_, PRUNED)
@@ -786,6 +794,70 @@ def learn_behavior_model(
         wizards=wizards,
         skill_partitions=skill_partitions,
     )
+
+
+def _place_praise_only_trials(
+    clus: TwoStageClustering,
+    trials: Sequence[TrialRecording],
+    actions: Sequence[Action],
+    trial_of_action: Sequence[int],
+    distances: np.ndarray,
+    embedder: PhraseEmbedder,
+) -> dict[int, str]:
+    """Move each trial holding only consequences to the skill its child's rewarded spoken
+    answer names (:func:`~backend.learning.clustering.place_by_spoken_answer`), editing
+    ``clus``'s trial and action labels; each action takes the behavior of the nearest (D_a)
+    consequence of its new skill. Returns the moved trials' indices and the answers heard."""
+    owner = np.asarray(trial_of_action, dtype=np.int64)
+    if len(owner) == 0:
+        return {}
+    consequence = clus.closing_worded_ & ~clus.opening_worded_
+    own = [np.flatnonzero(owner == k) for k in range(len(trials))]
+    # Trials after the last one with actions have no entry in the clustering's labels.
+    ts = np.full(len(trials), -1, dtype=np.int64)
+    ts[: len(clus.trial_skill_)] = clus.trial_skill_
+    unplaced = np.array(
+        [ts[k] >= 0 and len(o) > 0 and bool(consequence[o].all()) for k, o in enumerate(own)],
+        dtype=bool,
+    )
+    if not unplaced.any():
+        return {}
+    windows: list[list[str]] = []
+    for k, (trial, o) in enumerate(zip(trials, own, strict=True)):
+        if unplaced[k]:  # the answer came before the first (and only) consequences
+            windows.append(window_texts(trial, trial.start_s, actions[o[0]].start_s))
+        elif len(o) >= 2 and consequence[o[-1]]:  # the answer the final consequence rewarded
+            windows.append(window_texts(trial, actions[o[-2]].end_s, actions[o[-1]].start_s))
+        else:
+            windows.append([])
+    texts = sorted({t for w in windows for t in w})
+    meaning = dict(zip(texts, embedder.embed(texts), strict=True)) if texts else {}
+    answers: list[np.ndarray | None] = []
+    for w in windows:
+        if not w:
+            answers.append(None)
+            continue
+        m = np.mean([meaning[t] for t in w], axis=0)
+        answers.append(m / max(float(np.linalg.norm(m)), 1e-9))
+    new = place_by_spoken_answer(ts, answers, unplaced)
+    moved: dict[int, str] = {}
+    for k in np.flatnonzero(new != ts).tolist():
+        s = int(new[k])
+        pool = np.flatnonzero(
+            (clus.skill_of_action_ == s) & consequence & (clus.behavior_of_action_ >= 0)
+        )
+        if len(pool) == 0:
+            continue
+        for i in own[k]:
+            if clus.behavior_of_action_[i] < 0:
+                continue
+            clus.skill_of_action_[i] = s
+            clus.behavior_of_action_[i] = clus.behavior_of_action_[
+                pool[np.argmin(distances[i, pool])]
+            ]
+        clus.trial_skill_[k] = s
+        moved[int(k)] = ", ".join(f"'{t}'" for t in windows[k])
+    return moved
 
 
 def _finite(x: float) -> float | None:
