@@ -695,24 +695,37 @@ def learn_behavior_model(
                 f"the data alone found {n_found} skill{'' if n_found == 1 else 's'}, not the "
                 f"{params.n_skills} given: the count was the cut"
             )
-    placed = _place_praise_only_trials(clus, trials, actions, trial_of_action, distances, embedder)
+    owner = np.asarray(trial_of_action, dtype=np.int64)
+    own_actions = [np.flatnonzero(owner == k) for k in range(len(trials))]
+    # A trial of consequences alone: its S^D (no gesture) went unrecorded.
+    consequence = clus.closing_worded_ & ~clus.opening_worded_
+    praise_only = np.array(
+        [
+            k < len(clus.trial_skill_)
+            and clus.trial_skill_[k] >= 0
+            and len(own) > 0
+            and bool(consequence[own].all())
+            for k, own in enumerate(own_actions)
+        ],
+        dtype=bool,
+    )
+    placed = _place_praise_only_trials(
+        clus, praise_only, consequence, trials, actions, own_actions, distances, embedder
+    )
     report("clustering", 1.0)
     timing["clustering"] = time.perf_counter() - t0
 
     trial_skill: dict[tuple[str, int], int] = {}
     k_clustered = len(clus.trial_skill_)
-    actions_of_trial: dict[int, list[int]] = {}
-    for i, t in enumerate(trial_of_action):
-        actions_of_trial.setdefault(t, []).append(i)
     for k, trial in enumerate(trials):
         s = int(clus.trial_skill_[k]) if k < k_clustered else PRUNED
         trial_skill[trial.key] = s if s >= 0 else PRUNED
-        own = actions_of_trial.get(k, [])
-        if s < 0 and own:
+        own = own_actions[k]
+        if s < 0 and len(own):
             warnings.append(
                 f"trial {trial.session_id}#{trial.trial_index}: its skill cluster was too small and was pruned"
             )
-        if s >= 0 and own and all(clus.closing_worded_[own] & ~clus.opening_worded_[own]):
+        if praise_only[k]:
             # The S^D names the skill; praise is shared by all. A dropped S^D (the recogniser
             # missed it, and it had no gesture) leaves the skill to the child's answer, if
             # spoken, or else to the praise: a guess.
@@ -798,33 +811,24 @@ def learn_behavior_model(
 
 def _place_praise_only_trials(
     clus: TwoStageClustering,
+    praise_only: np.ndarray,
+    consequence: np.ndarray,
     trials: Sequence[TrialRecording],
     actions: Sequence[Action],
-    trial_of_action: Sequence[int],
+    own_actions: Sequence[np.ndarray],
     distances: np.ndarray,
     embedder: PhraseEmbedder,
 ) -> dict[int, str]:
-    """Move each trial holding only consequences to the skill its child's rewarded spoken
-    answer names (:func:`~backend.learning.clustering.place_by_spoken_answer`), editing
-    ``clus``'s trial and action labels; each action takes the behavior of the nearest (D_a)
-    consequence of its new skill. Returns the moved trials' indices and the answers heard."""
-    owner = np.asarray(trial_of_action, dtype=np.int64)
-    if len(owner) == 0:
-        return {}
-    consequence = clus.closing_worded_ & ~clus.opening_worded_
-    own = [np.flatnonzero(owner == k) for k in range(len(trials))]
-    # Trials after the last one with actions have no entry in the clustering's labels.
-    ts = np.full(len(trials), -1, dtype=np.int64)
-    ts[: len(clus.trial_skill_)] = clus.trial_skill_
-    unplaced = np.array(
-        [ts[k] >= 0 and len(o) > 0 and bool(consequence[o].all()) for k, o in enumerate(own)],
-        dtype=bool,
-    )
-    if not unplaced.any():
+    """Move each ``praise_only`` trial (its actions all ``consequence``) to the skill its
+    child's rewarded spoken answer names (:func:`~backend.learning.clustering.
+    place_by_spoken_answer`), editing ``clus``'s trial and action labels; each action takes
+    the behavior of the nearest (D_a) consequence of its new skill. Returns the moved
+    trials' indices and the answers heard."""
+    if not praise_only.any():
         return {}
     windows: list[list[str]] = []
-    for k, (trial, o) in enumerate(zip(trials, own, strict=True)):
-        if unplaced[k]:  # the answer came before the first (and only) consequences
+    for k, (trial, o) in enumerate(zip(trials, own_actions, strict=True)):
+        if praise_only[k]:  # the answer came before the first (and only) consequences
             windows.append(window_texts(trial, trial.start_s, actions[o[0]].start_s))
         elif len(o) >= 2 and consequence[o[-1]]:  # the answer the final consequence rewarded
             windows.append(window_texts(trial, actions[o[-2]].end_s, actions[o[-1]].start_s))
@@ -839,7 +843,10 @@ def _place_praise_only_trials(
             continue
         m = np.mean([meaning[t] for t in w], axis=0)
         answers.append(m / max(float(np.linalg.norm(m)), 1e-9))
-    new = place_by_spoken_answer(ts, answers, unplaced)
+    # Trials after the last one with actions have no entry in the clustering's labels.
+    ts = np.full(len(trials), -1, dtype=np.int64)
+    ts[: len(clus.trial_skill_)] = clus.trial_skill_
+    new = place_by_spoken_answer(ts, answers, praise_only)
     moved: dict[int, str] = {}
     for k in np.flatnonzero(new != ts).tolist():
         s = int(new[k])
@@ -848,7 +855,7 @@ def _place_praise_only_trials(
         )
         if len(pool) == 0:
             continue
-        for i in own[k]:
+        for i in own_actions[k]:
             if clus.behavior_of_action_[i] < 0:
                 continue
             clus.skill_of_action_[i] = s
