@@ -1637,26 +1637,24 @@ def _repair_pairs(
     nearer in sum. Each swap lowers the summed distance, so the loop ends.
     """
     out = list(pairs)
-    swapped = True
-    while swapped:
-        swapped = False
-        for i in range(len(out)):
-            for j in range(i + 1, len(out)):
-                (a, b), (c, d) = out[i], out[j]
-                for x, y in (((a, d), (c, b)), ((a, c), (b, d))):
-                    if not (apart[x] and apart[y]):
-                        continue
-                    now = [m[a, b] + m[c, d] for m in betweens]
-                    then = [m[x] + m[y] for m in betweens]
-                    if all(t < n for t, n in zip(then, now, strict=True)):
-                        out[i], out[j] = (min(x), max(x)), (min(y), max(y))
-                        swapped = True
-                        break
-                if swapped:
-                    break
-            if swapped:
-                break
+    while (swap := _nearer_swap(out, betweens, apart)) is not None:
+        i, j, x, y = swap
+        out[i], out[j] = x, y
     return out
+
+
+def _nearer_swap(
+    pairs: list[tuple[int, int]], betweens: Sequence[np.ndarray], apart: np.ndarray
+) -> tuple[int, int, tuple[int, int], tuple[int, int]] | None:
+    """The first two pairs ``i``, ``j`` and their swapped partners ``x``, ``y`` that every
+    view puts nearer in sum (both swaps are tried), or None."""
+    for i, (a, b) in enumerate(pairs):
+        for j in range(i + 1, len(pairs)):
+            c, d = pairs[j]
+            for x, y in (((a, d), (c, b)), ((a, c), (b, d))):
+                if apart[x] and apart[y] and all(m[x] + m[y] < m[a, b] + m[c, d] for m in betweens):
+                    return i, j, (min(x), max(x)), (min(y), max(y))
+    return None
 
 
 def _cluster_wizards(
@@ -1696,11 +1694,13 @@ def place_by_spoken_answer(
     """
     out = np.asarray(trial_skill, dtype=np.int64).copy()
     unplaced = np.asarray(unplaced, dtype=bool)
-    refs = [k for k, a in enumerate(answers) if a is not None and out[k] >= 0 and not unplaced[k]]
-    if len(refs) < n_neighbors:
+    placed = [
+        (k, a) for k, a in enumerate(answers) if a is not None and out[k] >= 0 and not unplaced[k]
+    ]
+    if len(placed) < n_neighbors:
         return out
-    bank = np.stack([a for k in refs if (a := answers[k]) is not None])
-    bank_skill = out[refs]
+    bank = np.stack([a for _, a in placed])
+    bank_skill = out[[k for k, _ in placed]]
     sizes = np.bincount(out[out >= 0])
     for k in np.flatnonzero(unplaced).tolist():
         answer = answers[k]

@@ -105,7 +105,7 @@ from backend.learning.segmentation import (
     trace_trial,
     usable_phrases,
 )
-from backend.learning.states import window_texts
+from backend.learning.states import child_state_from_trial, window_texts
 
 PRESETS: dict[str, dict[str, Any]] = {
     "default": {
@@ -589,6 +589,7 @@ def learn_behavior_model(
             report("segment", (k + 1) / max(len(trials), 1))
     report("segment", 1.0)
     timing["segment"] = time.perf_counter() - t0
+    owner = np.asarray(trial_of_action, dtype=np.int64)  # each action's trial index
 
     # Phrase embeddings, cached by text.
     t0 = time.perf_counter()
@@ -638,7 +639,6 @@ def learn_behavior_model(
             and found.skill_cut not in ("n_clusters", "threshold")
         ):
             report("distances", 0.5)
-            owner = np.asarray(trial_of_action, dtype=np.int64)
             view_clustering = found.clustering()
             for view in skill_view_parts(
                 metric,
@@ -673,7 +673,7 @@ def learn_behavior_model(
     def cluster(p: LearningParams, partitions: list[np.ndarray]) -> TwoStageClustering:
         return p.clustering().fit(
             distances,
-            np.asarray(trial_of_action, dtype=np.int64) if actions else np.zeros(0, np.int64),
+            owner,
             modality_terms=parts if params.combine == "sum" else None,
             phrases=[a.phrase for a in actions],
             rewards=rewards,
@@ -695,7 +695,6 @@ def learn_behavior_model(
                 f"the data alone found {n_found} skill{'' if n_found == 1 else 's'}, not the "
                 f"{params.n_skills} given: the count was the cut"
             )
-    owner = np.asarray(trial_of_action, dtype=np.int64)
     own_actions = [np.flatnonzero(owner == k) for k in range(len(trials))]
     # A trial of consequences alone: its S^D (no gesture) went unrecorded.
     consequence = clus.closing_worded_ & ~clus.opening_worded_
@@ -801,7 +800,7 @@ def learn_behavior_model(
         distances,
         clus,
         distance_parts=parts,
-        trial_of_action=np.asarray(trial_of_action, dtype=np.int64),
+        trial_of_action=owner,
         rewards=rewards,
         prompted=prompted,
         wizards=wizards,
@@ -826,27 +825,35 @@ def _place_praise_only_trials(
     trials' indices and the answers heard."""
     if not praise_only.any():
         return {}
-    windows: list[list[str]] = []
-    for k, (trial, o) in enumerate(zip(trials, own_actions, strict=True)):
+    spans: list[tuple[float, float] | None] = []
+    for k, o in enumerate(own_actions):
         if praise_only[k]:  # the answer came before the first (and only) consequences
-            windows.append(window_texts(trial, trial.start_s, actions[o[0]].start_s))
+            spans.append((trials[k].start_s, actions[o[0]].start_s))
         elif len(o) >= 2 and consequence[o[-1]]:  # the answer the final consequence rewarded
-            windows.append(window_texts(trial, actions[o[-2]].end_s, actions[o[-1]].start_s))
+            spans.append((actions[o[-2]].end_s, actions[o[-1]].start_s))
         else:
-            windows.append([])
-    texts = sorted({t for w in windows for t in w})
+            spans.append(None)
+    texts = sorted(
+        {
+            t
+            for trial, span in zip(trials, spans, strict=True)
+            if span
+            for t in window_texts(trial, *span)
+        }
+    )
     meaning = dict(zip(texts, embedder.embed(texts), strict=True)) if texts else {}
-    answers: list[np.ndarray | None] = []
-    for w in windows:
-        if not w:
-            answers.append(None)
-            continue
-        m = np.mean([meaning[t] for t in w], axis=0)
-        answers.append(m / max(float(np.linalg.norm(m)), 1e-9))
+    answers = [
+        None
+        if span is None
+        else child_state_from_trial(trial, start_s=span[0], end_s=span[1], embeddings=meaning)
+        for trial, span in zip(trials, spans, strict=True)
+    ]
     # Trials after the last one with actions have no entry in the clustering's labels.
     ts = np.full(len(trials), -1, dtype=np.int64)
     ts[: len(clus.trial_skill_)] = clus.trial_skill_
-    new = place_by_spoken_answer(ts, answers, praise_only)
+    new = place_by_spoken_answer(
+        ts, [None if a is None else a.embedding() for a in answers], praise_only
+    )
     moved: dict[int, str] = {}
     for k in np.flatnonzero(new != ts).tolist():
         s = int(new[k])
@@ -863,7 +870,8 @@ def _place_praise_only_trials(
                 pool[np.argmin(distances[i, pool])]
             ]
         clus.trial_skill_[k] = s
-        moved[int(k)] = ", ".join(f"'{t}'" for t in windows[k])
+        heard = answers[k]
+        moved[int(k)] = ", ".join(f"'{t}'" for t in heard.texts) if heard is not None else ""
     return moved
 
 
