@@ -534,8 +534,11 @@ def test_a_known_number_of_skills_is_the_cut(small_dataset, embedder) -> None:
     trials = [t for d in small_dataset for t in trial_recordings(d)]
     res = learn_behavior_model(trials, params=LearningParams(n_skills=4), embedder=embedder)
     assert len(res.model.skills()) == 4
-    # A given count is the cut: D_a's variants have no cut left to vote on.
-    assert res.skill_partitions == [] and res.model.params["skill_partition"] == "D_a"
+    # The data alone found another count, so the count is the cut: D_a's variants are cut
+    # at it too, and vote among themselves as they do on the data's own cut.
+    assert res.model.params["skill_count"] == "cut"
+    assert len(res.skill_partitions) == 2
+    assert all(len(set(p.tolist()) - {-1}) == 4 for p in res.skill_partitions)
 
 
 def test_a_given_count_survives_joining_wizards_halves(embedder) -> None:

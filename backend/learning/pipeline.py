@@ -383,7 +383,8 @@ class LearningResult:
     when ``combine="sum"``), ``trial_of_action`` the trial index of each action and
     ``rewards`` the reward the wizard's button named for it, ``prompted`` whether the prompt
     button was pressed for it, ``wizards`` who demonstrated each trial, ``skill_partitions``
-    the skills found on D_a's variants (``skill_views``): what
+    the skills found on D_a's variants (``skill_views``; cut at the count where the count
+    was the cut): what
     :meth:`TwoStageClustering.fit` was given, so clustering can be re-run without D_a.
     """
 
@@ -614,9 +615,10 @@ def learn_behavior_model(
     g_shares = shares if params.weighting == "unit_free" else None  # eq. 4's G, unit-free
     wizards = [t.wizard for t in trials]
     skill_partitions: list[np.ndarray] = []
+    count_partitions: list[np.ndarray] = []  # the same variants cut at a given count
     # A count the therapist gave (n_skills) is first checked against the skills found from
     # the data (the preset's own cut, D_a's variants voting): where they agree, those are
-    # kept; otherwise the count is the cut.
+    # kept; otherwise the count is the cut, of D_a and of each variant, and they vote again.
     found = params
     if params.skill_views and params.skill_cut == "n_clusters" and params.n_skills is not None:
         found = replace(params, n_skills=None, skill_cut=PRESETS[params.preset]["skill_cut"])
@@ -640,6 +642,7 @@ def learn_behavior_model(
         ):
             report("distances", 0.5)
             view_clustering = found.clustering()
+            count_clustering = params.clustering() if found is not params else None
             for view in skill_view_parts(
                 metric,
                 packed,
@@ -651,14 +654,21 @@ def learn_behavior_model(
                 gesture_share=g_shares,
                 params=params,
             ):
-                skill_partitions.append(
-                    view_clustering.skill_partition(
-                        metric.combine_parts(*view),
-                        owner,
-                        gesture_part=view[0] if params.combine == "sum" else None,
-                        wizards=wizards,
-                    )
-                )
+                combined = metric.combine_parts(*view)
+                for clustering, partitions in (
+                    (view_clustering, skill_partitions),
+                    (count_clustering, count_partitions),
+                ):
+                    if clustering is not None:
+                        partitions.append(
+                            clustering.skill_partition(
+                                combined,
+                                owner,
+                                gesture_part=view[0] if params.combine == "sum" else None,
+                                wizards=wizards,
+                            )
+                        )
+                del combined
         del gest, verbal, alpha
     else:
         metric.fit(metric.prepare([], []))
@@ -688,7 +698,7 @@ def learn_behavior_model(
         n_found = len({int(s) for s in clus.trial_skill_ if s >= 0})
         count_source = "found" if n_found == params.n_skills else "cut"
         if count_source == "cut":
-            clus, skill_partitions = cluster(params, []), []
+            clus, skill_partitions = cluster(params, count_partitions), count_partitions
             # Worth a look: where the data and the therapist disagree, a skill may be split
             # or two merged in the cut.
             warnings.append(
