@@ -257,9 +257,8 @@ class LearningParams:
     (:func:`skill_view_parts`). With a threshold as the skill cut it is off. With the count
     given (``n_skills``), the skills are first found from the data as without it (the
     preset's cut, the variants voting) and kept when they number the count; otherwise the
-    count is the cut, without the variants (given the true count, on
-    ``clustering_sweep.py``'s fresh datasets they scored 0.954 with, 0.959 without). The
-    model's ``params["skill_count"]`` says which: ``"found"`` or ``"cut"``.
+    count is the cut, of D_a and of each variant, and they vote again. The model's
+    ``params["skill_count"]`` says which: ``"found"`` or ``"cut"``.
     """
 
     preset: str = "default"
