@@ -530,15 +530,63 @@ def test_params_round_trip_and_override() -> None:
             LearningParams.from_dict(bad)
 
 
-def test_a_known_number_of_skills_is_the_cut(small_dataset, embedder) -> None:
+def test_a_known_number_of_skills_is_kept(small_dataset, embedder) -> None:
     trials = [t for d in small_dataset for t in trial_recordings(d)]
-    res = learn_behavior_model(trials, params=LearningParams(n_skills=4), embedder=embedder)
-    assert len(res.model.skills()) == 4
-    # The data alone found another count, so the count is the cut: D_a's variants are cut
-    # at it too, and vote among themselves as they do on the data's own cut.
-    assert res.model.params["skill_count"] == "cut"
-    assert len(res.skill_partitions) == 2
-    assert all(len(set(p.tolist()) - {-1}) == 4 for p in res.skill_partitions)
+    found = learn_behavior_model(trials, embedder=embedder)
+    n_found = len(found.model.skills())
+    assert n_found == 12  # measured: the data alone finds the 12 taught
+    # Fewer given than found: the smallest found give their trials to the nearest others.
+    res = learn_behavior_model(trials, params=LearningParams(n_skills=10), embedder=embedder)
+    assert len(res.model.skills()) == 10 and res.model.params["skill_count"] == "joined"
+    assert (
+        "the data alone found 12 skills, not the 10 given: the smallest 2 gave their trials "
+        "to the nearest skills" in res.warnings
+    )
+    # The ten largest found are kept whole (the two smallest' trials joined them).
+    kept = [
+        {k for k, s in res.model.trial_skill.items() if s == skill} for skill in res.model.skills()
+    ]
+    found_skills = sorted(
+        (
+            {k for k, s in found.model.trial_skill.items() if s == skill}
+            for skill in found.model.skills()
+        ),
+        key=len,
+    )
+    assert all(any(f <= k for k in kept) for f in found_skills[2:])
+    assert sum(len(k) for k in kept) == sum(len(f) for f in found_skills)
+    # More given than found: the count is the cut, of D_a and of each of its variants, and
+    # they vote as on the data's own cut.
+    more = learn_behavior_model(trials, params=LearningParams(n_skills=13), embedder=embedder)
+    assert len(more.model.skills()) == 13 and more.model.params["skill_count"] == "cut"
+    assert len(more.skill_partitions) == 2
+    assert all(len(set(p.tolist()) - {-1}) == 13 for p in more.skill_partitions)
+    assert (
+        "the data alone found 12 skills, not the 13 given: the count was the cut" in more.warnings
+    )
+
+
+def test_the_smallest_clusters_join_their_nearest_down_to_a_count() -> None:
+    from backend.learning.clustering import absorb_smallest_clusters
+
+    rng = np.random.default_rng(1)
+    # Four skills: A, B, and two alike (C, D: 1.5 apart); a fragment of A split off 2.5 away.
+    centres = ((0, 0), (6, 0), (12, 0), (13.5, 0), (0, 2.5))
+    sizes = (12, 12, 12, 12, 3)
+    pts = np.concatenate(
+        [rng.normal(c, 0.2, size=(n, 2)) for c, n in zip(centres, sizes, strict=True)]
+    )
+    d = np.linalg.norm(pts[:, None] - pts[None], axis=2)
+    found = np.repeat(np.arange(5), sizes)
+    found[5] = -1  # a trial the data left alone (pruned) counts as a cluster of one
+    out = absorb_smallest_clusters(found, d, n_clusters=4)
+    assert len(np.unique(out)) == 4
+    assert (out[-3:] == out[0]).all() and out[5] == out[0]  # the fragment rejoined A
+    assert len(np.unique(out[24:36])) == 1 and out[24] != out[36]  # C and D stay apart
+    # Cutting the tree at the count instead merges C and D, the fragment left as a skill.
+    tree = linkage_tree(d)
+    cut = labels_at(tree, len(d), n_clusters=4)
+    assert cut[24] == cut[36] and cut[-1] != cut[0]
 
 
 def test_a_given_count_survives_joining_wizards_halves(embedder) -> None:

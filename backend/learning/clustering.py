@@ -614,6 +614,9 @@ class TwoStageClustering:
         Per trial, the IDF weight of each stage-1 behavior (ones when not discriminative).
     skill_distances_:
         ``(K, K)`` D_B between trials.
+    skill_graph_distances_:
+        ``(K, K)`` the distances the skill tree was built on (``skill_graph``: the trials'
+        neighbour graph; ``inf`` for trials without actions).
     trial_skill_:
         Skill id per trial (``-1`` pruned), ids ``0..S-1`` by decreasing size.
     skill_of_action_, behavior_of_action_:
@@ -888,6 +891,7 @@ class TwoStageClustering:
         prompted: Sequence[bool] | None = None,
         wizards: Sequence[str] | None = None,
         skill_partitions: Sequence[np.ndarray] | None = None,
+        trial_skills: np.ndarray | None = None,
     ) -> TwoStageClustering:
         """Cluster actions given their ``(n, n)`` D_a matrix and the trial index (0..K-1) of each.
 
@@ -904,6 +908,8 @@ class TwoStageClustering:
         ``skill_partitions``: per trial, the skill clusters stages 1-2 found on variants of
         D_a (:meth:`skill_partition`); the skills are the median partition of these and the
         one ``distances`` gives (:func:`median_partition`).
+        ``trial_skills``: per trial, its skill decided elsewhere (``-1``: none), e.g.
+        :func:`absorb_smallest_clusters` of a fit's own; stage 3 runs on these.
         """
         d = np.asarray(distances, dtype=np.float64)
         trial_of_action = np.asarray(trial_of_action, dtype=np.int64)
@@ -933,6 +939,12 @@ class TwoStageClustering:
             skill = np.asarray(
                 [skill, *skill_partitions][self.skill_partition_], dtype=np.int64
             ).copy()
+        if trial_skills is not None:
+            if len(trial_skills) != k_trials:
+                raise ValueError(
+                    f"trial_skills holds {len(trial_skills)} entries, one per trial ({k_trials})"
+                )
+            skill = np.asarray(trial_skills, dtype=np.int64).copy()
         # A count the therapist gave names every cluster a skill, however small.
         given = self.skill_cut == "n_clusters"
         skill = _prune_and_relabel(skill, 1 if given else self.min_skill_trials)
@@ -1120,6 +1132,7 @@ class TwoStageClustering:
         with_actions = np.array([len(t.actions) > 0 for t in tb], dtype=bool)
         skill = np.full(k_trials, -1, dtype=np.int64)
         live = np.flatnonzero(with_actions)
+        self.skill_graph_distances_ = np.full((k_trials, k_trials), np.inf)
         if len(live) == 1:
             skill[live] = 0
         elif len(live) > 1:
@@ -1184,6 +1197,7 @@ class TwoStageClustering:
             if self.settle_trials and graph:
                 lab = settle_trials(lab, orig, sub)
             skill[live] = lab
+            self.skill_graph_distances_[np.ix_(live, live)] = sub
         return skill
 
     def skill_partition(
@@ -1552,11 +1566,43 @@ def absorb_small_clusters(
     small = sizes < min_share * float(np.median(sizes))
     if not small.any() or small.all():
         return lab
-    kept = np.flatnonzero(~small)
     d = 0.5 * (distances + distances.T)
-    means = np.stack([d[:, lab == c].mean(axis=1) for c in kept], axis=1)
-    out = np.where(small[lab], kept[means.argmin(axis=1)], lab)
+    out = lab.copy()
+    out[small[lab]] = _nearest_clusters(d, np.flatnonzero(small[lab]), lab, np.flatnonzero(~small))
     return np.unique(out, return_inverse=True)[1].astype(np.int64)
+
+
+def absorb_smallest_clusters(
+    labels: np.ndarray, distances: np.ndarray, *, n_clusters: int
+) -> np.ndarray:
+    """The smallest cluster (fewest items; the first of equal ones) gives up its items, each
+    to the cluster with the smallest mean distance to it, until ``n_clusters`` remain. Items
+    labelled ``-1`` count as clusters of one. Labels ``0..k-1``.
+
+    The small-cluster rule (:func:`absorb_small_clusters`) taken to a count the therapist
+    gave, where the data found more skills: the extra ones are mostly fragments split off a
+    skill, while cutting the tree at the count merges whole skills that lie near.
+    """
+    lab = np.asarray(labels, dtype=np.int64).copy()
+    alone = np.flatnonzero(lab < 0)
+    lab[alone] = lab.max(initial=-1) + 1 + np.arange(len(alone))
+    d = 0.5 * (distances + distances.T)
+    while len(np.unique(lab)) > max(n_clusters, 1):
+        ids, sizes = np.unique(lab, return_counts=True)
+        smallest = ids[np.argmin(sizes)]
+        items = np.flatnonzero(lab == smallest)
+        lab[items] = _nearest_clusters(d, items, lab, ids[ids != smallest])
+    return np.unique(lab, return_inverse=True)[1].astype(np.int64)
+
+
+def _nearest_clusters(
+    d: np.ndarray, items: np.ndarray, labels: np.ndarray, clusters: np.ndarray
+) -> np.ndarray:
+    """For each of ``items``, which of ``clusters`` has the smallest mean distance to it."""
+    means = np.stack(
+        [d[np.ix_(items, np.flatnonzero(labels == c))].mean(axis=1) for c in clusters], axis=1
+    )
+    return clusters[means.argmin(axis=1)]
 
 
 def join_wizard_halves(

@@ -82,7 +82,11 @@ from typing import Any
 import numpy as np
 
 from backend.demonstrations.bundle import Phrase
-from backend.learning.clustering import TwoStageClustering, place_by_spoken_answer
+from backend.learning.clustering import (
+    TwoStageClustering,
+    absorb_smallest_clusters,
+    place_by_spoken_answer,
+)
 from backend.learning.distance import ActionDistance, ActionSet, active_part
 from backend.learning.embedding import PhraseEmbedder
 from backend.learning.params import check_field_types, check_range
@@ -256,9 +260,12 @@ class LearningParams:
     and keeps the partition of the three the others agree with most
     (:func:`skill_view_parts`). With a threshold as the skill cut it is off. With the count
     given (``n_skills``), the skills are first found from the data as without it (the
-    preset's cut, the variants voting) and kept when they number the count; otherwise the
-    count is the cut, of D_a and of each variant, and they vote again. The model's
-    ``params["skill_count"]`` says which: ``"found"`` or ``"cut"``.
+    preset's cut, the variants voting) and kept when they number the count (``"found"``).
+    Where they number more, the smallest give their trials to the nearest of the others
+    until the count remains (``"joined"``,
+    :func:`~backend.learning.clustering.absorb_smallest_clusters`); where fewer, the count is
+    the cut, of D_a and of each variant, and they vote again (``"cut"``). The model's
+    ``params["skill_count"]`` says which.
     """
 
     preset: str = "default"
@@ -679,7 +686,9 @@ def learn_behavior_model(
     # Two-stage clustering.
     t0 = time.perf_counter()
 
-    def cluster(p: LearningParams, partitions: list[np.ndarray]) -> TwoStageClustering:
+    def cluster(
+        p: LearningParams, partitions: list[np.ndarray], given: np.ndarray | None = None
+    ) -> TwoStageClustering:
         return p.clustering().fit(
             distances,
             owner,
@@ -689,20 +698,45 @@ def learn_behavior_model(
             prompted=prompted,
             wizards=wizards,
             skill_partitions=partitions,
+            trial_skills=given,
         )
 
     clus = cluster(found, skill_partitions)
+    partition = clus.skill_partition_ if skill_partitions else 0  # where the skills came from
     count_source = None
     if found is not params:
+        n_given = int(params.n_skills or 0)
         n_found = len({int(s) for s in clus.trial_skill_ if s >= 0})
-        count_source = "found" if n_found == params.n_skills else "cut"
-        if count_source == "cut":
+        if n_found == n_given:
+            count_source = "found"
+        elif n_found > n_given:
+            # More found than taught: the extra clusters are mostly fragments split off a
+            # skill, the smallest; they give their trials to the nearest skills, and the
+            # others stay as found (cutting the tree at the count merges whole skills).
+            count_source = "joined"
+            live = np.array([len(t.actions) > 0 for t in clus.trial_behaviors_], dtype=bool)
+            joined = np.full(len(live), -1, dtype=np.int64)
+            joined[live] = absorb_smallest_clusters(
+                clus.trial_skill_[live],
+                clus.skill_graph_distances_[np.ix_(live, live)],
+                n_clusters=n_given,
+            )
+            clus, skill_partitions = cluster(params, [], joined), []
+        else:
+            count_source = "cut"
             clus, skill_partitions = cluster(params, count_partitions), count_partitions
+            partition = clus.skill_partition_ if skill_partitions else 0
+        if count_source != "found":
             # Worth a look: where the data and the therapist disagree, a skill may be split
-            # or two merged in the cut.
+            # or two merged.
+            how = (
+                f"the smallest {n_found - n_given} gave their trials to the nearest skills"
+                if count_source == "joined"
+                else "the count was the cut"
+            )
             warnings.append(
                 f"the data alone found {n_found} skill{'' if n_found == 1 else 's'}, not the "
-                f"{params.n_skills} given: the count was the cut"
+                f"{n_given} given: {how}"
             )
     own_actions = [np.flatnonzero(owner == k) for k in range(len(trials))]
     # A trial of consequences alone: its S^D (no gesture) went unrecorded.
@@ -791,13 +825,12 @@ def learn_behavior_model(
             },
             "same_behavior_threshold": _finite(clus.same_behavior_threshold_),
             # Which D_a the skills came from (skill_views): its own or a variant's.
-            "skill_partition": ("D_a", *SKILL_VIEWS)[clus.skill_partition_]
-            if skill_partitions
-            else "D_a",
+            "skill_partition": ("D_a", *SKILL_VIEWS)[partition],
             "sessions": sorted({t.session_id for t in trials}),
             "n_trials": len(trials),
-            # With a count given: whether the skills found from the data had it ("found") or
-            # the count was the cut ("cut"); None when no count was given.
+            # With a count given: the skills found from the data had it ("found"), their
+            # smallest were joined to the others down to it ("joined"), or the count was the
+            # cut ("cut"); None when no count was given.
             "skill_count": count_source,
         },
     )
