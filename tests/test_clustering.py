@@ -352,6 +352,15 @@ def test_two_stage_clustering_recovers_planted_skills_and_behaviors() -> None:
     # Without the S^D weighting, the shared praise pulls skills together in plain D_B.
     plain = TwoStageClustering(skill_cut="otsu", set_distance="hungarian").fit(d, trial_of)
     assert plain.skill_distances_.shape == (18, 18)
+    # Skills decided elsewhere (a count's joining): stage 3 runs on them as given.
+    given = np.array([min(s, 1) for s in skill_truth])  # skills 1 and 2 as one
+    refit = TwoStageClustering(
+        opening_weight=3.0, skill_graph="none", shared_behaviors=True, set_distance="chamfer"
+    ).fit(d, trial_of, trial_skills=given)
+    assert adjusted_rand_score(given, refit.trial_skill_) == 1.0
+    assert len(set(refit.skill_of_action_.tolist())) == 2
+    with pytest.raises(ValueError, match="trial_skills holds 17 entries, one per trial"):
+        TwoStageClustering().fit(d, trial_of, trial_skills=given[:17])
 
 
 def _msr_scores(
