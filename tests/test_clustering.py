@@ -578,15 +578,13 @@ def test_a_known_number_of_skills_is_kept(small_dataset, embedder) -> None:
 def test_the_smallest_clusters_join_their_nearest_down_to_a_count() -> None:
     from backend.learning.clustering import absorb_smallest_clusters
 
-    rng = np.random.default_rng(1)
     # Four skills: A, B, and two alike (C, D: 1.5 apart); a fragment of A split off 2.5 away.
-    centres = ((0, 0), (6, 0), (12, 0), (13.5, 0), (0, 2.5))
-    sizes = (12, 12, 12, 12, 3)
-    pts = np.concatenate(
-        [rng.normal(c, 0.2, size=(n, 2)) for c, n in zip(centres, sizes, strict=True)]
+    d, found = _point_clusters(
+        [(0, 0), (6, 0), (12, 0), (13.5, 0), (0, 2.5)],
+        [12, 12, 12, 12, 3],
+        sd=0.2,
+        rng=np.random.default_rng(1),
     )
-    d = np.linalg.norm(pts[:, None] - pts[None], axis=2)
-    found = np.repeat(np.arange(5), sizes)
     found[5] = -1  # a trial the data left alone (pruned) counts as a cluster of one
     out = absorb_smallest_clusters(found, d, n_clusters=4)
     assert len(np.unique(out)) == 4
