@@ -1,6 +1,7 @@
 """Learning benchmark: quality (default vs paper preset), real gestures, DTW speed, scaling.
 
     python benchmarks/bench_learning.py [--quick] [--sections quality,msr,dtw,speed,scaling]
+    python benchmarks/bench_learning.py --sections count   # learning with the count given
 
 Prints one block per section; every figure is measured in this run. Quality uses the spec's
 metrics (backend.learning.metrics.score_clustering) on simulated sessions of the paper's
@@ -128,6 +129,45 @@ def quality(embedder: PhraseEmbedder, seeds: list[int]) -> None:
             print(
                 f"mean over {label} [{preset}]: segF1 {a[:, 0].mean():.3f}  skills acc {a[:, 1].mean():.3f}  behaviors acc {a[:, 2].mean():.3f}"
             )
+
+
+COUNT_GROUPS = ("main", "fresh", "wizards", "wizards-fresh", "recorded", "recorded-fresh")
+"""``clustering_sweep.py``'s groups of 12-skill datasets, learned with and without the count."""
+
+
+def count_given(embedder: PhraseEmbedder) -> None:
+    """Skills and behaviors learned without the count and with the true count of skills given
+    (``n_skills``, as a therapist may enter it), per dataset and group; ``skill_count`` says
+    whether the data's skills had the count (found), were joined down to it, or it was the
+    cut."""
+    print("== a count of skills given: without -> with the true count (full learning)")
+    scores: dict[str, tuple[list[float], str]] = {}  # skills, behaviors without/with; path
+    for group in COUNT_GROUPS:
+        rows = []
+        for name in clustering_sweep.GROUPS[group]:
+            if name not in scores:
+                seed, cfg = clustering_sweep.DATASETS[name]
+                demos = simulate_dataset(random_state=seed, config=cfg)
+                trials = _trials(demos)
+                n_true = len({t["skill"] for d in demos for t in d.annotations["trials"]})
+                out: list[float] = []
+                for params in (LearningParams(), LearningParams(n_skills=n_true)):
+                    res = learn_behavior_model(trials, params=params, embedder=embedder)
+                    s = score_clustering(demos, res.model)
+                    out += [s["skills"]["accuracy"], s["behaviors"]["accuracy"]]
+                scores[name] = (out, str(res.model.params["skill_count"]))
+                print(
+                    f"{group}: {name:<6} skills {out[0]:.3f} -> {out[2]:.3f} | behaviors "
+                    f"{out[1]:.3f} -> {out[3]:.3f} | {scores[name][1]}",
+                    flush=True,
+                )
+            rows.append(scores[name][0])
+        m = np.array(rows).mean(axis=0)
+        print(
+            f"mean over {len(rows)} {group} datasets: skills {m[0]:.3f} -> {m[2]:.3f} | "
+            f"behaviors {m[1]:.3f} -> {m[3]:.3f}",
+            flush=True,
+        )
 
 
 def msr() -> None:
@@ -291,6 +331,8 @@ def main() -> None:
         speed(embedder)
     if "scaling" in sections:
         scaling(embedder, [1, 2, 4] if args.quick else [1, 2, 4, 10])
+    if "count" in sections:  # not in the default sections: about 5 minutes more
+        count_given(embedder)
 
 
 if __name__ == "__main__":
