@@ -118,10 +118,13 @@ REWARD_WINDOW_S = 3.0
 
 
 class _Timed(Protocol):
-    """Anything with a start time (a learned :class:`Action`, an annotated action)."""
+    """Anything with a time span (a learned :class:`Action`, an annotated action)."""
 
     @property
     def start_s(self) -> float: ...
+
+    @property
+    def end_s(self) -> float: ...
 
 
 def _pressed_for(t_s: float, actions: Sequence[_Timed]) -> int | None:
