@@ -132,6 +132,25 @@ def test_two_phrases_in_one_motion_are_split_and_fragments_are_merged() -> None:
     assert len(segment_trial(split, params=PAPER)) == 2
 
 
+def test_two_phrases_are_cut_where_the_arms_are_back_at_rest_not_at_a_held_pose() -> None:
+    # "copy me", then the hand to the head and held there (still, but far from rest), back
+    # down, a breath at rest, and the prompt modelled again: the S^D keeps its whole gesture.
+    sd = _held(16, 14, amplitude_m=0.35)  # 2.3 s: up 0.8 s, held 0.7 s, down 0.8 s
+    prompt = bump(40, amplitude_m=0.3)
+    trial = make_trial(
+        duration_s=12.0,
+        gestures=[(2.4, sd), (4.95, prompt)],
+        phrases=[(2.0, 2.6, "copy me"), (5.5, 7.0, "watch me like this")],
+    )
+    acts = segment_trial(trial)
+    assert [a.phrase for a in acts] == ["copy me", "watch me like this"]
+    # One region (the breath at rest is shorter than the gaps motion closes over), and the
+    # cut after the hand is back down (4.7 s), not while it is held on the head (3.2-3.9 s).
+    back_at_rest_s = 2.4 + len(sd) / 20
+    assert acts[0].end_s == acts[1].start_s
+    assert back_at_rest_s - 0.1 <= acts[0].end_s <= 4.95, acts[0].end_s
+
+
 def test_fragments_join_only_where_the_joined_text_is_as_typical_as_its_parts() -> None:
     # Typicality as the pipeline measures it: best similarity to an utterance said alone.
     typical = {

@@ -421,7 +421,10 @@ def trace_trial(
         voice[max(i0, 0) : max(min(i1, n), 0)] = True
     action_mask = motion | voice
 
-    spans = _spans(times, rate, motion, phrases, activity)
+    # Where posture is tracked, the arms back at rest (not a held pose mid-gesture) mark
+    # where one action ends and the next begins.
+    at_rest = excursion <= p_thr if p_thr is not None else None
+    spans = _spans(times, rate, motion, phrases, activity, at_rest=at_rest)
     spans = [
         (s0, e0, k)
         for s0, e0, k in spans
@@ -453,9 +456,12 @@ def _spans(
     motion: np.ndarray,
     phrases: Sequence[Phrase],
     activity: np.ndarray,
+    *,
+    at_rest: np.ndarray | None = None,
 ) -> list[tuple[float, float, int]]:
     """Regions of (motion OR voice) as ``(start_s, end_s, phrase index or -1)``, split so each
-    holds at most one phrase."""
+    holds at most one phrase: between two phrases at the calmest frame of the gap, among its
+    frames ``at_rest`` (per frame: the posture near rest) where it has any."""
     dt = 1.0 / rate
     # Intervals in time: motion runs (frame i covers [t_i, t_i + dt)) and phrase spans.
     intervals: list[tuple[float, float, int]] = []
@@ -481,7 +487,8 @@ def _spans(
             out.append((start, stop, ph[0] if ph else -1))
             continue
         # Cut between consecutive phrases at the calmest frame of the gap, so each piece
-        # holds one phrase and the motion nearest to it.
+        # holds one phrase and the motion nearest to it. A gesture holds still at its peak
+        # too (a hand resting on the head): a calm frame with the arms at rest comes first.
         cuts = []
         for k0, k1 in itertools.pairwise(ph):
             a, b = phrases[k0].end, phrases[k1].start
@@ -489,6 +496,8 @@ def _spans(
                 cuts.append(0.5 * (a + b))
                 continue
             sel = np.flatnonzero((times >= a) & (times < b))
+            if at_rest is not None and at_rest[sel].any():
+                sel = sel[at_rest[sel]]
             cuts.append(float(times[sel[np.argmin(activity[sel])]]) if len(sel) else 0.5 * (a + b))
         bounds = [start, *cuts, stop]
         out.extend(
