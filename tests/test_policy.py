@@ -631,17 +631,6 @@ def test_the_prompt_button_marks_the_action_it_was_pressed_for() -> None:
     # The first action starting from 0.5 s before the press on: here the re-worded prompt.
     assert prompted_actions(trial, acts) == [False, True, False]
     assert prompted_actions(dataclasses.replace(trial, events=()), acts) == [False] * 3
-    # No action starts near the press: it was for the action it fell in, one that started
-    # early (the S^D's gesture running on into the prompt), not for none.
-    early = [
-        acts[0],
-        dataclasses.replace(acts[1], start_s=2.2, end_s=5.0),
-        dataclasses.replace(acts[2], start_s=9.0, end_s=10.0),
-    ]
-    assert prompted_actions(trial, early) == [False, True, False]
-    # An action starting soon after the press still takes it over the one the press fell in.
-    queued = [dataclasses.replace(acts[0], end_s=4.0), acts[1], acts[2]]
-    assert prompted_actions(trial, queued) == [False, True, False]
 
 
 def test_fitted_matcher_follows_the_preset(fitted_policy: KNNPolicy) -> None:

@@ -118,28 +118,17 @@ REWARD_WINDOW_S = 3.0
 
 
 class _Timed(Protocol):
-    """Anything with a time span (a learned :class:`Action`, an annotated action)."""
+    """Anything with a start time (a learned :class:`Action`, an annotated action)."""
 
     @property
     def start_s(self) -> float: ...
 
-    @property
-    def end_s(self) -> float: ...
-
 
 def _pressed_for(t_s: float, actions: Sequence[_Timed]) -> int | None:
     """The action a console button pressed at ``t_s`` was for: the first (time order) starting
-    from ``REWARD_LEAD_S`` before the press to ``REWARD_WINDOW_S`` after it; where none starts
-    then, the action the press fell in.
-
-    A found action can start well before the speech the wizard pressed for: where the S^D's
-    gesture runs on into the prompt, the segmenter's cut between the two phrases may fall
-    mid-gesture, and the prompt then starts over a second before its press."""
+    from ``REWARD_LEAD_S`` before the press to ``REWARD_WINDOW_S`` after it."""
     for i, a in enumerate(actions):
         if t_s - REWARD_LEAD_S <= a.start_s <= t_s + REWARD_WINDOW_S:
-            return i
-    for i, a in enumerate(actions):
-        if a.start_s <= t_s <= a.end_s:
             return i
     return None
 
