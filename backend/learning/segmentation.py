@@ -9,7 +9,8 @@ Per trial:
    erosion, and motion bursts shorter than ``min_gesture_s`` are dropped;
 4. robot voice activity is the union of the phrase spans;
 5. the two masks are OR'ed; every positive region is an action, split between phrases so
-   that at most one continuous phrase lies in each action.
+   that at most one continuous phrase lies in each action (at the calmest frame between
+   them with the arms near rest, where posture is tracked: not at a gesture's held peak).
 
 Threshold (``activity_threshold``): an explicit value in joint units per second, or ``None`` to
 adapt to the data. The adaptive rule is scale-free: the noise level of ``g`` is estimated from
