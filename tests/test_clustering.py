@@ -736,6 +736,27 @@ def test_an_sd_and_its_prompt_said_back_to_back_stay_two_actions(embedder) -> No
         "great job",
     ]
 
+    # A prompt worded as never said alone looks like half of its S^D to typicality; the
+    # wizard's prompt button, pressed just before it, keeps it an action of its own.
+    import dataclasses
+
+    from backend.demonstrations.bundle import Event
+
+    rare = make_trial(
+        duration_s=11.0,
+        phrases=[(1.0, 2.0, "who flies a plane"), (2.2, 2.9, "say pilot"), (9.0, 9.6, "great job")],
+        trial_index=6,
+        seed=6,
+    )
+    press = Event(t=2.1, type="prompt_level", value=2, has_value=True)
+    for events, want in (
+        ((), ["who flies a plane say pilot", "great job"]),
+        ((press,), ["who flies a plane", "say pilot", "great job"]),
+    ):
+        with_rare = [*trials, dataclasses.replace(rare, events=events)]
+        model = learn_behavior_model(with_rare, embedder=embedder).model
+        assert [a.phrase for a in model.actions if a.trial_index == 6] == want
+
 
 def test_bad_input_completes_with_warnings_and_no_nan(embedder) -> None:
     ok = [

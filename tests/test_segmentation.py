@@ -191,6 +191,35 @@ def test_fragments_join_only_where_the_joined_text_is_as_typical_as_its_parts() 
     ] == ["who flies a plane a pilot flies a plane"]
 
 
+def test_a_button_pressed_before_a_phrase_starts_a_new_action_however_short_the_pause() -> None:
+    import dataclasses
+
+    from backend.demonstrations.bundle import Event
+
+    # An S^D re-delivered, then the prompt 0.2 s later, its button pressed just before it:
+    # the pause alone would join them; the press says the prompt is an action of its own.
+    spans = [(1.0, 2.2, "what tells time"), (2.4, 3.4, "say clock")]
+    trial = make_trial(duration_s=6.0, phrases=spans)
+    press = Event(t=2.3, type="prompt_level", value=2, has_value=True)
+    pressed = dataclasses.replace(trial, events=(press,))
+    assert [a.phrase for a in segment_trial(trial)] == ["what tells time say clock"]
+    assert [a.phrase for a in segment_trial(pressed)] == ["what tells time", "say clock"]
+    phrases = [Phrase(s, e, t) for s, e, t in spans]
+    assert [p.text for p in merge_phrases(phrases, max_gap_s=0.25, presses_s=[2.3])] == [
+        "what tells time",
+        "say clock",
+    ]
+    # A press while the second half is under way may be for the action going on: no cut.
+    assert [p.text for p in merge_phrases(phrases, max_gap_s=0.25, presses_s=[2.6])] == [
+        "what tells time say clock"
+    ]
+    # A reward press counts as a prompt press does; other events do not.
+    reward = Event(t=2.3, type="reward", value="song", has_value=True)
+    other = Event(t=2.3, type="note", value="x", has_value=True)
+    assert len(segment_trial(dataclasses.replace(trial, events=(reward,)))) == 2
+    assert len(segment_trial(dataclasses.replace(trial, events=(other,)))) == 1
+
+
 def test_short_silent_motion_is_not_an_action_but_explicit_threshold_is_honoured() -> None:
     trial = make_trial(
         duration_s=12.0,

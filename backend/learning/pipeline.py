@@ -23,7 +23,8 @@ Two presets (:data:`PRESETS`); any field of :class:`LearningParams` overrides it
       less than 0.25 s apart are one phrase where the joined text is at least as typical of
       the phrases said in isolation as its parts (``phrase_join="typical"``: an S^D and its
       prompt said back to back stay two actions; on 21 simulated datasets skill accuracy
-      0.953 -> 0.958), silent motion under 1 s is a fidget;
+      0.953 -> 0.958) and no console button was pressed for the second before it began (a
+      prompt or reward press marks a new action), silent motion under 1 s is a fidget;
     * D_a: eq. 4 made unit-free (G = the share of the action's frames spent gesturing, so a
       held pose keeps its weight and millimetres give the same model as metres), the DTW
       term as its rank among all pairs (its tail no longer swamps the phrase term) and
@@ -95,6 +96,7 @@ from backend.learning.recordings import (
     Action,
     BehaviorModel,
     TrialRecording,
+    button_presses_s,
     prompted_actions,
     rewards_of_actions,
 )
@@ -506,17 +508,27 @@ def body_frame(
 
 
 def utterance_typicality(
-    phrases_of: Sequence[Sequence[Phrase]], *, max_gap_s: float, embedder: PhraseEmbedder
+    phrases_of: Sequence[Sequence[Phrase]],
+    *,
+    max_gap_s: float,
+    embedder: PhraseEmbedder,
+    presses_of: Sequence[Sequence[float]] | None = None,
 ) -> Callable[[str], float] | None:
     """``typicality(text)``: the best cosine similarity of ``text`` to a phrase said in isolation.
 
     A phrase with no other phrase within ``max_gap_s`` of it is a complete utterance; a
-    recogniser fragment never is (its other half is that close). Demonstrations repeat their
+    recogniser fragment never is (its other half is that close). ``presses_of`` (per trial,
+    the console's button presses) break runs where :func:`phrase_runs` does. Demonstrations repeat their
     utterances, so a complete one has a near twin among the isolated phrases and a fragment
     does not. ``None`` when nothing is that close or nothing is isolated (joins fall back to
     the gap alone). Every candidate join is embedded in one batch up front.
     """
-    runs = [r for ph in phrases_of for r in phrase_runs(ph, max_gap_s=max_gap_s)]
+    presses = presses_of if presses_of is not None else [()] * len(phrases_of)
+    runs = [
+        r
+        for ph, pr in zip(phrases_of, presses, strict=True)
+        for r in phrase_runs(ph, max_gap_s=max_gap_s, presses_s=pr)
+    ]
     isolated = sorted({r[0].text for r in runs if len(r) == 1})
     candidates = sorted(
         {
@@ -562,17 +574,23 @@ def learn_behavior_model(
     seg_params = params.segmentation()
     calib = calibrate_sessions(trials, params=seg_params)
     phrases_of = [usable_phrases(trial, warnings) for trial in trials]
+    presses_of = [button_presses_s(trial) for trial in trials]
     if seg_params.phrase_merge_gap_s > 0:
         typicality = (
             utterance_typicality(
-                phrases_of, max_gap_s=seg_params.phrase_merge_gap_s, embedder=embedder
+                phrases_of,
+                max_gap_s=seg_params.phrase_merge_gap_s,
+                embedder=embedder,
+                presses_of=presses_of,
             )
             if seg_params.phrase_join == "typical"
             else None
         )
         phrases_of = [
-            merge_phrases(ph, max_gap_s=seg_params.phrase_merge_gap_s, typicality=typicality)
-            for ph in phrases_of
+            merge_phrases(
+                ph, max_gap_s=seg_params.phrase_merge_gap_s, typicality=typicality, presses_s=pr
+            )
+            for ph, pr in zip(phrases_of, presses_of, strict=True)
         ]
     actions: list[Action] = []
     trial_of_action: list[int] = []

@@ -112,9 +112,11 @@ class Action:
 
 
 REWARD_LEAD_S = 0.5
-"""How long before a robot action starts the wizard's reward button may be pressed for it."""
+"""How long a robot action may already have been going when the wizard's button is pressed for it."""
 REWARD_WINDOW_S = 3.0
-"""How long after the reward button the robot action that delivers the reward may start."""
+"""How long after the wizard's button is pressed the robot action it is for may start."""
+BUTTON_EVENTS = ("prompt_level", "reward")
+"""Event types of the console's per-action buttons: each press is for one robot action."""
 
 
 class _Timed(Protocol):
@@ -124,23 +126,32 @@ class _Timed(Protocol):
     def start_s(self) -> float: ...
 
 
-def _pressed_for(t_s: float, actions: Sequence[_Timed]) -> int | None:
-    """The action a console button pressed at ``t_s`` was for: the first (time order) starting
-    from ``REWARD_LEAD_S`` before the press to ``REWARD_WINDOW_S`` after it."""
-    for i, a in enumerate(actions):
-        if t_s - REWARD_LEAD_S <= a.start_s <= t_s + REWARD_WINDOW_S:
+def pressed_for(
+    t_s: float, starts_s: Sequence[float], *, lead_s: float = REWARD_LEAD_S
+) -> int | None:
+    """Which of some things starting at ``starts_s`` (time order) a console button pressed at
+    ``t_s`` was for: the first starting from ``lead_s`` before the press to
+    ``REWARD_WINDOW_S`` after it."""
+    for i, s in enumerate(starts_s):
+        if t_s - lead_s <= s <= t_s + REWARD_WINDOW_S:
             return i
     return None
 
 
+def button_presses_s(trial: TrialRecording) -> list[float]:
+    """Times of the trial's per-action button presses (:data:`BUTTON_EVENTS`), in time order."""
+    return sorted(e.t for e in trial.events if e.type in BUTTON_EVENTS)
+
+
 def rewards_of_actions(trial: TrialRecording, actions: Sequence[_Timed]) -> list[str | None]:
     """Per action of ``trial`` (time order), the reward the wizard's ``reward`` button named for
-    it (:func:`_pressed_for`; None for the other actions)."""
+    it (:func:`pressed_for`; None for the other actions)."""
     out: list[str | None] = [None] * len(actions)
+    starts = [a.start_s for a in actions]
     for e in trial.events:
         if e.type != "reward" or not e.has_value or e.value is None:
             continue
-        i = _pressed_for(e.t, actions)
+        i = pressed_for(e.t, starts)
         if i is not None:
             out[i] = str(e.value)
     return out
@@ -148,11 +159,12 @@ def rewards_of_actions(trial: TrialRecording, actions: Sequence[_Timed]) -> list
 
 def prompted_actions(trial: TrialRecording, actions: Sequence[_Timed]) -> list[bool]:
     """Per action of ``trial`` (time order): the wizard's ``prompt_level`` button was pressed
-    for it (:func:`_pressed_for`), so it is a prompt whatever its words."""
+    for it (:func:`pressed_for`), so it is a prompt whatever its words."""
     out = [False] * len(actions)
+    starts = [a.start_s for a in actions]
     for e in trial.events:
         if e.type == "prompt_level":
-            i = _pressed_for(e.t, actions)
+            i = pressed_for(e.t, starts)
             if i is not None:
                 out[i] = True
     return out

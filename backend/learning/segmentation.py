@@ -7,7 +7,8 @@ Per trial:
    ``g_k = ||d/dt smoothed j_R||`` is taken (one scalar per frame, joint units per second);
 3. ``g_k`` is thresholded into a motion mask; small gaps are closed by binary dilation then
    erosion, and motion bursts shorter than ``min_gesture_s`` are dropped;
-4. robot voice activity is the union of the phrase spans;
+4. robot voice activity is the union of the phrase spans (recogniser fragments of one
+   utterance joined first, never across a console button pressed for the second one);
 5. the two masks are OR'ed; every positive region is an action, split between phrases so
    that at most one continuous phrase lies in each action (at the calmest frame between
    them with the arms near rest, where posture is tracked: not at a gesture's held peak).
@@ -35,7 +36,7 @@ from scipy.signal import savgol_coeffs
 from backend.demonstrations.bundle import N_CHANNELS as N_JOINT_CHANNELS
 from backend.demonstrations.bundle import Phrase
 from backend.learning.params import check_choice
-from backend.learning.recordings import Action, TrialRecording
+from backend.learning.recordings import Action, TrialRecording, button_presses_s, pressed_for
 
 
 @dataclass(frozen=True)
@@ -296,11 +297,22 @@ def usable_phrases(trial: TrialRecording, warnings: list[str]) -> list[Phrase]:
     return phrases
 
 
-def phrase_runs(phrases: Sequence[Phrase], *, max_gap_s: float) -> list[list[Phrase]]:
-    """Maximal runs of phrases, each starting less than ``max_gap_s`` after the previous ends."""
+def phrase_runs(
+    phrases: Sequence[Phrase], *, max_gap_s: float, presses_s: Sequence[float] = ()
+) -> list[list[Phrase]]:
+    """Maximal runs of phrases, each starting less than ``max_gap_s`` after the previous ends.
+
+    A phrase a console button was pressed for before it began (``presses_s``, see
+    :func:`~backend.learning.recordings.pressed_for`) starts a run of its own: the wizard
+    marked it as a new action (an S^D re-delivered, then the prompt said straight after). A
+    press while a phrase is under way may be for the action already going, so it cuts nothing.
+    """
+    ordered = sorted(phrases, key=lambda p: p.start)
+    starts = [p.start for p in ordered]
+    pressed = {k for t in presses_s if (k := pressed_for(t, starts, lead_s=0.0)) is not None}
     runs: list[list[Phrase]] = []
-    for p in sorted(phrases, key=lambda p: p.start):
-        if runs and p.start - max(q.end for q in runs[-1]) < max_gap_s:
+    for k, p in enumerate(ordered):
+        if runs and k not in pressed and p.start - max(q.end for q in runs[-1]) < max_gap_s:
             runs[-1].append(p)
         else:
             runs.append([p])
@@ -323,6 +335,7 @@ def merge_phrases(
     *,
     max_gap_s: float,
     typicality: Callable[[str], float] | None = None,
+    presses_s: Sequence[float] = (),
 ) -> list[Phrase]:
     """Join recogniser fragments separated by less than ``max_gap_s`` into one continuous phrase.
 
@@ -335,7 +348,7 @@ def merge_phrases(
     sentence it was cut from is.
     """
     out: list[Phrase] = []
-    for run in phrase_runs(phrases, max_gap_s=max_gap_s):
+    for run in phrase_runs(phrases, max_gap_s=max_gap_s, presses_s=presses_s):
         if typicality is None:
             out.append(joined_phrase(run) if len(run) > 1 else run[0])
             continue
@@ -414,7 +427,9 @@ def trace_trial(
     if phrases is None:
         phrases = usable_phrases(trial, warnings)
         if params.phrase_merge_gap_s > 0:
-            phrases = merge_phrases(phrases, max_gap_s=params.phrase_merge_gap_s)
+            phrases = merge_phrases(
+                phrases, max_gap_s=params.phrase_merge_gap_s, presses_s=button_presses_s(trial)
+            )
     voice = np.zeros(n, dtype=bool)
     for p in phrases:
         i0 = int(np.ceil((p.start - trial.robot_t0_s) * rate - 1e-9))
