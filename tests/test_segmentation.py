@@ -209,10 +209,12 @@ def test_a_button_pressed_before_a_phrase_starts_a_new_action_however_short_the_
         "what tells time",
         "say clock",
     ]
-    # A press while the second half is under way may be for the action going on: no cut.
-    assert [p.text for p in merge_phrases(phrases, max_gap_s=0.25, presses_s=[2.6])] == [
-        "what tells time say clock"
-    ]
+    # A press once the second phrase is under way, or one just after the first began (the
+    # button for the S^D itself, pressed late), may be for the utterance going on: no cut.
+    for late in (2.6, 1.2):
+        assert [p.text for p in merge_phrases(phrases, max_gap_s=0.25, presses_s=[late])] == [
+            "what tells time say clock"
+        ]
     # A reward press counts as a prompt press does; other events do not.
     reward = Event(t=2.3, type="reward", value="song", has_value=True)
     other = Event(t=2.3, type="note", value="x", has_value=True)

@@ -518,9 +518,9 @@ def utterance_typicality(
 
     A phrase with no other phrase within ``max_gap_s`` of it is a complete utterance; a
     recogniser fragment never is (its other half is that close). ``presses_of`` (per trial,
-    the console's button presses) break runs where :func:`phrase_runs` does. Demonstrations repeat their
-    utterances, so a complete one has a near twin among the isolated phrases and a fragment
-    does not. ``None`` when nothing is that close or nothing is isolated (joins fall back to
+    the console's button presses) break runs where :func:`phrase_runs` does. Demonstrations
+    repeat their utterances, so a complete one has a near twin among the isolated phrases
+    and a fragment does not. ``None`` when nothing is that close or nothing is isolated (joins fall back to
     the gap alone). Every candidate join is embedded in one batch up front.
     """
     presses = presses_of if presses_of is not None else [()] * len(phrases_of)

@@ -126,14 +126,12 @@ class _Timed(Protocol):
     def start_s(self) -> float: ...
 
 
-def pressed_for(
-    t_s: float, starts_s: Sequence[float], *, lead_s: float = REWARD_LEAD_S
-) -> int | None:
+def pressed_for(t_s: float, starts_s: Sequence[float]) -> int | None:
     """Which of some things starting at ``starts_s`` (time order) a console button pressed at
-    ``t_s`` was for: the first starting from ``lead_s`` before the press to
+    ``t_s`` was for: the first starting from ``REWARD_LEAD_S`` before the press to
     ``REWARD_WINDOW_S`` after it."""
     for i, s in enumerate(starts_s):
-        if t_s - lead_s <= s <= t_s + REWARD_WINDOW_S:
+        if t_s - REWARD_LEAD_S <= s <= t_s + REWARD_WINDOW_S:
             return i
     return None
 

@@ -302,14 +302,15 @@ def phrase_runs(
 ) -> list[list[Phrase]]:
     """Maximal runs of phrases, each starting less than ``max_gap_s`` after the previous ends.
 
-    A phrase a console button was pressed for before it began (``presses_s``, see
-    :func:`~backend.learning.recordings.pressed_for`) starts a run of its own: the wizard
-    marked it as a new action (an S^D re-delivered, then the prompt said straight after). A
-    press while a phrase is under way may be for the action already going, so it cuts nothing.
+    A phrase a console button was pressed for (``presses_s``, see
+    :func:`~backend.learning.recordings.pressed_for`) before it began starts a run of its
+    own: the wizard marked it as a new action (an S^D re-delivered, then the prompt said
+    straight after). A press once the phrase was under way may be for the utterance going on
+    (a recogniser split of it), so it cuts nothing.
     """
     ordered = sorted(phrases, key=lambda p: p.start)
     starts = [p.start for p in ordered]
-    pressed = {k for t in presses_s if (k := pressed_for(t, starts, lead_s=0.0)) is not None}
+    pressed = {k for t in presses_s if (k := pressed_for(t, starts)) is not None and t <= starts[k]}
     runs: list[list[Phrase]] = []
     for k, p in enumerate(ordered):
         if runs and k not in pressed and p.start - max(q.end for q in runs[-1]) < max_gap_s:
