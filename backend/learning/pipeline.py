@@ -512,7 +512,7 @@ def utterance_typicality(
     *,
     max_gap_s: float,
     embedder: PhraseEmbedder,
-    presses_of: Sequence[Sequence[float]] | None = None,
+    presses_of: Sequence[Sequence[float]],
 ) -> Callable[[str], float] | None:
     """``typicality(text)``: the best cosine similarity of ``text`` to a phrase said in isolation.
 
@@ -520,13 +520,13 @@ def utterance_typicality(
     recogniser fragment never is (its other half is that close). ``presses_of`` (per trial,
     the console's button presses) break runs where :func:`phrase_runs` does. Demonstrations
     repeat their utterances, so a complete one has a near twin among the isolated phrases
-    and a fragment does not. ``None`` when nothing is that close or nothing is isolated (joins fall back to
-    the gap alone). Every candidate join is embedded in one batch up front.
+    and a fragment does not. ``None`` when nothing is that close or nothing is isolated
+    (joins fall back to the gap alone). Every candidate join is embedded in one batch up
+    front.
     """
-    presses = presses_of if presses_of is not None else [()] * len(phrases_of)
     runs = [
         r
-        for ph, pr in zip(phrases_of, presses, strict=True)
+        for ph, pr in zip(phrases_of, presses_of, strict=True)
         for r in phrase_runs(ph, max_gap_s=max_gap_s, presses_s=pr)
     ]
     isolated = sorted({r[0].text for r in runs if len(r) == 1})
