@@ -51,7 +51,8 @@ def _trials(demos: list) -> list:
 def _row(name: str, s: dict, t: float) -> str:
     seg, sk, bh = s["segmentation"], s["skills"], s["behaviors"]
     return (
-        f"{name:<34} segF1 {seg['f1']:.3f} | skills acc {sk['accuracy']:.3f} ari {sk['ari']:.3f} "
+        f"{name:<34} segF1 {seg['f1']:.3f} R {seg['recall']:.3f} | "
+        f"skills acc {sk['accuracy']:.3f} ari {sk['ari']:.3f} "
         f"n={sk['clusters']:>2}/{sk['true_labels']} | behaviors acc {bh['accuracy']:.3f} ari {bh['ari']:.3f} "
         f"n={bh['clusters']:>3}/{bh['true_labels']} | {t:5.1f} s"
     )
@@ -112,7 +113,12 @@ def quality(embedder: PhraseEmbedder, seeds: list[int]) -> None:
             )
             s = score_clustering(demos, res.model)
             means[preset].append(
-                (s["segmentation"]["f1"], s["skills"]["accuracy"], s["behaviors"]["accuracy"])
+                (
+                    s["segmentation"]["f1"],
+                    s["skills"]["accuracy"],
+                    s["behaviors"]["accuracy"],
+                    s["segmentation"]["recall"],
+                )
             )
             print(_row(f"{name} [{preset}]", s, res.timing_s["total"]), flush=True)
     for preset, rows in means.items():
@@ -126,8 +132,11 @@ def quality(embedder: PhraseEmbedder, seeds: list[int]) -> None:
         ):
             if not len(a):
                 continue
+            # Recall caps skill accuracy: a true action no found action matches counts as wrong.
             print(
-                f"mean over {label} [{preset}]: segF1 {a[:, 0].mean():.3f}  skills acc {a[:, 1].mean():.3f}  behaviors acc {a[:, 2].mean():.3f}"
+                f"mean over {label} [{preset}]: segF1 {a[:, 0].mean():.3f} (recall "
+                f"{a[:, 3].mean():.3f})  skills acc {a[:, 1].mean():.3f}  behaviors acc "
+                f"{a[:, 2].mean():.3f}"
             )
 
 
