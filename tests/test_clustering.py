@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from sklearn.metrics import adjusted_rand_score
 
+from backend.demonstrations.bundle import Event
 from backend.learning.clustering import (
     GESTURE_WEIGHTS,
     TwoStageClustering,
@@ -738,10 +739,6 @@ def test_an_sd_and_its_prompt_said_back_to_back_stay_two_actions(embedder) -> No
 
     # A prompt worded as never said alone looks like half of its S^D to typicality; the
     # wizard's prompt button, pressed just before it, keeps it an action of its own.
-    import dataclasses
-
-    from backend.demonstrations.bundle import Event
-
     rare = make_trial(
         duration_s=11.0,
         phrases=[(1.0, 2.0, "who flies a plane"), (2.2, 2.9, "say pilot"), (9.0, 9.6, "great job")],
@@ -1106,8 +1103,6 @@ def test_the_reward_button_names_each_consequence_behavior() -> None:
     assert len(set(blind.behavior_of_action_[~sd].tolist())) == 1
 
     # The button press goes to the action that starts just after it (or while it is pressed).
-    from backend.demonstrations.bundle import Event
-
     trial = make_trial(duration_s=12.0, phrases=[(1.0, 2.0, "what do you want")])
     trial = dataclasses.replace(
         trial, events=(Event(t=6.9, type="reward", value="song", has_value=True),)

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
-from backend.demonstrations.bundle import Phrase
+from backend.demonstrations.bundle import Event, Phrase
 from backend.learning.metrics import iou, match_actions
 from backend.learning.recordings import TrialRecording
 from backend.learning.segmentation import (
@@ -192,10 +194,6 @@ def test_fragments_join_only_where_the_joined_text_is_as_typical_as_its_parts() 
 
 
 def test_a_button_pressed_before_a_phrase_starts_a_new_action_however_short_the_pause() -> None:
-    import dataclasses
-
-    from backend.demonstrations.bundle import Event
-
     # An S^D re-delivered, then the prompt 0.2 s later, its button pressed just before it:
     # the pause alone would join them; the press says the prompt is an action of its own.
     spans = [(1.0, 2.2, "what tells time"), (2.4, 3.4, "say clock")]
