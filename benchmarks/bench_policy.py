@@ -6,7 +6,10 @@ Held-out participants: train on three simulated participants, test on the fourth
 bundles; "skills given" the same learning told how many target skills were taught (as a
 therapist may say on the Repair page; the count of annotated skills); "repaired" is the
 annotated model (perfect segmentation and clusters, what a complete cluster repair gives).
-Both presets are scored on the same learned model per fold.
+Both presets are scored on the same learned model per fold. On simulated data, the default
+preset's held-out decisions on the child's answers are also broken down by what the simulated
+child really did (a right answer, a wrong gesture, a refusal in words, no answer while
+fidgeting or sitting still): which responses the policy misreads.
 
     python benchmarks/bench_policy.py                 # everything (2.5-10 min on 2 cores)
     python benchmarks/bench_policy.py --quick         # 2 folds, short curve
@@ -45,6 +48,7 @@ from backend.learning.metrics import true_actions
 from backend.learning.policy import KNNPolicy, PolicyParams
 from backend.learning.recordings import trial_recordings
 from backend.learning.states import PolicyState, child_state_from_trial, state_window_s
+from backend.simulation import TrueResponse
 
 MSR = Path(__file__).resolve().parents[2] / "shared" / "data" / "msr-action3d-arm-gestures.json"
 PRESETS = ("paper", "default")
@@ -93,10 +97,12 @@ def simulate(
     random_state: int = 0,
     n_wizards: int = 1,
     recorded_gestures: Path | None = None,
+    true_responses: list[TrueResponse] | None = None,
 ) -> list[Demonstration]:
     from backend.simulation import SimulationConfig, simulate_dataset
 
     return simulate_dataset(
+        true_responses=true_responses,
         n_participants=4,
         n_sessions=4,
         n_trials=9,
@@ -161,6 +167,59 @@ def table_one(
                         )
                     log(f"fold {held} {key}: {summary(pool(sink[-len(sink) :]))}")
     return {"records": records, "clustering": clustering, "learn_s": learn_s}
+
+
+ANSWER_CLASSES = {
+    "gestural": ("right", "wrong gesture", "refusal in words", "none, fidgeting", "none, still"),
+    "verbal": ("right", "wrong words", "none"),
+}
+"""How the simulated child answered, per kind of skill (:func:`answer_class`)."""
+
+
+def answer_class(kind: str, truth: TrueResponse) -> str:
+    """The :data:`ANSWER_CLASSES` entry of a true response to a skill answered by ``kind``."""
+    if truth.outcome == "correct":
+        return "right"
+    if kind == "verbal":
+        return "wrong words" if truth.outcome == "incorrect" else "none"
+    if truth.outcome == "incorrect":
+        return "refusal in words" if truth.answer == "words" else "wrong gesture"
+    return "none, fidgeting" if truth.answer == "fidget" else "none, still"
+
+
+def by_answer(records: Sequence[dict], truths: Sequence[TrueResponse]) -> dict[str, dict]:
+    """Decisions on the child's answer to an S^D or a prompt, by what the child really did:
+    ``{kind: {class: {"n", "right"}}}``. A decision is matched to the answer to the action
+    its state follows (the decisions after an error correction's S^D, which the prompt
+    follows whatever the child does, and after a consequence are left out)."""
+    answered = {(t.session_id, t.trial_index, t.behavior_start_s): t for t in truths}
+    out: dict[str, dict] = {
+        k: {c: {"n": 0, "right": 0} for c in cs} for k, cs in ANSWER_CLASSES.items()
+    }
+    for r in records:
+        truth = answered.get((r["session"], r["trial"], r["window_s"][0]))
+        if truth is None or r["response"] not in out:
+            continue
+        cell = out[r["response"]][answer_class(r["response"], truth)]
+        cell["n"] += 1
+        cell["right"] += int(r["correct"])
+    return out
+
+
+def format_by_answer(cols: dict[str, dict[str, dict]]) -> str:
+    names = list(cols)
+    lines = [f"{'':<28}" + "".join(f"{n:<22}" for n in names)]
+    for kind, classes in ANSWER_CLASSES.items():
+        for c in classes:
+            cells = [cols[n][kind][c] for n in names]
+            if not any(x["n"] for x in cells):
+                continue
+            texts = [
+                f"{x['right']}/{x['n']} ({x['right'] / x['n']:.2f})" if x["n"] else "-"
+                for x in cells
+            ]
+            lines.append(f"{kind + ': ' + c:<28}" + "".join(f"{t:<22}" for t in texts))
+    return "\n".join(lines)
 
 
 def alt_of(alt: Sequence[Demonstration] | None, held: str) -> list[Demonstration]:
@@ -329,11 +388,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     t_all = time.perf_counter()
     embedder = PhraseEmbedder()
     embedder.embed(["warm up"])
+    truths: list[TrueResponse] = []  # what the simulated children did (none for --data)
     if args.data:
         demos = [read_bundle(p) for p in sorted(args.data.glob("*.json*"))]
         alt = None
     else:
-        demos = simulate("standard", args.seed, args.wizards, args.recorded_gestures)
+        demos = simulate("standard", args.seed, args.wizards, args.recorded_gestures, truths)
         alt = simulate("alternative", args.seed + 1, args.wizards, args.recorded_gestures)
     parts = sorted({d.session.participant for d in demos})
     folds = parts[-2:] if args.quick else parts
@@ -356,6 +416,17 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(format_tables_side_by_side(cols))
             for k, v in cols.items():
                 print(f"{k:<22} {summary(v)}")
+        if truths:
+            answers = {
+                cond: by_answer(rec[f"{cond}/default/held-out"], truths)
+                for cond in ("unrepaired", "skills given", "repaired")
+            }
+            print(
+                "\n-- held-out, default preset: decisions on the child's answer, by what the "
+                "simulated child did --"
+            )
+            print(format_by_answer(answers))
+            figures["by_answer"] = answers
         print("\nclustering of the learned (unrepaired) models, per fold:")
         for c in tab["clustering"]:
             print(

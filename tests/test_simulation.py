@@ -15,12 +15,14 @@ from backend.simulation import (
     SKILLS,
     SimulatedParticipant,
     SimulationConfig,
+    TrueResponse,
     response_kind,
     simulate_dataset,
     simulate_session,
     write_dataset,
 )
 from backend.simulation.__main__ import main as cli_main
+from backend.simulation.participant import TARGET_GESTURE
 
 
 @pytest.fixture(scope="module")
@@ -210,6 +212,51 @@ def test_trial_flow_follows_the_protocol(dataset: list[Demonstration]) -> None:
         assert [e.value for e in rewards] == [
             a["behavior"].removeprefix("reward_") for a in mand_rewards
         ]
+
+
+def test_true_responses_say_what_the_child_did_without_changing_the_sessions() -> None:
+    truths: list[TrueResponse] = []
+    recorded = simulate_dataset(n_participants=2, n_sessions=2, true_responses=truths)
+    # Recording them draws nothing: the sessions are those of a run without the list.
+    assert [bundle_to_dict(d) for d in recorded] == [
+        bundle_to_dict(d) for d in simulate_dataset(n_participants=2, n_sessions=2)
+    ]
+    by_start = {
+        (demo.session.id, a["start"]): (i, k, acts)
+        for demo in recorded
+        for i, acts in enumerate(_trial_actions(demo))
+        for k, a in enumerate(acts)
+    }
+    seen = Counter()
+    for t in truths:
+        trial, k, acts = by_start[(t.session_id, t.behavior_start_s)]
+        assert trial == t.trial_index and acts[k]["behavior"] == t.behavior
+        following = acts[k + 1]["behavior"] if k + 1 < len(acts) else None
+        # The wizard's next action is the protocol's answer to what the child did.
+        if t.outcome == "correct":
+            assert following == "praise" or following.startswith("reward_")
+        elif following is not None:
+            assert following == {"incorrect": "sd", "none": "prompt"}[t.outcome]
+        skill = acts[0]["skill"]
+        kind = response_kind(skill)
+        if t.outcome == "none":
+            assert t.answer in ("fidget", "nothing")
+        elif kind == "verbal":
+            assert t.answer == "words"
+        elif t.outcome == "correct":
+            assert t.answer == TARGET_GESTURE[skill]
+        else:  # a wrong gesture, or a refusal in words
+            assert t.answer != TARGET_GESTURE[skill]
+        seen[(kind, t.outcome, t.answer == "words")] += 1
+    # The trial's S^D and every prompt were answered (or not) once; an error correction's
+    # S^D has the prompt straight after it, so nothing to answer.
+    trials = [acts for demo in recorded for acts in _trial_actions(demo)]
+    assert len(truths) == sum(1 + [a["behavior"] for a in acts].count("prompt") for acts in trials)
+    assert all(
+        by_start[(t.session_id, t.behavior_start_s)][1] == 0 for t in truths if t.behavior == "sd"
+    )
+    assert seen[("gestural", "correct", False)] and seen[("gestural", "incorrect", False)]
+    assert seen[("verbal", "incorrect", True)] and seen[("verbal", "none", False)]
 
 
 def test_phrases_and_events_sorted_with_the_event_kinds(dataset: list[Demonstration]) -> None:

@@ -41,6 +41,7 @@ from backend.simulation.config import SKILLS, SimulationConfig, response_kind
 from backend.simulation.participant import OUTCOMES, ParticipantResponse, SimulatedParticipant
 from backend.simulation.session import (
     SimulatedWizard,
+    TrueResponse,
     simulate_dataset,
     simulate_session,
     write_dataset,
@@ -53,6 +54,7 @@ __all__ = [
     "SimulatedParticipant",
     "SimulatedWizard",
     "SimulationConfig",
+    "TrueResponse",
     "response_kind",
     "simulate_dataset",
     "simulate_session",

@@ -45,6 +45,27 @@ class _Performed:
     frames: np.ndarray | None
 
 
+@dataclass(frozen=True)
+class TrueResponse:
+    """What the simulated child actually did after an S^D or a prompt: ground truth that a
+    recording lacks (the annotations label the robot's actions, not the child's answers), for
+    reading a policy's errors by the response it had to read.
+
+    ``behavior_start_s`` is the start of the robot action answered (as its annotation has
+    it, ms-rounded); ``outcome`` one of :data:`~backend.simulation.participant.OUTCOMES`;
+    ``answer`` what the child did: the gesture's name (right or wrong), ``"words"`` (an
+    answer in words, or a refusal in words to a gestural skill; said, if perhaps not
+    recognised), ``"fidget"`` (no answer, but moving) or ``"nothing"``.
+    """
+
+    session_id: str
+    trial_index: int
+    behavior: str
+    behavior_start_s: float
+    outcome: str
+    answer: str
+
+
 class SimulatedWizard:
     """The therapist teleoperating the robot: body, voice, and delivery habits (from the name)."""
 
@@ -162,13 +183,15 @@ def simulate_session(
     random_state: int | np.random.Generator,
     config: SimulationConfig | None = None,
     recorded_at: str | None = None,
+    true_responses: list[TrueResponse] | None = None,
 ) -> Demonstration:
     """One annotated Wizard-of-Oz DTT session of ``n_trials`` trials.
 
     Skills are drawn without repetition from ``config.skills`` (cycling when more trials
     than skills are asked for). The participant's and the wizard's fixed traits come from
     their names and ``config.population_seed`` (0 when unset); everything else from
-    ``random_state``.
+    ``random_state``. ``true_responses``, if given, gets a :class:`TrueResponse` per answer
+    the child gave (or did not give) to an S^D or a prompt.
     """
     if n_trials < 1:
         raise ValueError(f"n_trials must be at least 1, got {n_trials}")
@@ -183,6 +206,7 @@ def simulate_session(
         rng=rng,
         config=cfg,
         recorded_at=recorded_at,
+        true_responses=true_responses,
     )
 
 
@@ -202,6 +226,7 @@ def _simulate(
     rng: np.random.Generator,
     config: SimulationConfig,
     recorded_at: str | None,
+    true_responses: list[TrueResponse] | None = None,
 ) -> Demonstration:
     cfg = config
     seed = cfg.population_seed or 0
@@ -225,6 +250,19 @@ def _simulate(
         while True:
             resp = child.respond(skill=skill, behavior=last_behavior, after_s=t, rng=rng)
             responses.append(resp)
+            if true_responses is not None:
+                true_responses.append(
+                    TrueResponse(
+                        session_id=session_id,
+                        trial_index=index,
+                        behavior=last_behavior,
+                        behavior_start_s=round(act.start_s, 3),
+                        outcome=resp.outcome,
+                        answer=resp.gesture
+                        or ("words" if resp.outcome != "none" else None)
+                        or ("fidget" if resp.motion is not None else "nothing"),
+                    )
+                )
             window_s = float(rng.uniform(*cfg.response_window_s))
             if resp.outcome == "none":
                 t = t + window_s  # waited the whole response window for nothing
@@ -382,6 +420,7 @@ def simulate_dataset(
     n_trials: int = 9,
     random_state: int = 0,
     config: SimulationConfig | None = None,
+    true_responses: list[TrueResponse] | None = None,
 ) -> list[Demonstration]:
     """The bundled dataset: ``n_participants`` x ``n_sessions`` sessions of ``n_trials``.
 
@@ -389,6 +428,7 @@ def simulate_dataset(
     ``S-P01-1`` ..., participants ``P01`` ..., wizards ``W1`` ... (``config.n_wizards``,
     assigned round-robin over participants). Skills are balanced over the dataset (each
     session a varied mix, every skill about equally often). Deterministic for a seed.
+    ``true_responses``: as for :func:`simulate_session`.
     """
     if min(n_participants, n_sessions, n_trials) < 1:
         raise ValueError("n_participants, n_sessions and n_trials must be at least 1")
@@ -416,6 +456,7 @@ def simulate_dataset(
                     rng=np.random.default_rng(session_seeds[p * n_sessions + s]),
                     config=cfg,
                     recorded_at=when.strftime("%Y-%m-%dT%H:%M:%SZ"),
+                    true_responses=true_responses,
                 )
             )
     return demos
