@@ -367,6 +367,37 @@ def test_a_wrong_gesture_is_read_as_wrong_where_few_examples_share_its_context()
     assert all(o % 4 != 1 for o, _ in voters)
 
 
+def test_a_refusal_in_words_is_read_as_a_wrong_answer_in_a_context_it_was_not_seen_in() -> None:
+    from backend.learning.response import ROLES, RoleModel
+
+    # A gestural skill. After the S^D, children who sat still and silent were prompted; after a
+    # prompt, two who refused in words ("no", hands still) got the S^D again. A refusal right
+    # after the S^D is nearest the refusals by what the child did, but a context away, and the
+    # silent children of its own context outnumber them: said and still is a wrong answer
+    # wherever it comes, so a child who spoke is compared with the children who spoke.
+    silent = [0.0, 0.02, 0.02, 0.0, 0.02, 1.0]
+    refusal = [1.0, 0.02, 0.02, 0.0, 0.02, 1.0]
+    after_sd = [0.0, 0.0, 1 / 3, 0.0, 0.0]
+    after_prompt = [1.0, 0.0, 1 / 3, 1 / 4, 0.0]
+    after_correction_sd = [0.0, 0.0, 2 / 3, 0.0, 0.0]  # the prompt follows whatever the child does
+    feats = np.array([silent] * 12 + [refusal] * 2 + [refusal] * 5)
+    ctx = np.array([after_sd] * 12 + [after_prompt] * 2 + [after_correction_sd] * 5)
+    opener, prompt = ROLES.index("opener"), ROLES.index("prompt")
+    labels = np.array([prompt] * 12 + [opener] * 2 + [prompt] * 5)
+    rm = RoleModel.__new__(RoleModel)
+    rm.kinds = {0: "motion"}
+    rm._packed = {"motion": (feats, ctx, labels, [f"P{i % 4}" for i in range(len(labels))])}
+    p, voters = rm.probabilities(0, np.array(refusal), np.array(after_sd))
+    assert p[opener] > 0.8 and abs(p.sum() - 1.0) < 1e-9, p
+    assert {int(labels[o]) for o, _ in voters} >= {opener, prompt}
+    # A silent child is still read by the joint vote: no answer, a prompt.
+    p, _ = rm.probabilities(0, np.array(silent), np.array(after_sd))
+    assert ROLES[int(np.argmax(p))] == "prompt"
+    # During an error correction's S^D the prompt comes next, refusal or not.
+    p, _ = rm.probabilities(0, np.array(refusal), np.array(after_correction_sd))
+    assert ROLES[int(np.argmax(p))] == "prompt"
+
+
 def test_response_step_shows_the_pooled_evidence() -> None:
     from tests.policy_fixtures import _policy
 

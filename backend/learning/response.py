@@ -547,6 +547,8 @@ class RoleModel:
         examples only. A wrong gesture then counts as wrong after two prompts too, where few
         examples share the context and the joint vote fell back to right answers from nearby
         contexts (DEVELOPERS.md; answers in words keep the joint vote, which did better there).
+        Where the answer decides, a child who spoke has the S^D again against a prompt read
+        from the features alone too, over the examples of children who spoke.
         """
         feats, ctx, labels, groups = self._packed[self.kinds[skill]]
         uniform = np.full(len(ROLES), 1.0 / len(ROLES))
@@ -574,6 +576,18 @@ class RoleModel:
         else:
             probs = np.full(len(ROLES), (1.0 - p_right) / (len(ROLES) - 1))
         probs[cons] = p_right
+        if features[0] > 0.5 and _answer_decides(context[None, :])[0]:
+            # A child who spoke (a refusal in words, or words with a gesture): a wrong answer
+            # or none is read from the features alone, against children who spoke too. The
+            # few refusals demonstrated sit in other contexts than the many silent children
+            # of the same one, who outvoted them in the joint vote.
+            op, pr = _ROLE_INDEX["opener"], _ROLE_INDEX["prompt"]
+            spoke = answers & np.isin(labels, (op, pr)) & _answer_decides(ctx) & (feats[:, 0] > 0.5)
+            split, split_voters = _weighted_vote(np.where(spoke, d_features, np.inf), labels)
+            if split[op] + split[pr] > 0:
+                either = probs[op] + probs[pr]
+                probs[op], probs[pr] = either * split[[op, pr]] / (split[op] + split[pr])
+                other_voters = other_voters + split_voters
         nearest: dict[int, float] = {}
         for o, dist in right_voters + other_voters:
             nearest[o] = min(dist, nearest.get(o, np.inf))
@@ -593,6 +607,13 @@ class RoleModel:
         return np.array(
             [1.0 - probs[_ROLE_INDEX[roles.get(e.behavior, "prompt")]] for e in entries]
         )
+
+
+def _answer_decides(contexts: np.ndarray) -> np.ndarray:
+    """Per context row: the child's answer decides what the wizard does next (after a prompt,
+    or after the S^D given once; after an error correction's S^D the prompt follows anyway)."""
+    last_once = contexts[:, 2] <= 1.0 / 3.0 + 1e-9  # the last behavior given once
+    return (contexts[:, _AFTER_CONSEQUENCE] == 0.0) & ((contexts[:, 0] == 1.0) | last_once)
 
 
 def _weighted_vote(
