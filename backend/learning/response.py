@@ -297,7 +297,9 @@ ROLE_WEIGHT = 3.0  # D_a units: as much as the largest history penalty, so the r
 # comes) changes with the prompts already given.
 _CONTEXT_WEIGHT = 4.0
 
+_AFTER_PROMPT = 0  # the context's entry saying the last behavior was a prompt
 _AFTER_CONSEQUENCE = 1  # the context's entry saying the last behavior was a consequence
+_REPEATS = 2  # the context's entry for how often the last behavior was given (/ 3)
 
 _QUIET_S = 3.0
 """Seconds without movement after which a child has not answered (the short end of DTT's
@@ -469,9 +471,9 @@ class RoleModel:
         n_prompts = sum(roles.get(b) == "prompt" for b in history)
         return np.array(
             [
-                float(roles.get(last) == "prompt"),
+                float(roles.get(last) == "prompt"),  # _AFTER_PROMPT
                 float(roles.get(last) == "consequence"),  # _AFTER_CONSEQUENCE
-                float(min(history.count(last), 3)) / 3.0,
+                float(min(history.count(last), 3)) / 3.0,  # _REPEATS
                 float(min(n_prompts, 4)) / 4.0,
                 float(self.give_up_prompts is not None and n_prompts >= self.give_up_prompts),
             ]
@@ -612,8 +614,10 @@ class RoleModel:
 def _answer_decides(contexts: np.ndarray) -> np.ndarray:
     """Per context row: the child's answer decides what the wizard does next (after a prompt,
     or after the S^D given once; after an error correction's S^D the prompt follows anyway)."""
-    last_once = contexts[:, 2] <= 1.0 / 3.0 + 1e-9  # the last behavior given once
-    return (contexts[:, _AFTER_CONSEQUENCE] == 0.0) & ((contexts[:, 0] == 1.0) | last_once)
+    last_once = contexts[:, _REPEATS] <= 1.0 / 3.0 + 1e-9
+    return (contexts[:, _AFTER_CONSEQUENCE] == 0.0) & (
+        (contexts[:, _AFTER_PROMPT] == 1.0) | last_once
+    )
 
 
 def _weighted_vote(
