@@ -66,6 +66,15 @@ class TrueResponse:
     answer: str
 
 
+def _answer_of(resp: ParticipantResponse) -> str:
+    """:attr:`TrueResponse.answer` of a response to an S^D or a prompt."""
+    if resp.gesture is not None:
+        return resp.gesture
+    if resp.outcome != "none":
+        return "words"  # an answer in words, or a refusal in words to a gestural skill
+    return "fidget" if resp.motion is not None else "nothing"
+
+
 class SimulatedWizard:
     """The therapist teleoperating the robot: body, voice, and delivery habits (from the name)."""
 
@@ -258,9 +267,7 @@ def _simulate(
                         behavior=last_behavior,
                         behavior_start_s=round(act.start_s, 3),
                         outcome=resp.outcome,
-                        answer=resp.gesture
-                        or ("words" if resp.outcome != "none" else None)
-                        or ("fidget" if resp.motion is not None else "nothing"),
+                        answer=_answer_of(resp),
                     )
                 )
             window_s = float(rng.uniform(*cfg.response_window_s))
