@@ -7,7 +7,7 @@ bundles; "skills given" the same learning told how many target skills were taugh
 therapist may say on the Repair page; the count of annotated skills); "repaired" is the
 annotated model (perfect segmentation and clusters, what a complete cluster repair gives).
 Both presets are scored on the same learned model per fold. On simulated data, the default
-preset's held-out decisions on the child's answers are also broken down by what the simulated
+preset's decisions on the child's answers are also broken down by what the simulated
 child really did (a right answer, a wrong gesture, a refusal in words, no answer while
 fidgeting or sitting still): which responses the policy misreads.
 
@@ -388,13 +388,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     t_all = time.perf_counter()
     embedder = PhraseEmbedder()
     embedder.embed(["warm up"])
-    truths: list[TrueResponse] = []  # what the simulated children did (none for --data)
+    # What the simulated children did, per test set (none for --data).
+    truths: dict[str, list[TrueResponse]] = {"held-out": [], "unseen wording": []}
     if args.data:
         demos = [read_bundle(p) for p in sorted(args.data.glob("*.json*"))]
         alt = None
     else:
-        demos = simulate("standard", args.seed, args.wizards, args.recorded_gestures, truths)
-        alt = simulate("alternative", args.seed + 1, args.wizards, args.recorded_gestures)
+        demos = simulate(
+            "standard", args.seed, args.wizards, args.recorded_gestures, truths["held-out"]
+        )
+        alt = simulate(
+            "alternative",
+            args.seed + 1,
+            args.wizards,
+            args.recorded_gestures,
+            truths["unseen wording"],
+        )
     parts = sorted({d.session.participant for d in demos})
     folds = parts[-2:] if args.quick else parts
     figures: dict[str, Any] = {"folds": folds, "n_sessions": len(demos)}
@@ -416,17 +425,20 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(format_tables_side_by_side(cols))
             for k, v in cols.items():
                 print(f"{k:<22} {summary(v)}")
-        if truths:
+        figures["by_answer"] = {}
+        for name, truth in truths.items():
+            if not truth:
+                continue
             answers = {
-                cond: by_answer(rec[f"{cond}/default/held-out"], truths)
+                cond: by_answer(rec[f"{cond}/default/{name}"], truth)
                 for cond in ("unrepaired", "skills given", "repaired")
             }
             print(
-                "\n-- held-out, default preset: decisions on the child's answer, by what the "
+                f"\n-- {name}, default preset: decisions on the child's answer, by what the "
                 "simulated child did --"
             )
             print(format_by_answer(answers))
-            figures["by_answer"] = answers
+            figures["by_answer"][name] = answers
         print("\nclustering of the learned (unrepaired) models, per fold:")
         for c in tab["clustering"]:
             print(
