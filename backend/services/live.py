@@ -267,11 +267,11 @@ def model_facts(
 
 def _version_usable(db: Session, version_id: int) -> str | None:
     """Why the model cannot serve this session any more, or None."""
-    row = db.get(ModelVersion, version_id)
-    if row is None:
+    status = policy_service.version_status(db, version_id)
+    if status is None:
         return f"model {version_id} was deleted during the session"
-    if row.status != "ready":
-        return f"model {version_id} was {row.status} during the session"
+    if status != "ready":
+        return f"model {version_id} was {status} during the session"
     return None
 
 

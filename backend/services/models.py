@@ -392,13 +392,13 @@ def model_tree(db: Session, model_id: int) -> dict[str, Any]:
 
 def model_action(db: Session, model_id: int, action_id: int) -> dict[str, Any]:
     """One action with its joint segment (metres, demonstrator's body frame)."""
-    get_version(db, model_id)
     a = db.scalar(
         select(ModelAction).where(
             ModelAction.version_id == model_id, ModelAction.ordinal == action_id
         )
     )
     if a is None:
+        get_version(db, model_id)  # no such model says so; the row (tens of kB) only then
         raise ActionNotFoundError(model_id, action_id)
     joints = np.frombuffer(a.joints, dtype="<f4").reshape(a.n_frames, 12)
     return {

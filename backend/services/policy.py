@@ -266,8 +266,7 @@ def suggest(
 
     Returns the suggestion and its JSON: the stored payload's exact text, which the HTTP route
     sends as its body (encoded once, not again by the web framework)."""
-    # Only the status column: the whole row (tens of kB of JSON) is read once, at fit time.
-    status = db.execute(_VERSION_STATUS, {"version_id": version_id}).scalar()
+    status = version_status(db, version_id)
     if status is None:
         raise ModelNotFoundError(version_id)
     if status != "ready":  # withdrawn while its policy sat in the cache
@@ -305,6 +304,13 @@ def suggest(
         },
     )
     return out, payload.encode()
+
+
+def version_status(db: Session, version_id: int) -> str | None:
+    """A model version's status, or None if there is none: only the status column, since the
+    whole row (tens of kB of JSON) is read once, at fit time, not per suggestion."""
+    status = db.execute(_VERSION_STATUS, {"version_id": version_id}).scalar()
+    return None if status is None else str(status)
 
 
 # Built once: building and hashing these statements per request cost more than running them.
