@@ -16,7 +16,9 @@ fitted on (already embedded), half new wordings (embedded when they arrive). Per
 * ``embedded``: phrase sent -> the console's echo of it, which the server pushes after the
   phrase is embedded and in the state window (embedding happens on arrival, not at suggestion);
 * ``to_first``: phrase sent -> the first suggestion using it pushed to the console (issue #4's
-  target, <= 50 ms): the loop asks the policy the moment a phrase arrives;
+  target, <= 50 ms): the loop asks the policy the moment a phrase arrives; also apart for the
+  known wordings (``to_first_known``) and the new ones, whose embedding is on that path
+  (``to_first_new``);
 * ``to_final``: phrase sent -> the push that makes a suggestion using it final: the response
   is over once the participant has been quiet for ``QUIET_S`` (``backend.services.live``), so
   a second phrase or a gesture still counts; auto-accept waits for this one;
@@ -87,7 +89,14 @@ def run(n: int) -> dict[str, Any]:
             db, f"bench-{uuid.uuid4().hex[:6]}", "bench-password", "wizard", actor="bench"
         )
         _, token = create_token(db, user, "bench", actor="bench")
-    samples: dict[str, list[float]] = {"embedded": [], "to_first": [], "to_final": [], "held": []}
+    samples: dict[str, list[float]] = {
+        "embedded": [],
+        "to_first": [],
+        "to_first_known": [],
+        "to_first_new": [],
+        "to_final": [],
+        "held": [],
+    }
     used = same = 0
     app = create_app(settings)
     with TestClient(app, headers={"Authorization": f"Bearer {token}"}) as c:
@@ -141,6 +150,9 @@ def run(n: int) -> dict[str, Any]:
                 held = (resp["last_t"] + QUIET_S) - resp["first_t"]
                 samples["embedded"].append((echoed - t0) * 1000 if echoed else float("nan"))
                 samples["to_first"].append((first[0] - t0) * 1000)
+                samples["to_first_new" if i % 2 else "to_first_known"].append(
+                    samples["to_first"][-1]
+                )
                 samples["to_final"].append((final[0] - t0) * 1000)
                 samples["held"].append(held * 1000)
                 print(
@@ -173,10 +185,10 @@ def main() -> int:
         f"final suggestions used the phrase just sent; {out['final_same']} final ones were the "
         f"first itself (quiet rule {out['quiet_s']:g} s)"
     )
-    print(f"{'latency':<15}{'n':>4}{'p50 ms':>10}{'p95 ms':>10}{'max ms':>10}")
-    for k in ("embedded", "to_first", "to_final", "held"):
+    print(f"{'latency':<16}{'n':>4}{'p50 ms':>10}{'p95 ms':>10}{'max ms':>10}")
+    for k in ("embedded", "to_first", "to_first_known", "to_first_new", "to_final", "held"):
         r = out[k]
-        print(f"{k:<15}{r['n']:>4}{r['p50_ms']:>10.2f}{r['p95_ms']:>10.2f}{r['max_ms']:>10.2f}")
+        print(f"{k:<16}{r['n']:>4}{r['p50_ms']:>10.2f}{r['p95_ms']:>10.2f}{r['max_ms']:>10.2f}")
     return 0
 
 
