@@ -30,9 +30,9 @@ import numpy as np
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from backend.learning.clustering import choose_cut, linkage_tree, shared_neighbor_distances
 from backend.learning.distance import ActionDistance, dtw_matrix, mirror_arms, warm_up
 from backend.learning.embedding import PhraseEmbedder
+from backend.learning.hac import choose_cut, linkage_tree, shared_neighbor_distances
 from backend.learning.metrics import score_clustering
 from backend.learning.pipeline import LearningParams, learn_behavior_model
 from backend.learning.recordings import trial_recordings

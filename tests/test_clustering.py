@@ -10,29 +10,31 @@ import pytest
 from sklearn.metrics import adjusted_rand_score
 
 from backend.demonstrations.bundle import Event
-from backend.learning.clustering import (
-    GESTURE_WEIGHTS,
-    TwoStageClustering,
+from backend.learning.clustering import TwoStageClustering
+from backend.learning.distance import ActionDistance, mirror_arms
+from backend.learning.hac import (
     action_neighbor_trial_distances,
     behavior_set_distance,
     chamfer_set_distance,
     choose_cut,
     labels_at,
     linkage_tree,
-    median_partition,
     nearest_indices,
-    prune_incidental_behaviors,
-    redelivered_openings,
-    reweigh_by_opening,
     shared_neighbor_distances,
     skill_graph_distances,
-    split_by_opening,
-    worded_like,
 )
-from backend.learning.distance import ActionDistance, mirror_arms
 from backend.learning.metrics import score_clustering
 from backend.learning.pipeline import PRESETS, LearningParams, learn_behavior_model
 from backend.learning.recordings import PRUNED, Action, TrialRecording, trial_recordings
+from backend.learning.refinements import (
+    GESTURE_WEIGHTS,
+    median_partition,
+    prune_incidental_behaviors,
+    redelivered_openings,
+    reweigh_by_opening,
+    split_by_opening,
+    worded_like,
+)
 from tests.learning_fixtures import bump, make_trial
 
 
@@ -70,7 +72,7 @@ def test_cuts() -> None:
 def test_silhouettes_along_a_tree_equal_sklearns() -> None:
     from sklearn.metrics import silhouette_score
 
-    from backend.learning.clustering import _NestedSilhouette
+    from backend.learning.hac import _NestedSilhouette
 
     rng = np.random.default_rng(7)
     pts = np.concatenate([rng.normal(c, 0.4, size=(25, 2)) for c in ((0, 0), (3, 0), (0, 3))])
@@ -82,7 +84,7 @@ def test_silhouettes_along_a_tree_equal_sklearns() -> None:
 
 
 def test_silhouette_tolerance_takes_the_finest_cut_it_cannot_tell_apart() -> None:
-    from backend.learning.clustering import silhouette_cut
+    from backend.learning.hac import silhouette_cut
 
     rng = np.random.default_rng(3)
     # Two pairs of blobs: merging each pair scores 0.728, the four blobs 0.724.
@@ -101,7 +103,7 @@ def test_silhouette_tolerance_takes_the_finest_cut_it_cannot_tell_apart() -> Non
 
 
 def test_small_clusters_join_their_nearest() -> None:
-    from backend.learning.clustering import absorb_small_clusters
+    from backend.learning.refinements import absorb_small_clusters
 
     rng = np.random.default_rng(0)
     pts = np.concatenate([rng.normal(c, 0.3, size=(12, 2)) for c in ((0, 0), (5, 0), (0, 5))])
@@ -116,7 +118,7 @@ def test_small_clusters_join_their_nearest() -> None:
 
 
 def test_a_trial_moves_only_where_both_views_put_it_in_another_skill() -> None:
-    from backend.learning.clustering import settle_trials
+    from backend.learning.refinements import settle_trials
 
     rng = np.random.default_rng(5)
     pts = np.concatenate([rng.normal(c, 0.3, size=(10, 2)) for c in ((0, 0), (5, 0), (0, 5))])
@@ -147,7 +149,7 @@ def test_a_trial_moves_only_where_both_views_put_it_in_another_skill() -> None:
 
 
 def test_a_skill_cut_in_two_by_its_two_wizards_is_joined() -> None:
-    from backend.learning.clustering import join_wizard_halves
+    from backend.learning.refinements import join_wizard_halves
 
     # Four skills taught by wizards W1 and W2 (6 trials each). Skill 3 came out as two
     # clusters, one per wizard (3: W1's, 4: W2's), lying nearer each other than any other.
@@ -186,7 +188,7 @@ def _point_clusters(
 
 
 def test_a_wizards_own_wording_does_not_hide_a_skills_other_half() -> None:
-    from backend.learning.clustering import join_wizard_halves
+    from backend.learning.refinements import join_wizard_halves
 
     # Two imitation skills A and B, told apart by gesture (x), each taught by W1 and W2 in
     # their own words (y): W1's A and B lie nearer each other than A's two halves do, but
@@ -250,7 +252,7 @@ def test_skills_come_from_the_partition_d_a_and_its_variants_agree_on() -> None:
 
 
 def test_silhouette_cut_splits_only_above_its_bar() -> None:
-    from backend.learning.clustering import silhouette_cut
+    from backend.learning.hac import silhouette_cut
 
     rng = np.random.default_rng(4)
     # Two groups whose cut scores a silhouette around 0.5: "reasonable", not "strong".
@@ -265,7 +267,7 @@ def test_silhouette_cut_splits_only_above_its_bar() -> None:
 
 
 def test_split_separated_merges_splits_clusters_the_graph_holds_apart() -> None:
-    from backend.learning.clustering import split_separated_merges
+    from backend.learning.refinements import split_separated_merges
 
     rng = np.random.default_rng(3)
     # Four groups of 10: A and B are each other's neighbours only (no shared affinity),
@@ -577,7 +579,7 @@ def test_a_known_number_of_skills_is_kept(small_dataset, embedder) -> None:
 
 
 def test_the_smallest_clusters_join_their_nearest_down_to_a_count() -> None:
-    from backend.learning.clustering import absorb_smallest_clusters
+    from backend.learning.refinements import absorb_smallest_clusters
 
     # Four skills: A, B, and two alike (C, D: 1.5 apart); a fragment of A split off 2.5 away.
     d, found = _point_clusters(
@@ -639,7 +641,7 @@ def test_a_trial_whose_sd_was_not_recorded_is_named_in_a_warning(embedder) -> No
 
 
 def test_a_praise_only_trial_moves_to_the_skill_its_spoken_answer_names() -> None:
-    from backend.learning.clustering import place_by_spoken_answer
+    from backend.learning.refinements import place_by_spoken_answer
 
     # Skills 0 ("a pilot") and 1 ("the cow"), three answers each; trial 6 holds only praise
     # and sits in skill 0, but its child said "cow": the three nearest answers are skill 1's.
@@ -886,7 +888,7 @@ def test_worded_like_asks_sibling_skills_about_a_wording_its_own_skill_never_ope
 
 
 def test_worded_like_reads_a_once_heard_wording_as_the_often_heard_one_it_misspells() -> None:
-    from backend.learning.clustering import RESPELL_SIMILARITY
+    from backend.learning.refinements import RESPELL_SIMILARITY
 
     phrases = [
         "what am i feeling",  # the S^D, opening two trials
@@ -1198,7 +1200,7 @@ def test_the_default_prunes_the_wizards_stray_motion_and_no_true_action(embedder
 
 
 def test_two_skills_split_by_two_wizards_are_joined_in_rounds() -> None:
-    from backend.learning.clustering import join_wizard_halves
+    from backend.learning.refinements import join_wizard_halves
 
     # A1, B1 (W1) and A2, B2 (W2): A1 and A2 are mutual nearest; B2's nearest of W1's is A1,
     # taken in the first round; in the second B1 and B2 are each other's nearest.
@@ -1214,7 +1216,7 @@ def test_two_skills_split_by_two_wizards_are_joined_in_rounds() -> None:
 
 
 def test_joins_made_in_two_views_swap_partners_where_both_views_agree() -> None:
-    from backend.learning.clustering import join_wizard_halves
+    from backend.learning.refinements import join_wizard_halves
 
     # A1, B1 (W1) and A2, B2 (W2), as in real motion: W1's wave (A1) is nearest W2's
     # touch-head (B2) in the first view, so they join; B1 and A2, left over, join in the
@@ -1249,7 +1251,7 @@ def test_joins_made_in_two_views_swap_partners_where_both_views_agree() -> None:
 
 
 def test_a_skill_three_wizards_taught_apart_is_joined_in_two_rounds() -> None:
-    from backend.learning.clustering import join_wizard_halves
+    from backend.learning.refinements import join_wizard_halves
 
     rng = np.random.default_rng(5)
     centres = [(30, 0), (0, 30), (30, 30), (0, 0), (1, 0), (2.5, 0)]

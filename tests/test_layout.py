@@ -98,12 +98,12 @@ def test_a_learned_skill_is_drawn_in_the_geometry_its_behaviors_were_cut_on() ->
     apart; the map's distances are those, and the S^D does stand apart better in them."""
     from sklearn.metrics import silhouette_score
 
-    from backend.learning.clustering import GESTURE_WEIGHTS
     from backend.learning.embedding import PhraseEmbedder
     from backend.learning.executed import action_distances, trial_openings
     from backend.learning.layout import skill_distances
     from backend.learning.pipeline import learn_behavior_model
     from backend.learning.recordings import trial_recordings
+    from backend.learning.refinements import GESTURE_WEIGHTS
     from backend.simulation import simulate_dataset
     from backend.simulation.config import SimulationConfig
 

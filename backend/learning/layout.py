@@ -28,10 +28,10 @@ from typing import Any
 import numpy as np
 from sklearn.manifold import smacof
 
-from backend.learning.clustering import reweigh_by_opening
 from backend.learning.distance import ActionDistance
 from backend.learning.executed import action_distance_parts, trial_openings
 from backend.learning.recordings import BehaviorModel
+from backend.learning.refinements import reweigh_by_opening
 
 
 def _symmetric(distances: np.ndarray) -> np.ndarray:
@@ -159,7 +159,7 @@ def skill_distances(
 
     With ``reweigh`` (the default preset's ``behavior_modality="opening"``, eq. 3 summed):
     D_a with its gesture part reweighed against its verbal part as
-    :func:`~backend.learning.clustering.reweigh_by_opening` chooses for these actions (the
+    :func:`~backend.learning.refinements.reweigh_by_opening` chooses for these actions (the
     trial-opening ones, the S^D, standing apart best), which is the geometry stage 3
     clustered on: on three learned simulated datasets a picture of it puts an action's
     nearest dot in its own behavior 0.84-0.86 of the time, against 0.83 for plain D_a.

@@ -83,11 +83,7 @@ from typing import Any
 import numpy as np
 
 from backend.demonstrations.bundle import Phrase
-from backend.learning.clustering import (
-    TwoStageClustering,
-    absorb_smallest_clusters,
-    place_by_spoken_answer,
-)
+from backend.learning.clustering import TwoStageClustering
 from backend.learning.distance import ActionDistance, ActionSet, active_part
 from backend.learning.embedding import PhraseEmbedder
 from backend.learning.params import check_field_types, check_range
@@ -100,6 +96,7 @@ from backend.learning.recordings import (
     prompted_actions,
     rewards_of_actions,
 )
+from backend.learning.refinements import absorb_smallest_clusters, place_by_spoken_answer
 from backend.learning.segmentation import (
     SegmentationParams,
     actions_from_trace,
@@ -265,7 +262,7 @@ class LearningParams:
     preset's cut, the variants voting) and kept when they number the count (``"found"``).
     Where they number more, the smallest give their trials to the nearest of the others
     until the count remains (``"joined"``,
-    :func:`~backend.learning.clustering.absorb_smallest_clusters`); where fewer, the count is
+    :func:`~backend.learning.refinements.absorb_smallest_clusters`); where fewer, the count is
     the cut, of D_a and of each variant, and they vote again (``"cut"``). The model's
     ``params["skill_count"]`` says which.
     """
