@@ -28,6 +28,7 @@ from backend.api.errors import ApiError, http_error
 from backend.api.schemas import ErrorOut
 from backend.learning.states import PolicyInputError
 from backend.live import protocol as wire
+from backend.services import datasheets
 from backend.services import live as service
 from backend.services.live import LiveHub
 from backend.services.policy import DecisionConflictError, DecisionNotFoundError
@@ -197,12 +198,12 @@ async def replay(
 )
 def datasheet(code: str, db: DbDep, format: Literal["json", "csv"] = "json") -> Any:
     try:
-        sheet = service.datasheet(db, code)
+        sheet = datasheets.datasheet(db, code)
     except Exception as exc:
         raise _http(exc) from exc
     if format == "csv":
         return PlainTextResponse(
-            service.datasheet_csv(sheet),
+            datasheets.datasheet_csv(sheet),
             media_type="text/csv",
             headers={"Content-Disposition": f'attachment; filename="datasheet-{code}.csv"'},
         )
