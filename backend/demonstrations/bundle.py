@@ -19,7 +19,7 @@ import math
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, BinaryIO, cast
+from typing import Any
 
 import numpy as np
 
@@ -29,7 +29,6 @@ JOINT_CHANNELS: tuple[str, ...] = (
     "r_hand_x", "r_hand_y", "r_hand_z", "r_elbow_x", "r_elbow_y", "r_elbow_z",
 )  # fmt: skip
 N_CHANNELS = len(JOINT_CHANNELS)
-KNOWN_EVENT_TYPES = ("trial_start", "reward", "prompt_level")
 GZIP_MAGIC = b"\x1f\x8b"
 
 
@@ -103,15 +102,6 @@ class JointStream:
     @classmethod
     def empty(cls, rate_hz: float = 20.0) -> JointStream:
         return cls(0.0, rate_hz, np.zeros((0, N_CHANNELS)), np.zeros(0, dtype=bool))
-
-    @classmethod
-    def from_array(
-        cls, frames: np.ndarray, *, t0: float = 0.0, rate_hz: float = 20.0
-    ) -> JointStream:
-        frames = np.asarray(frames, dtype=np.float64).reshape(-1, N_CHANNELS)
-        # frames is 2-D, so all(axis=1) is an array (numpy's stubs also allow a scalar).
-        lost = cast(np.ndarray, np.isnan(frames).all(axis=1)) if len(frames) else np.zeros(0, bool)
-        return cls(t0, rate_hz, frames, lost)
 
 
 @dataclass(frozen=True)
@@ -467,11 +457,3 @@ def write_bundle(demo: Demonstration, path: str | Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_bytes(encode_bundle(demo, gzip_level=6 if path.suffix == ".gz" else None))
     return path
-
-
-def copy_stream(src: BinaryIO, max_bytes: int) -> bytes:
-    """Read at most ``max_bytes`` from a stream, refusing larger input without reading it all."""
-    buf = src.read(max_bytes + 1)
-    if len(buf) > max_bytes:
-        raise BundleTooLargeError("", f"upload exceeds the limit of {max_bytes} bytes")
-    return buf

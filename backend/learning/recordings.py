@@ -49,9 +49,6 @@ class TrialRecording:
     def robot_times_s(self) -> np.ndarray:
         return self.robot_t0_s + np.arange(len(self.robot_joints)) / self.robot_rate_hz
 
-    def child_times_s(self) -> np.ndarray:
-        return self.child_t0_s + np.arange(len(self.child_joints)) / self.child_rate_hz
-
 
 def _slice(stream: JointStream, start_s: float, end_s: float) -> tuple[np.ndarray, float]:
     i0, i1 = stream.index_at(start_s), stream.index_at(end_s)

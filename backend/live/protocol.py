@@ -96,10 +96,6 @@ class EventIn(_Message):
 StreamMessage = Annotated[FrameIn | PhraseIn | EventIn, Field(discriminator="type")]
 
 
-class StreamBatch(BaseModel):
-    messages: list[StreamMessage] = Field(max_length=5000)
-
-
 # --------------------------------------------------------------------------- console commands
 
 

@@ -294,10 +294,6 @@ def version_distance(
     return fit_distance(model, embedder=embedder)
 
 
-def load_behavior_model(db: Session, model_id: int) -> BehaviorModel:
-    return behavior_model_of(get_version(db, model_id, with_actions=True))[0]
-
-
 def version_summary(row: ModelVersion) -> dict[str, Any]:
     return {
         "id": row.id,

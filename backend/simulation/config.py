@@ -95,7 +95,3 @@ class SimulationConfig:
         lo, hi = self.response_window_s
         if not 0.5 <= lo <= hi:
             raise ValueError("response_window_s must be (lo, hi) with 0.5 <= lo <= hi")
-
-    @property
-    def robot_arm_m(self) -> float:
-        return NAO_ARM_M if self.robot_scale else self.wizard_arm_m

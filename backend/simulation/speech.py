@@ -16,7 +16,6 @@ from backend.demonstrations.bundle import Phrase
 EMOTIONS = ("sad", "happy", "angry")
 REWARDS = ("game", "video", "song")
 WH_ANSWERS = {"wh_plane": "pilot", "wh_time": "clock", "wh_cow": "cow"}
-IMITATION_SKILLS = ("imitation_touch_head", "imitation_raise_arms", "imitation_wave")
 
 _PRAISE_STANDARD = (
     "good job", "great job", "awesome", "well done", "you did it", "nice work", "that's right",
