@@ -20,6 +20,7 @@ from backend.api.main import create_app
 from backend.config import Settings
 from backend.db.session import session_scope
 from backend.demonstrations import parse_bundle
+from backend.live.protocol import MAX_BATCH
 from backend.live.sandbox import SandboxModel, cached_oracle_model, store_sandbox
 from tests.conftest import POSTGRES_URL, make_user
 
@@ -470,6 +471,13 @@ def test_streams_and_record_mode(app_client: TestClient) -> None:
         f"/api/v1/live/{lid}/stream/participant", json=[{"type": "phrase", "text": "i am sad"}]
     )
     assert r.status_code == 200 and r.json() == {"accepted": 1}
+    # A batch over the limit is refused whole, on either path, and nothing of it is taken.
+    too_many = [{"type": "frame", "frame": [0.2] * 12}] * (MAX_BATCH + 1)
+    r = c.post(f"/api/v1/live/{lid}/stream/participant", json=too_many)
+    assert r.status_code == 422 and str(MAX_BATCH) in r.text, r.text
+    with c.websocket_connect(f"/api/v1/live/{lid}/stream/participant") as child:
+        child.send_json(too_many)
+        assert str(MAX_BATCH) in child.receive_json()["detail"]
     # 1 + 40 + 1 + 1 + 1 wizard messages taken, 30 + 1 + 1 (refused) + 1 participant ones
     wait_live(
         c,

@@ -95,6 +95,12 @@ class EventIn(_Message):
 
 StreamMessage = Annotated[FrameIn | PhraseIn | EventIn, Field(discriminator="type")]
 
+MAX_BATCH = 5000
+"""Messages one stream post or WebSocket text may carry (over four minutes of 20 Hz frames):
+a client's bug sending hours at once is refused by name, not taken into memory."""
+
+StreamBatch = Annotated[list[StreamMessage], Field(max_length=MAX_BATCH)]
+
 
 # --------------------------------------------------------------------------- console commands
 

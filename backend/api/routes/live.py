@@ -39,7 +39,7 @@ ERRORS: dict[int | str, dict[str, Any]] = {
     409: {"model": ErrorOut},
     422: {"model": ErrorOut},
 }
-_MESSAGES = TypeAdapter(list[wire.StreamMessage])
+_MESSAGES = TypeAdapter(wire.StreamBatch)
 
 
 def _http(exc: BaseException) -> Exception:
@@ -151,12 +151,13 @@ async def takeover(live_id: int, request: Request, actor: ActorDep) -> dict[str,
     '`{"type": "frame", "t": 12.35, "frame": [12 numbers or null] | null}`, '
     '`{"type": "phrase", "start": 3.9, "end": 4.4, "text": "sad", "confidence": 0.8}`, '
     '`{"type": "event", "t": 5.1, "event": "prompt_level", "value": 2}` (wizard only). '
-    "Times are session seconds (`clock_s`); omit them to stamp the arrival time.",
+    "Times are session seconds (`clock_s`); omit them to stamp the arrival time. "
+    f"At most {wire.MAX_BATCH} messages a request.",
 )
 async def stream_rest(
     live_id: int,
     source: Literal["wizard", "participant"],
-    body: list[wire.StreamMessage],
+    body: wire.StreamBatch,
     request: Request,
 ) -> dict[str, int]:
     hub = _hub(request.app.state)
