@@ -12,6 +12,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from backend.db.live_models import LiveSession
+from backend.services.participants import ParticipantNotFoundError
 
 DATASHEET_COLUMNS = (
     "participant", "live_session", "date", "mode", "skill", "trials",
@@ -54,8 +55,6 @@ def datasheet(db: Session, participant: str) -> dict[str, Any]:
         )
     )
     if not rows:
-        from backend.services.participants import ParticipantNotFoundError
-
         raise ParticipantNotFoundError(participant)
     sessions: list[dict[str, Any]] = []
     totals: dict[str, dict[str, int]] = {}
@@ -67,11 +66,11 @@ def datasheet(db: Session, participant: str) -> dict[str, Any]:
         per_skill: dict[str, dict[str, int]] = {}
         for t in trials:
             name = t.get("skill_name") or "(not chosen)"
+            score = score_trial(t)
             line = per_skill.setdefault(name, dict.fromkeys(DATASHEET_COLUMNS[5:], 0))
-            for k, v in score_trial(t).items():
-                line[k] += v
             tot = totals.setdefault(name, dict.fromkeys(DATASHEET_COLUMNS[5:], 0))
-            for k, v in score_trial(t).items():
+            for k, v in score.items():
+                line[k] += v
                 tot[k] += v
         sessions.append(
             {
