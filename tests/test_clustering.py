@@ -14,6 +14,7 @@ from backend.learning.clustering import TwoStageClustering
 from backend.learning.distance import ActionDistance, mirror_arms
 from backend.learning.hac import (
     action_neighbor_trial_distances,
+    behavior_distances,
     behavior_set_distance,
     chamfer_set_distance,
     choose_cut,
@@ -36,6 +37,18 @@ from backend.learning.refinements import (
     worded_like,
 )
 from tests.learning_fixtures import bump, make_trial
+
+
+def test_behavior_distances_are_the_mean_over_member_pairs() -> None:
+    rng = np.random.default_rng(2)
+    x = rng.normal(size=(9, 3))
+    d = np.linalg.norm(x[:, None] - x[None], axis=2)
+    behaviors = [np.array([0, 4]), np.array([1]), np.array([2, 3, 7, 8]), np.array([5, 6])]
+    got = behavior_distances(d, behaviors)
+    for i, a in enumerate(behaviors):
+        for j, b in enumerate(behaviors):
+            assert got[i, j] == pytest.approx(d[np.ix_(a, b)].mean())
+    assert behavior_distances(d, []).shape == (0, 0)
 
 
 def test_behavior_set_distance_is_min_cost_assignment_over_the_smaller_set() -> None:

@@ -144,13 +144,13 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import sparse
 
 from backend.learning.hac import (
     CUT_RULES,
     LINKAGES,
     MIN_SILHOUETTE,
     action_neighbor_trial_distances,
+    behavior_distances,
     behavior_set_distance,
     chamfer_matrix,
     choose_cut,
@@ -702,7 +702,6 @@ class TwoStageClustering:
     ) -> np.ndarray:
         """Stages 1-2: each trial's skill cluster (``-1``: no actions), before pruning. Sets
         the stage-1 and D_B attributes."""
-        n = len(d)
         k_trials = len(trials)
         # Stage 1: behaviors per trial.
         tau = self._stage1_threshold(d, trials)
@@ -720,14 +719,7 @@ class TwoStageClustering:
         beh = [b for t in tb for b in t.behaviors()]
         owner = np.array([k for k, t in enumerate(tb) for _ in t.behaviors()], dtype=np.int64)
         n_b = len(beh)
-        db = np.zeros((n_b, n_b))
-        if n_b:
-            # Mean over member pairs via a membership matrix: M D M^T / (|a| |b|).
-            rows = np.concatenate([np.full(len(b), i) for i, b in enumerate(beh)])
-            cols = np.concatenate(beh)
-            vals = np.concatenate([np.full(len(b), 1.0 / len(b)) for b in beh])
-            m = sparse.csr_matrix((vals, (rows, cols)), shape=(n_b, n))
-            db = np.asarray((m @ (m @ d).T).T)
+        db = behavior_distances(d, beh)
         weights = np.ones(n_b)
         if self.discriminative and n_b and k_trials > 1:
             present = np.zeros((n_b, k_trials), dtype=bool)

@@ -2,7 +2,7 @@
 clustering (paper §IV-C 2-3), which :mod:`backend.learning.clustering` puts together.
 
 * Dendrograms: :func:`linkage_tree` (HAC on a square distance matrix), :func:`labels_at`.
-* The behavior distance D_b (:func:`behavior_distance`: the mean D_a over all pairs of two
+* The behavior distance D_b (:func:`behavior_distances`: the mean D_a over all pairs of two
   behaviors' actions) and the behavior-set distance D_B (:func:`behavior_set_distance`: the
   min-cost one-to-one assignment of behaviors, Hungarian algorithm, divided by ``min(|B1|,
   |B2|)``); the default preset's symmetric variant, :func:`chamfer_set_distance`.
@@ -32,6 +32,7 @@ import math
 from collections.abc import Sequence
 
 import numpy as np
+from scipy import sparse
 from scipy.cluster.hierarchy import fcluster, linkage
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial.distance import squareform
@@ -328,9 +329,20 @@ def action_neighbor_trial_distances(
     return out
 
 
-def behavior_distance(distances: np.ndarray, members_a: np.ndarray, members_b: np.ndarray) -> float:
-    """D_b: the mean D_a over all pairs of actions of two behaviors."""
-    return float(distances[np.ix_(members_a, members_b)].mean())
+def behavior_distances(distances: np.ndarray, behaviors: Sequence[np.ndarray]) -> np.ndarray:
+    """D_b between every two behaviors: the mean D_a over all pairs of their actions.
+
+    ``behaviors`` holds each behavior's action indices into ``distances`` (square D_a);
+    returns ``(len(behaviors), len(behaviors))``."""
+    n_b = len(behaviors)
+    if not n_b:
+        return np.zeros((0, 0))
+    # Mean over member pairs via a membership matrix: M D M^T / (|a| |b|).
+    rows = np.concatenate([np.full(len(b), i) for i, b in enumerate(behaviors)])
+    cols = np.concatenate(behaviors)
+    vals = np.concatenate([np.full(len(b), 1.0 / len(b)) for b in behaviors])
+    m = sparse.csr_matrix((vals, (rows, cols)), shape=(n_b, len(distances)))
+    return np.asarray((m @ (m @ distances).T).T)
 
 
 def behavior_set_distance(
