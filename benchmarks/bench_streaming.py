@@ -119,7 +119,8 @@ def run(n: int) -> dict[str, Any]:
                         break
                 clock = c.get(f"/api/v1/live/{lid}").json()["clock_s"]
                 time.sleep(max(0.0, state["last_action"]["t_end"] - clock) + 0.1)
-                text = known[i % len(known)] if i % 2 == 0 else f"{NEW_WORDS[i % 5]} {i}"
+                new_wording = i % 2 == 1
+                text = f"{NEW_WORDS[i % 5]} {i}" if new_wording else known[i % len(known)]
                 t0 = time.perf_counter()
                 stream.send_json({"type": "phrase", "text": text})
                 echoed = first = None
@@ -150,7 +151,7 @@ def run(n: int) -> dict[str, Any]:
                 held = (resp["last_t"] + QUIET_S) - resp["first_t"]
                 samples["embedded"].append((echoed - t0) * 1000 if echoed else float("nan"))
                 samples["to_first"].append((first[0] - t0) * 1000)
-                samples["to_first_new" if i % 2 else "to_first_known"].append(
+                samples["to_first_new" if new_wording else "to_first_known"].append(
                     samples["to_first"][-1]
                 )
                 samples["to_final"].append((final[0] - t0) * 1000)
