@@ -1,6 +1,6 @@
 """Learning benchmark: quality (default vs paper preset), real gestures, DTW speed, scaling.
 
-    python benchmarks/bench_learning.py [--quick] [--sections quality,msr,dtw,speed,scaling]
+    python benchmarks/bench_learning.py [--quick] [--sections quality,rest,msr,dtw,speed,scaling]
     python benchmarks/bench_learning.py --sections count   # learning with the count given
 
 Prints one block per section; every figure is measured in this run. Quality uses the spec's
@@ -13,6 +13,8 @@ that were not looked at while the default preset was first designed, seven fresh
 skills; 30 / 15 Hz joints; a worse tracker and recogniser: ``VARIED``), and seventeen whose
 gestures are real recordings (``RECORDED`` and ``RECORDED_FRESH``: MSR Action3D takes, one
 recorded subject per simulated person, mostly several wizards), each group averaged apart.
+``rest``: three of them with the wizard's arms settling elsewhere now and then
+(``backend.simulation.settle_arms``), learned with the rest followed and with one rest.
 """
 
 from __future__ import annotations
@@ -138,6 +140,48 @@ def quality(embedder: PhraseEmbedder, seeds: list[int]) -> None:
                 f"{a[:, 3].mean():.3f})  skills acc {a[:, 1].mean():.3f}  behaviors acc "
                 f"{a[:, 2].mean():.3f}"
             )
+
+
+REST_DATASETS = ("0", "rec0", "mixed", "1", "rec3")
+"""``clustering_sweep.py`` datasets the moving-rest section perturbs (keyframed, real
+gestures, two wizards)."""
+
+
+def moving_rest(embedder: PhraseEmbedder) -> None:
+    """The wizard's arms settled elsewhere now and then (``settle_arms``: 3 cm per axis and
+    arm at each trial start, or at random moments): learned with the rest followed where it
+    moves (``moving_rest``, the default) and with one rest per session."""
+    print("== arms settled elsewhere (3 cm sd per axis): moving_rest on / off")
+    from backend.simulation import settle_arms
+
+    rows: dict[str, list[tuple[float, float, float]]] = {}
+    for name in REST_DATASETS:
+        if name not in clustering_sweep.DATASETS:
+            continue  # rec0 needs shared/data beside the checkout
+        seed, cfg = clustering_sweep.DATASETS[name]
+        demos = simulate_dataset(random_state=seed, config=cfg)
+        for at in (None, "trials", "random"):
+            moved = (
+                demos
+                if at is None
+                else [settle_arms(d, sd_m=0.03, at=at, random_state=k) for k, d in enumerate(demos)]
+            )
+            for follow in (True, False) if at else (True,):
+                res = learn_behavior_model(
+                    _trials(moved), params=LearningParams(moving_rest=follow), embedder=embedder
+                )
+                s = score_clustering(moved, res.model)
+                kind = f"{at or 'steady'}, {'followed' if follow else 'one rest'}"
+                rows.setdefault(kind, []).append(
+                    (s["segmentation"]["f1"], s["skills"]["accuracy"], s["behaviors"]["accuracy"])
+                )
+                print(_row(f"{name}, {kind}", s, res.timing_s["total"]), flush=True)
+    for kind, r in rows.items():
+        m = np.mean(r, axis=0)
+        print(
+            f"mean over {len(r)} datasets, {kind}: segF1 {m[0]:.3f}  skills acc {m[1]:.3f}  "
+            f"behaviors acc {m[2]:.3f}"
+        )
 
 
 COUNT_GROUPS = ("main", "fresh", "wizards", "wizards-fresh", "recorded", "recorded-fresh")
@@ -322,7 +366,7 @@ def scaling(embedder: PhraseEmbedder, factors: list[int]) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="one seed, scaling up to 4x")
-    ap.add_argument("--sections", default="quality,msr,dtw,speed,scaling")
+    ap.add_argument("--sections", default="quality,rest,msr,dtw,speed,scaling")
     args = ap.parse_args()
     sections = set(args.sections.split(","))
     t0 = time.perf_counter()
@@ -340,6 +384,8 @@ def main() -> None:
         speed(embedder)
     if "scaling" in sections:
         scaling(embedder, [1, 2, 4] if args.quick else [1, 2, 4, 10])
+    if "rest" in sections:
+        moving_rest(embedder)
     if "count" in sections:  # not in the default sections: about 5 minutes more
         count_given(embedder)
 

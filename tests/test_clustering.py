@@ -1305,3 +1305,42 @@ def test_one_session_of_distinct_skills_learned_as_one_skill_is_flagged(embedder
     assert not any("learned as one skill" in w or "pruned" in w for w in given.warnings)
     assert "the data alone found 1 skill, not the 9 given: the count was the cut" in given.warnings
     assert score_clustering([session], given.model)["skills"]["accuracy"] >= 0.9  # measured 1.0
+
+
+def test_arms_settled_elsewhere_in_each_trial_change_nothing_learned(
+    small_dataset, embedder
+) -> None:
+    from backend.learning.executed import ExecutedActionMatcher, model_body_frames
+    from backend.simulation import settle_arms
+
+    demos = small_dataset[:2]
+    trials = [t for d in demos for t in trial_recordings(d)]
+    settled = [
+        t
+        for k, d in enumerate(demos)
+        for t in trial_recordings(settle_arms(d, sd_m=0.05, random_state=k))
+    ]
+    base = learn_behavior_model(trials, embedder=embedder)
+    moved = learn_behavior_model(settled, embedder=embedder)
+    # The same actions, each trial's joints measured from its own rest: D_a moves by no more
+    # than the rest's estimate does (the median of a trial's still frames, not the session's),
+    # and the skills and behaviors are the same.
+    spans = [(a.start_s, a.end_s) for a in base.model.actions]
+    assert [(a.start_s, a.end_s) for a in moved.model.actions] == spans
+    assert np.abs(moved.distances - base.distances).max() < 0.02  # measured 0.012
+    np.testing.assert_array_equal(moved.model.behavior_of_action, base.model.behavior_of_action)
+    # The stored body frames hold each trial's rest, so an executed action is put in the
+    # units its learned twin was, in the model as loaded back.
+    assert all(f.trial_rest == {} for f in model_body_frames(base.model).values())
+    frames = model_body_frames(moved.model)
+    assert all(len(f.trial_rest) == 9 for f in frames.values())
+    matcher = ExecutedActionMatcher(moved.model, distance=moved.distance, embedder=embedder)
+    for a in moved.model.actions[:20]:
+        got = matcher.joints_for_distance(a.joints, a.session_id, a.trial_index)
+        rest = frames[a.session_id].trial_rest[a.trial_index]
+        np.testing.assert_allclose(got, (a.joints - rest) / frames[a.session_id].forearm)
+    # With one rest per session the arms settled elsewhere cut other actions.
+    fixed = learn_behavior_model(
+        settled, embedder=embedder, params=LearningParams(moving_rest=False)
+    )
+    assert [(a.start_s, a.end_s) for a in fixed.model.actions] != spans

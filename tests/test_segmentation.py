@@ -9,7 +9,7 @@ import pytest
 
 from backend.demonstrations.bundle import Event, Phrase
 from backend.learning.metrics import iou, match_actions
-from backend.learning.recordings import TrialRecording
+from backend.learning.recordings import TrialRecording, trial_recordings
 from backend.learning.segmentation import (
     SegmentationParams,
     calibrate_sessions,
@@ -19,6 +19,7 @@ from backend.learning.segmentation import (
     segment_trial,
     trace_trial,
 )
+from backend.simulation import settle_arms, simulate_session
 from tests.learning_fixtures import REST, bump, make_trial
 
 PAPER = SegmentationParams(
@@ -305,3 +306,67 @@ def test_real_msr_gestures_between_rests_are_found(msr_gestures) -> None:
     f1 = 2 * precision * recall / (precision + recall)
     print(f"MSR between rests: precision {precision:.3f} recall {recall:.3f} F1 {f1:.3f}")
     assert f1 >= 0.90, (precision, recall, f1)  # measured 0.962 (104 gestures)
+
+
+def _settled_spans(
+    trials: list[TrialRecording], params: SegmentationParams
+) -> list[list[tuple[float, float]]]:
+    cal = calibrate_sessions(trials, params=params)
+    return [
+        [
+            (a.start_s, a.end_s)
+            for a in segment_trial(t, params=params, calibration=cal[t.session_id])
+        ]
+        for t in trials
+    ]
+
+
+def test_a_rest_posture_that_moves_is_followed() -> None:
+    demo = simulate_session(session_id="S-1", participant="P01", wizard="W1", random_state=3)
+    trials = trial_recordings(demo)
+    steady = calibrate_sessions(trials, params=SegmentationParams())["S-1"]
+    # One rest for the whole session (the simulator's): nothing is followed.
+    assert steady.rest_track == {} and steady.trial_rest == {}
+    settled = trial_recordings(settle_arms(demo, sd_m=0.05, random_state=0))
+    moved = calibrate_sessions(settled, params=SegmentationParams())["S-1"]
+    assert len(moved.rest_track) == len(moved.trial_rest) == len(trials)
+    for t, s in zip(trials, settled, strict=True):
+        # Each trial's rest moved with its arms; the rest around each frame too.
+        shift = np.nanmedian(s.robot_joints - t.robot_joints, axis=0)
+        np.testing.assert_allclose(
+            moved.trial_rest[t.trial_index] - steady.rest_posture, shift, atol=0.01
+        )
+        np.testing.assert_allclose(
+            moved.rest_track[t.trial_index].mean(axis=0) - steady.rest_posture, shift, atol=0.01
+        )
+    want = _flat(_settled_spans(trials, SegmentationParams()))
+    followed = _f1(_flat(_settled_spans(settled, SegmentationParams())), want)
+    # One rest for the session: a trial whose hands settled elsewhere looks like a held pose,
+    # or the threshold widens until held poses look like rest.
+    fixed = SegmentationParams(moving_rest=False)
+    assert calibrate_sessions(settled, params=fixed)["S-1"].posture_threshold > (
+        1.2 * steady.posture_threshold
+    )
+    one_rest = _f1(_flat(_settled_spans(settled, fixed)), want)
+    assert followed >= 0.98 and one_rest < followed, (followed, one_rest)
+
+
+def _flat(spans: list[list[tuple[float, float]]]) -> list[tuple[float, float]]:
+    return [s for trial in spans for s in trial]
+
+
+def _f1(found: list[tuple[float, float]], true: list[tuple[float, float]]) -> float:
+    return 2 * len(match_actions(found, true)) / (len(found) + len(true))
+
+
+def test_a_rest_that_moves_at_random_moments_is_followed_too() -> None:
+    demo = simulate_session(session_id="S-1", participant="P01", wizard="W1", random_state=4)
+    trials = trial_recordings(demo)
+    moved = trial_recordings(settle_arms(demo, sd_m=0.03, at="random", random_state=2))
+    assert calibrate_sessions(moved, params=SegmentationParams())["S-1"].rest_track
+    want = _flat(_settled_spans(trials, SegmentationParams()))
+    got = _flat(_settled_spans(moved, SegmentationParams()))
+    # Segmentation stays close (measured 0.944; with one rest 1.0 here, 0.94-1.0 either way
+    # over three sessions and two draws): a settling next to an action can still lengthen it,
+    # or a settling followed a moment late read as a held pose.
+    assert _f1(got, want) >= 0.92

@@ -18,7 +18,13 @@ import numpy as np
 
 from backend.learning.distance import ActionDistance, ActionSet
 from backend.learning.params import check_range
-from backend.learning.recordings import PRUNED, Action, BehaviorModel, TrialRecording
+from backend.learning.recordings import (
+    PRUNED,
+    Action,
+    BehaviorModel,
+    BodyFrame,
+    TrialRecording,
+)
 from backend.learning.segmentation import interpolate_lost
 from backend.learning.states import (
     N_CHANNELS,
@@ -57,17 +63,10 @@ def action_from_span(trial: TrialRecording, *, start_s: float, end_s: float) -> 
     )
 
 
-BodyFrame = tuple[np.ndarray, float]
-"""A session's (rest posture ``(12,)``, forearm length): the learner's joint units."""
-
-
 def model_body_frames(model: BehaviorModel) -> dict[str, BodyFrame]:
     """The body frames the learner expressed each training session's joints in (none: raw)."""
     frames = model.params.get("body_frame") or {}
-    return {
-        sid: (np.asarray(v["rest"], dtype=np.float64), float(v["forearm"]))
-        for sid, v in frames.items()
-    }
+    return {sid: BodyFrame.from_dict(v) for sid, v in frames.items()}
 
 
 def session_body_frames(
@@ -75,8 +74,9 @@ def session_body_frames(
 ) -> dict[str, BodyFrame]:
     """Body frames of new sessions (the robot's joints only), computed as the learner does.
 
-    Empty when the model compares raw joints. The rest posture comes from the segmentation's
-    session calibration, the forearm from the median hand-elbow distance of the session.
+    Empty when the model compares raw joints. The rest postures (the session's, each trial's
+    own) come from the segmentation's session calibration, the forearm from the median
+    hand-elbow distance of the session.
     """
     if not model_body_frames(model):
         return {}
@@ -92,12 +92,11 @@ def session_body_frames(
         if not tracked:
             continue
         j = np.concatenate(tracked)
-        rest = (
-            calib[sid].rest_posture
-            if sid in calib and calib[sid].rest_posture is not None
-            else None
-        )
-        out[sid] = (np.median(j, axis=0) if rest is None else np.asarray(rest), forearm_m(j))
+        c = calib.get(sid)
+        if c is None or c.rest_posture is None:
+            out[sid] = BodyFrame(np.median(j, axis=0), forearm_m(j))
+        else:
+            out[sid] = BodyFrame(np.asarray(c.rest_posture), forearm_m(j), dict(c.trial_rest))
     return out
 
 
@@ -168,16 +167,18 @@ class ExecutedActionMatcher:
         if new and self._normalize:
             self.frames.update(session_body_frames(self.model, new))
 
-    def joints_for_distance(self, joints: np.ndarray, session_id: str | None) -> np.ndarray:
-        """Joints in the units the model's D_a was fitted in."""
+    def joints_for_distance(
+        self, joints: np.ndarray, session_id: str | None, trial_index: int | None = None
+    ) -> np.ndarray:
+        """Joints of trial ``trial_index`` of a session in the units the model's D_a was fitted
+        in (``trial_index`` None: relative to the session's rest)."""
         if not self._normalize or len(joints) == 0:
             return joints
         if session_id not in self.frames:
             raise PolicyInputError(
                 f"no body frame for session {session_id!r}: call add_sessions() with its trials first"
             )
-        rest, fore = self.frames[session_id]
-        return (joints - rest) / fore
+        return self.frames[session_id].express(joints, trial_index)
 
     def _skill_set(self, skill: int) -> tuple[np.ndarray, ActionSet]:
         if skill not in self._sets:
@@ -220,6 +221,7 @@ class ExecutedActionMatcher:
         phrase_embedding: np.ndarray | None,
         *,
         session_id: str | None = None,
+        trial_index: int | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """(indices into ``model.actions``, distances) of every learned action of ``skill``
         from an executed action, by the matcher's distance, before :meth:`nearest`'s
@@ -233,7 +235,7 @@ class ExecutedActionMatcher:
         if np.isinf(j).any():
             raise PolicyInputError("executed action joints hold infinite values")
         j = fill_gaps(j) if len(j) else np.zeros((0, N_CHANNELS))
-        j = self.joints_for_distance(j, session_id)
+        j = self.joints_for_distance(j, session_id, trial_index)
         e = None if phrase_embedding is None else as_embedding(phrase_embedding, "executed action")
         dim = table.embeddings.shape[1]
         if e is not None and dim != e.shape[0]:
@@ -256,6 +258,7 @@ class ExecutedActionMatcher:
         phrase_embedding: np.ndarray | None,
         *,
         session_id: str | None = None,
+        trial_index: int | None = None,
         opens_trial: bool = False,
         prompted: bool = False,
         reward: str | None = None,
@@ -265,7 +268,8 @@ class ExecutedActionMatcher:
         D_a with the paper's matcher (``gesture_weight`` None), else the phrase-first distance.
 
         ``joints`` ``(n, 12)`` in metres as recorded (lost frames may be NaN); ``session_id``
-        names the session whose body frame applies (needed when the model uses one).
+        names the session whose body frame applies (needed when the model uses one),
+        ``trial_index`` the trial whose own rest posture applies (None: the session's).
         ``opens_trial``: the action opened its trial, so it is the skill's S^D (DTT: a trial
         opens with it, and the console delivers it when the skill is chosen): only learned
         actions that opened their trials are candidates. Without it, a wizard who words the
@@ -280,7 +284,9 @@ class ExecutedActionMatcher:
         it is within ``expected_margin`` times the nearest one's distance (a near-tie in the
         words is read as what the child's response called for).
         """
-        idx, d = self.member_distances(skill, joints, phrase_embedding, session_id=session_id)
+        idx, d = self.member_distances(
+            skill, joints, phrase_embedding, session_id=session_id, trial_index=trial_index
+        )
         pressed = self.prompted[idx]
         for wanted in (
             self.opens[idx] if opens_trial else None,
@@ -319,6 +325,7 @@ class ExecutedActionMatcher:
             action.joints,
             phrase_embedding,
             session_id=action.session_id,
+            trial_index=action.trial_index,
             opens_trial=opens_trial,
             prompted=prompted,
             reward=reward,
@@ -356,7 +363,7 @@ def _pack_actions(acts: Sequence[Action], matcher: ExecutedActionMatcher) -> Act
     vecs: dict[str | None, np.ndarray] = (
         dict(zip(texts, matcher.embedder.embed(texts), strict=True)) if texts else {}
     )
-    joints = [matcher.joints_for_distance(a.joints, a.session_id) for a in acts]
+    joints = [matcher.joints_for_distance(a.joints, a.session_id, a.trial_index) for a in acts]
     return matcher.distance.prepare(joints, [vecs.get(a.phrase) for a in acts])
 
 

@@ -17,7 +17,8 @@ Two presets (:data:`PRESETS`); any field of :class:`LearningParams` overrides it
     the same pipeline with what breaks in the paper's method repaired, each repair scale-free:
 
     * segmentation: held poses count as activity (smoothed posture farther from the
-      session's rest posture than a threshold fitted like the speed one), thresholds are
+      rest posture than a threshold fitted like the speed one; where a session's rest moves,
+      the rest around each frame, ``moving_rest``), thresholds are
       calibrated per session (log-Otsu of speed, floored at ``noise_factor`` times the
       tracker-noise speed estimated from the smoothing residual), recogniser fragments
       less than 0.25 s apart are one phrase where the joined text is at least as typical of
@@ -28,8 +29,9 @@ Two presets (:data:`PRESETS`); any field of :class:`LearningParams` overrides it
     * D_a: eq. 4 made unit-free (G = the share of the action's frames spent gesturing, so a
       held pose keeps its weight and millimetres give the same model as metres), the DTW
       term as its rank among all pairs (its tail no longer swamps the phrase term) and
-      normalised by ``n + m`` (Sakoe & Chiba), joints relative to the session's rest
-      posture in units of the demonstrator's forearm, a one-arm action compared as if made
+      normalised by ``n + m`` (Sakoe & Chiba), joints relative to the rest
+      posture (the trial's where it moves) in units of the demonstrator's forearm
+      (:class:`BodyFrame`), a one-arm action compared as if made
       with the right arm (``mirror_one_arm``: people wave with either hand; on 21
       simulated datasets skill accuracy 0.942 -> 0.953, behaviors 0.917 -> 0.929);
     * D_B: the behavior holding the trial's first action (the S^D: a DTT trial opens with
@@ -91,6 +93,7 @@ from backend.learning.recordings import (
     PRUNED,
     Action,
     BehaviorModel,
+    BodyFrame,
     TrialRecording,
     button_presses_s,
     prompted_actions,
@@ -99,6 +102,7 @@ from backend.learning.recordings import (
 from backend.learning.refinements import absorb_smallest_clusters, place_by_spoken_answer
 from backend.learning.segmentation import (
     SegmentationParams,
+    SessionCalibration,
     actions_from_trace,
     calibrate_sessions,
     gesture_share,
@@ -123,6 +127,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "min_action_s": 0.2,
         "use_posture": True,
         "posture_threshold": None,
+        "moving_rest": True,
         "phrase_merge_gap_s": 0.25,
         "phrase_join": "typical",
         "min_silent_action_s": 1.0,
@@ -175,6 +180,7 @@ PRESETS["paper"] = {
     **PRESETS["default"],
     "threshold_rule": "otsu",
     "use_posture": False,
+    "moving_rest": False,
     "phrase_merge_gap_s": 0.0,
     "phrase_join": "gap",
     "min_silent_action_s": 0.0,
@@ -252,8 +258,8 @@ class LearningParams:
 
     Segmentation: see :class:`~backend.learning.segmentation.SegmentationParams` (seconds,
     joint units per second). Distance: see :class:`~backend.learning.distance.ActionDistance`;
-    ``normalize_body`` expresses each session's joints relative to its rest posture in units
-    of its forearm length. Clustering: see
+    ``normalize_body`` expresses each session's joints relative to its rest posture (each
+    trial's own where it moves, ``moving_rest``) in units of its forearm length. Clustering: see
     :class:`~backend.learning.clustering.TwoStageClustering`.
     ``skill_views`` (needs ``normalize_body``) also finds the skills on two variants of D_a
     and keeps the partition of the three the others agree with most
@@ -278,6 +284,7 @@ class LearningParams:
     min_action_s: float | None = None
     use_posture: bool | None = None
     posture_threshold: float | None = None
+    moving_rest: bool | None = None
     phrase_merge_gap_s: float | None = None
     phrase_join: str | None = None
     min_silent_action_s: float | None = None
@@ -476,13 +483,14 @@ def skill_view_parts(
 
 
 def body_frame(
-    actions: Sequence[Action], trials: Sequence[TrialRecording], rest: dict[str, np.ndarray | None]
-) -> dict[str, tuple[np.ndarray, float]]:
-    """Per session: (rest posture, forearm length) to express joints in the demonstrator's units.
+    actions: Sequence[Action], calibration: dict[str, SessionCalibration]
+) -> dict[str, BodyFrame]:
+    """Per session: the :class:`BodyFrame` to express its actions' joints in.
 
     The forearm (hand-elbow distance, median over frames and both arms) is a rigid segment, so
-    its tracked length is a robust body scale; the rest posture comes from the segmentation's
-    session calibration (median still posture), else the session's median posture.
+    its tracked length is a robust body scale; the rest postures come from the segmentation's
+    session calibration (median still posture, and each trial's own), else the session's
+    median posture.
     """
     frames: dict[str, list[np.ndarray]] = {}
     for a in actions:
@@ -499,8 +507,13 @@ def body_frame(
                 ]
             )
         )
-        r = rest.get(sid)
-        out[sid] = (np.median(j, axis=0) if r is None else r, float(fore) if fore > 0 else 1.0)
+        c = calibration.get(sid)
+        rest = None if c is None else c.rest_posture
+        out[sid] = BodyFrame(
+            np.median(j, axis=0) if rest is None else rest,
+            float(fore) if fore > 0 else 1.0,
+            {} if c is None or rest is None else dict(c.trial_rest),
+        )
     return out
 
 
@@ -623,15 +636,13 @@ def learn_behavior_model(
 
     # D_a between all actions.
     t0 = time.perf_counter()
-    frames = {sid: c.rest_posture for sid, c in calib.items()}
-    scale = body_frame(actions, trials, frames) if params.normalize_body else {}
-    joints = []
-    for a in actions:
-        if params.normalize_body and len(a.joints) and a.session_id in scale:
-            rest, fore = scale[a.session_id]
-            joints.append((a.joints - rest) / fore)
-        else:
-            joints.append(a.joints)
+    scale = body_frame(actions, calib) if params.normalize_body else {}
+    joints = [
+        scale[a.session_id].express(a.joints, a.trial_index)
+        if len(a.joints) and a.session_id in scale
+        else a.joints
+        for a in actions
+    ]
     metric = params.action_distance()
     g_shares = shares if params.weighting == "unit_free" else None  # eq. 4's G, unit-free
     wizards = [t.wizard for t in trials]
@@ -835,9 +846,7 @@ def learn_behavior_model(
                 }
                 for sid, c in calib.items()
             },
-            "body_frame": {
-                sid: {"rest": r.tolist(), "forearm": f} for sid, (r, f) in scale.items()
-            },
+            "body_frame": {sid: frame.to_dict() for sid, frame in scale.items()},
             "same_behavior_threshold": _finite(clus.same_behavior_threshold_),
             # Which D_a the skills came from (skill_views): its own or a variant's.
             "skill_partition": ("D_a", *SKILL_VIEWS)[partition],

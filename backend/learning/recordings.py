@@ -108,6 +108,45 @@ class Action:
         return (self.session_id, self.trial_index)
 
 
+@dataclass(frozen=True)
+class BodyFrame:
+    """The units a session's robot joints are compared in (D_a): relative to the rest posture,
+    in forearm lengths (a rigid segment, so a robust body scale whatever the person's size).
+
+    ``rest`` ``(12,)`` in metres is the session's; ``trial_rest`` holds the rest postures of
+    trials measured on their own (people settle their hands differently from one trial to
+    the next), by trial index.
+    """
+
+    rest: np.ndarray
+    forearm: float
+    trial_rest: dict[int, np.ndarray] = field(default_factory=dict)
+
+    def express(self, joints: np.ndarray, trial_index: int | None = None) -> np.ndarray:
+        """``joints`` ``(n, 12)`` of trial ``trial_index`` (None: the session's rest) in these units."""
+        rest = self.rest if trial_index is None else self.trial_rest.get(trial_index, self.rest)
+        return (joints - rest) / self.forearm
+
+    def to_dict(self) -> dict:
+        return {
+            "rest": self.rest.tolist(),
+            "forearm": self.forearm,
+            "trial_rest": {str(k): r.tolist() for k, r in sorted(self.trial_rest.items())},
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict) -> BodyFrame:
+        """From :meth:`to_dict` (models stored before trials had their own rest have none)."""
+        return cls(
+            np.asarray(data["rest"], dtype=np.float64),
+            float(data["forearm"]),
+            {
+                int(k): np.asarray(r, dtype=np.float64)
+                for k, r in (data.get("trial_rest") or {}).items()
+            },
+        )
+
+
 REWARD_LEAD_S = 0.5
 """How long a robot action may already have been going when the wizard's button is pressed for it."""
 REWARD_WINDOW_S = 3.0

@@ -19,6 +19,11 @@ the residual of the smoothing (robust MAD, propagated through the derivative fil
 the threshold is the larger of ``noise_factor`` times that level and the Otsu cut of
 ``log g`` (rest and motion are two modes of the log speed whatever the unit or body size).
 The ``paper`` preset uses the Otsu cut of ``g`` itself.
+
+Held poses count as activity too: frames whose smoothed posture lies farther from rest than a
+posture threshold fitted like the speed one. Rest is the session's median still posture, or,
+where the wizard's arms settle elsewhere during the session (``moving_rest``), the rest
+around each frame, followed with one-sided windows (:func:`calibrate_sessions`).
 """
 
 from __future__ import annotations
@@ -38,6 +43,18 @@ from backend.demonstrations.bundle import Phrase
 from backend.learning.params import check_choice
 from backend.learning.recordings import Action, TrialRecording, button_presses_s, pressed_for
 
+TRIAL_REST_S = 2.0
+"""Still time (s) from which a trial's own rest posture is measured (``moving_rest``)."""
+MOVING_REST_RATIO = 1.0
+"""A session's rest moves when its trials' rests lie farther from the session's (median) than
+its still frames from their trial's rest (median): the jitter a steady rest has anyway. The
+simulator's sessions, one rest each, measure 0.13-0.48 (the 56 of ``clustering_sweep.py``:
+none moves); arms settled 3 cm (sd per axis) elsewhere at each trial 2.5-4.0, at random
+moments 0.6-4.6, 1.5 cm 0.55-2.6 (``backend.simulation.settle_arms``)."""
+REST_WINDOW_S = 5.0
+"""Half-width (s) of the window over which a moving rest is followed: longer than a held
+pose (an emotion display, 1-3 s), so the still frames in it are mostly rest."""
+
 
 @dataclass(frozen=True)
 class SegmentationParams:
@@ -51,9 +68,12 @@ class SegmentationParams:
     gap_s: float = 0.4
     min_gesture_s: float = 0.3
     min_action_s: float = 0.2
-    # Held poses: also count frames whose posture is far from the session's rest posture.
+    # Held poses: also count frames whose posture is far from the rest posture.
     use_posture: bool = True
     posture_threshold: float | None = None
+    # Follow the rest posture where it moves within a session (people settle their hands a
+    # few cm elsewhere from time to time): see calibrate_sessions.
+    moving_rest: bool = True
     # Recogniser fragments closer than this may be one continuous phrase (intra-utterance pause).
     phrase_merge_gap_s: float = 0.25
     # "gap": every such run is one phrase; "typical": only where the joined text is at least as
@@ -73,12 +93,23 @@ class SessionCalibration:
 
     ``activity_threshold`` in joint units per second; ``rest_posture`` ``(12,)`` in joint units;
     ``posture_threshold`` (distance from rest, joint units) or ``None`` when posture is unused.
+    Where the session's rest moves (``moving_rest``), ``rest_track`` holds per trial index the
+    rest around each frame ``(n, 12)`` and ``trial_rest`` each trial's own rest ``(12,)``;
+    both are empty where it stays put.
     """
 
     activity_threshold: float
     noise_level: float
     rest_posture: np.ndarray | None = None
     posture_threshold: float | None = None
+    trial_rest: dict[int, np.ndarray] = field(default_factory=dict)
+    rest_track: dict[int, np.ndarray] = field(default_factory=dict)
+
+    def rest_frames(self, trial_index: int, n_frames: int) -> np.ndarray | None:
+        """The rest posture of trial ``trial_index`` per frame ``(n_frames, 12)``, or the
+        session's ``(12,)`` where the rest stays put."""
+        track = self.rest_track.get(trial_index)
+        return track if track is not None and len(track) == n_frames else self.rest_posture
 
 
 @dataclass
@@ -411,9 +442,10 @@ def trace_trial(
     if has_joints and calibration is not None:
         thr, noise = calibration.activity_threshold, calibration.noise_level
         motion = activity > thr
-        if calibration.rest_posture is not None and calibration.posture_threshold is not None:
+        rest = calibration.rest_frames(trial.trial_index, n)
+        if rest is not None and calibration.posture_threshold is not None:
             smooth = _smooth(joints, **kw)
-            excursion = np.linalg.norm(smooth - calibration.rest_posture, axis=1)
+            excursion = np.linalg.norm(smooth - rest, axis=1)
             p_thr = calibration.posture_threshold
             motion |= excursion > p_thr
     gap = max(round(params.gap_s * rate), 0)
@@ -579,17 +611,15 @@ def calibrate_sessions(
 
     A single trial may hold too little rest (or too little motion) for a two-mode rule; a
     session holds plenty of both. Activity threshold: see :func:`adaptive_threshold`. Rest
-    posture: the median smoothed posture of the frames below it (the robot spends most of
-    its still time at rest). Posture threshold: the larger of ``noise_factor`` times the
-    median distance of those still frames from rest (sway and jitter) and the Otsu cut of
-    their log distance (rest versus held poses). Explicit thresholds in ``params`` win.
+    postures, the session's and each trial's own, and the posture threshold: see
+    :func:`_rest_postures`. Explicit thresholds in ``params`` win.
     """
     by_session: dict[str, list[TrialRecording]] = {}
     for t in trials:
         by_session.setdefault(t.session_id, []).append(t)
     out = {}
     for sid, ts in by_session.items():
-        acts, smooths, noises, weights = [], [], [], []
+        acts, smooths, noises, weights, indices, rates = [], [], [], [], [], []
         for t in ts:
             joints, ok = interpolate_lost(t.robot_joints)
             if not ok or len(joints) < 5:
@@ -603,27 +633,146 @@ def calibrate_sessions(
             smooths.append(_smooth(joints, **kw))
             noises.append(activity_noise_level(joints, **kw))
             weights.append(len(joints))
+            indices.append(t.trial_index)
+            rates.append(t.robot_rate_hz)
         if not acts:
             continue
         noise = float(np.average(noises, weights=weights))
-        activity = np.concatenate(acts)
-        thr = adaptive_threshold(activity, noise, params)
-        rest, p_thr = None, None
-        if params.use_posture:
-            smooth = np.concatenate(smooths)
-            still = activity <= thr
-            if still.sum() >= 5:
-                rest = np.median(smooth[still], axis=0)
-                if params.posture_threshold is not None:
-                    p_thr = float(params.posture_threshold)
-                else:
-                    e = np.linalg.norm(smooth[still] - rest, axis=1)
-                    floor = params.noise_factor * float(np.median(e))
-                    pos = e[e > 0]
-                    cut = float(np.exp(otsu_threshold(np.log(pos)))) if len(pos) >= 2 else 0.0
-                    p_thr = max(cut, floor)
-        out[sid] = SessionCalibration(thr, noise, rest, p_thr)
+        thr = adaptive_threshold(np.concatenate(acts), noise, params)
+        rest, p_thr, trial_rest, track = _rest_postures(
+            smooths, [a <= thr for a in acts], rates, indices, params=params
+        )
+        out[sid] = SessionCalibration(thr, noise, rest, p_thr, trial_rest, track)
     return out
+
+
+def _rest_postures(
+    smooths: Sequence[np.ndarray],
+    stills: Sequence[np.ndarray],
+    rates_hz: Sequence[float],
+    trial_indices: Sequence[int],
+    *,
+    params: SegmentationParams,
+) -> tuple[np.ndarray | None, float | None, dict[int, np.ndarray], dict[int, np.ndarray]]:
+    """A session's rest posture and posture threshold, and where its rest moves, each trial's
+    own rest and the rest around each of its frames (see :class:`SessionCalibration`).
+
+    ``smooths`` and ``stills`` per trial: the smoothed joints and which frames are still. The
+    session's rest is the median still posture. A trial's rest, where it holds still for
+    :data:`TRIAL_REST_S`, is the median of its still frames (the wait for the child's answer
+    lasts several seconds, a held pose one or two). The rest moves when those lie farther
+    from the session's than :data:`MOVING_REST_RATIO` allows; it is then followed frame by
+    frame (:func:`_rest_track`) and the posture threshold fitted on the still frames'
+    distances from it (:func:`_posture_threshold`), and each trial's rest is taken again
+    without the still frames of a held pose (farther from the followed rest than that).
+    """
+    if not params.use_posture or sum(int(m.sum()) for m in stills) < 5:
+        return None, None, {}, {}
+    rest = np.median(np.concatenate([s[m] for s, m in zip(smooths, stills, strict=True)]), axis=0)
+
+    def threshold(rests: Sequence[np.ndarray]) -> float:
+        if params.posture_threshold is not None:
+            return float(params.posture_threshold)
+        return _posture_threshold(smooths, stills, rests, params.noise_factor)
+
+    steady: tuple[np.ndarray, float, dict[int, np.ndarray], dict[int, np.ndarray]] = (
+        rest,
+        threshold([rest] * len(smooths)),
+        {},
+        {},
+    )
+    own = [
+        i for i, (m, r) in enumerate(zip(stills, rates_hz, strict=True))
+        if m.sum() >= max(TRIAL_REST_S * r, 5)
+    ]  # fmt: skip
+    if not params.moving_rest or not own:
+        return steady
+    rests = {i: np.median(smooths[i][stills[i]], axis=0) for i in own}
+    drift = np.median([np.linalg.norm(rests[i] - rest) for i in own])
+    spread = np.median(
+        np.concatenate([np.linalg.norm(smooths[i][stills[i]] - rests[i], axis=1) for i in own])
+    )
+    if drift <= MOVING_REST_RATIO * spread:
+        return steady
+    tracks = [
+        _rest_track(s, m, rate_hz=r, fallback=rest)
+        for s, m, r in zip(smooths, stills, rates_hz, strict=True)
+    ]
+    p_thr = threshold(tracks)
+    # Again without the still frames of held poses.
+    near = [
+        m & (np.linalg.norm(s - t, axis=1) <= p_thr)
+        for s, m, t in zip(smooths, stills, tracks, strict=True)
+    ]
+    tracks = [
+        _rest_track(s, m, rate_hz=r, fallback=rest)
+        for s, m, r in zip(smooths, near, rates_hz, strict=True)
+    ]
+    p_thr = threshold(tracks)
+    trial_rest = {
+        trial_indices[i]: np.median(smooths[i][near[i]], axis=0)
+        if near[i].sum() >= max(TRIAL_REST_S * rates_hz[i], 5)
+        else rests[i]
+        for i in own
+    }
+    return rest, p_thr, trial_rest, dict(zip(trial_indices, tracks, strict=True))
+
+
+def _rest_track(
+    smooth: np.ndarray, still: np.ndarray, *, rate_hz: float, fallback: np.ndarray
+) -> np.ndarray:
+    """The rest around each frame ``(n, 12)``, every 0.5 s (linear in between): the median
+    still posture over :data:`REST_WINDOW_S` before the frame or the one after it, whichever
+    is the tighter (the smaller median distance of its frames from it; a Kuwahara filter),
+    each from 1 s of still frames on; ``fallback`` where neither has that many. Where the arms
+    settle elsewhere the window on one side holds one rest and the other a mix, so the rest
+    followed steps there instead of blurring; a held pose mixes into both and is left out."""
+    n = len(smooth)
+    width = round(REST_WINDOW_S * rate_hz)
+    centres = np.arange(0, n, max(1, round(0.5 * rate_hz)))
+    frames = np.flatnonzero(still)
+    need = max(round(rate_hz), 5)
+    values = np.full((len(centres), smooth.shape[1]), np.nan)
+    for k, c in enumerate(centres):
+        best = np.inf
+        for lo, hi in (
+            np.searchsorted(frames, [c - width, c + 1]),
+            np.searchsorted(frames, [c, c + width + 1]),
+        ):
+            if hi - lo >= need:
+                x = smooth[frames[lo:hi]]
+                m = np.median(x, axis=0)
+                spread = float(np.median(np.linalg.norm(x - m, axis=1)))
+                if spread < best:
+                    best, values[k] = spread, m
+    ok = ~np.isnan(values[:, 0])
+    if not ok.any():
+        return np.tile(fallback, (n, 1))
+    x = np.arange(n)
+    return np.column_stack(
+        [np.interp(x, centres[ok], values[ok, c]) for c in range(smooth.shape[1])]
+    )
+
+
+def _posture_threshold(
+    smooths: Sequence[np.ndarray],
+    stills: Sequence[np.ndarray],
+    rests: Sequence[np.ndarray],
+    noise_factor: float,
+) -> float:
+    """The larger of ``noise_factor`` times the median distance of the still frames from rest
+    (sway and jitter) and the Otsu cut of their log distance (rest versus held poses).
+    ``rests`` per trial: its rest ``(12,)`` or the rest around each frame ``(n, 12)``."""
+    e = np.concatenate(
+        [
+            np.linalg.norm(s[m] - (r[m] if r.ndim == 2 else r), axis=1)
+            for s, m, r in zip(smooths, stills, rests, strict=True)
+        ]
+    )
+    floor = noise_factor * float(np.median(e))
+    pos = e[e > 0]
+    cut = float(np.exp(otsu_threshold(np.log(pos)))) if len(pos) >= 2 else 0.0
+    return max(cut, floor)
 
 
 def gesture_share(trace: SegmentationTrace, start_s: float, end_s: float) -> float:

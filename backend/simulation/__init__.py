@@ -46,6 +46,7 @@ from backend.simulation.session import (
     simulate_session,
     write_dataset,
 )
+from backend.simulation.settling import settle_arms
 
 __all__ = [
     "OUTCOMES",
@@ -56,6 +57,7 @@ __all__ = [
     "SimulationConfig",
     "TrueResponse",
     "response_kind",
+    "settle_arms",
     "simulate_dataset",
     "simulate_session",
     "write_dataset",
