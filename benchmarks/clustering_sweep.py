@@ -6,7 +6,9 @@ once with the default preset, stores D_a, its gesture and verbal parts, the tria
 action and the matched annotation of each action (``.cache/clustering-sweep/``), then re-fits
 only :class:`~backend.learning.clustering.TwoStageClustering` with the given overrides and
 prints the spec's skill and behavior accuracy per dataset (the same scores as
-``bench_learning.py``, which remains the benchmark of record).
+``bench_learning.py``, which remains the benchmark of record). A cached dataset is built
+again when the learning, simulation or bundle code has changed since (:func:`code_stamp`):
+to compare against the committed code, run it once there.
 
     python benchmarks/clustering_sweep.py                              # the defaults
     python benchmarks/clustering_sweep.py --set skill_cut=n_clusters n_skills=12
@@ -24,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import hashlib
 import inspect
 import json
 import os
@@ -209,6 +212,17 @@ def parse_overrides(items: Sequence[str]) -> dict:
     return out
 
 
+def code_stamp() -> str:
+    """A hash of the code a cached dataset comes from (learning, simulation, bundle reading):
+    a cache built by other code is rebuilt, so ideas are never scored against stale D_a."""
+    h = hashlib.sha256()
+    for package in ("learning", "simulation", "demonstrations"):
+        for path in sorted((ROOT / "backend" / package).glob("*.py")):
+            h.update(path.name.encode())
+            h.update(path.read_bytes())
+    return h.hexdigest()[:16]
+
+
 def build(name: str, cache: Path) -> Path:
     """Learn dataset ``name`` once with the default preset and store what clustering needs."""
     if name in FOLDS:
@@ -232,6 +246,7 @@ def build(name: str, cache: Path) -> Path:
     path = cache / f"{name}.npz"
     np.savez_compressed(
         path,
+        code_stamp=np.array(code_stamp()),
         distances=result.distances,
         gesture_part=result.distance_parts[0],
         verbal_part=result.distance_parts[1],
@@ -317,7 +332,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", dest="overrides")
     ap.add_argument("--oracle-skills", action="store_true", help="annotated skills for stage 3")
     ap.add_argument("--cache", type=Path, default=ROOT / ".cache" / "clustering-sweep")
-    ap.add_argument("--rebuild", action="store_true", help="recompute the cached D_a")
+    ap.add_argument(
+        "--rebuild",
+        action="store_true",
+        help="recompute the cached D_a (done anyway when the "
+        "learning, simulation or bundle code changed since it was cached)",
+    )
     args = ap.parse_args(argv)
     overrides = parse_overrides(args.overrides)
     names = [m for n in args.datasets.split(",") if n for m in GROUPS.get(n, [n])]
@@ -328,13 +348,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
     args.cache.mkdir(parents=True, exist_ok=True)
     rows = []
+    stamp = code_stamp()
     print(f"overrides {overrides or '{}'}{' (oracle skills)' if args.oracle_skills else ''}")
     for name in names:
         path = args.cache / f"{name}.npz"
-        if args.rebuild or not path.exists():
+        stale = False
+        if path.exists() and not args.rebuild:
+            with np.load(path) as npz:
+                stale = "code_stamp" not in npz.files or str(npz["code_stamp"]) != stamp
+        if args.rebuild or stale or not path.exists():
             t0 = time.perf_counter()
             build(name, args.cache)
-            print(f"  cached {name} in {time.perf_counter() - t0:.1f} s", file=sys.stderr)
+            why = " (built by other code)" if stale else ""
+            print(f"  cached {name}{why} in {time.perf_counter() - t0:.1f} s", file=sys.stderr)
         with np.load(path) as npz:
             data = {k: npz[k] for k in npz.files}
         t0 = time.perf_counter()
