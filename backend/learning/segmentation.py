@@ -34,6 +34,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import TypedDict
 
+import numba
 import numpy as np
 from scipy.ndimage import binary_closing, correlate1d, label
 from scipy.signal import savgol_coeffs
@@ -728,23 +729,14 @@ def _rest_track(
     settle elsewhere the window on one side holds one rest and the other a mix, so the rest
     followed steps there instead of blurring; a held pose mixes into both and is left out."""
     n = len(smooth)
-    width = round(REST_WINDOW_S * rate_hz)
     centres = np.arange(0, n, max(1, round(0.5 * rate_hz)))
-    frames = np.flatnonzero(still)
-    need = max(round(rate_hz), 5)
-    values = np.full((len(centres), smooth.shape[1]), np.nan)
-    for k, c in enumerate(centres):
-        best = np.inf
-        for lo, hi in (
-            np.searchsorted(frames, [c - width, c + 1]),
-            np.searchsorted(frames, [c, c + width + 1]),
-        ):
-            if hi - lo >= need:
-                x = smooth[frames[lo:hi]]
-                m = np.median(x, axis=0)
-                spread = float(np.median(np.linalg.norm(x - m, axis=1)))
-                if spread < best:
-                    best, values[k] = spread, m
+    values = _tighter_window_medians(
+        np.ascontiguousarray(smooth, dtype=np.float64),
+        np.flatnonzero(still),
+        centres,
+        round(REST_WINDOW_S * rate_hz),
+        max(round(rate_hz), 5),
+    )
     ok = ~np.isnan(values[:, 0])
     if not ok.any():
         return np.tile(fallback, (n, 1))
@@ -752,6 +744,41 @@ def _rest_track(
     return np.column_stack(
         [np.interp(x, centres[ok], values[ok, c]) for c in range(smooth.shape[1])]
     )
+
+
+@numba.njit(cache=True)
+def _tighter_window_medians(
+    smooth: np.ndarray, frames: np.ndarray, centres: np.ndarray, width: int, need: int
+) -> np.ndarray:
+    """:func:`_rest_track`'s medians: per centre, the per-channel median of the ``frames``
+    (still frame indices, sorted) within ``width`` before it or after it, whichever window
+    has the smaller median distance of its frames from that median (NaN where neither holds
+    ``need`` frames)."""
+    n_ch = smooth.shape[1]
+    out = np.full((len(centres), n_ch), np.nan)
+    for k in range(len(centres)):
+        c = centres[k]
+        best = np.inf
+        for side in range(2):
+            lo = np.searchsorted(frames, c - width if side == 0 else c)
+            hi = np.searchsorted(frames, c + 1 if side == 0 else c + width + 1)
+            if hi - lo < need:
+                continue
+            x = smooth[frames[lo:hi]]
+            med = np.empty(n_ch)
+            for ch in range(n_ch):
+                med[ch] = np.median(x[:, ch])
+            dist = np.empty(hi - lo)
+            for i in range(hi - lo):
+                acc = 0.0
+                for ch in range(n_ch):
+                    acc += (x[i, ch] - med[ch]) ** 2
+                dist[i] = np.sqrt(acc)
+            spread = np.median(dist)
+            if spread < best:
+                best = spread
+                out[k] = med
+    return out
 
 
 def _posture_threshold(
