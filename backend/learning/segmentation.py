@@ -700,13 +700,13 @@ def _rest_postures(
         for s, m, r in zip(smooths, stills, rates_hz, strict=True)
     ]
     p_thr = threshold(tracks)
-    # Again without the still frames of held poses.
+    # Again without the still frames of held poses, and settlings followed to the frame.
     near = [
         m & (np.linalg.norm(s - t, axis=1) <= p_thr)
         for s, m, t in zip(smooths, stills, tracks, strict=True)
     ]
     tracks = [
-        _rest_track(s, m, rate_hz=r, fallback=rest)
+        _rest_track(s, m, rate_hz=r, fallback=rest, step_m=0.5 * p_thr)
         for s, m, r in zip(smooths, near, rates_hz, strict=True)
     ]
     p_thr = threshold(tracks)
@@ -720,14 +720,21 @@ def _rest_postures(
 
 
 def _rest_track(
-    smooth: np.ndarray, still: np.ndarray, *, rate_hz: float, fallback: np.ndarray
+    smooth: np.ndarray,
+    still: np.ndarray,
+    *,
+    rate_hz: float,
+    fallback: np.ndarray,
+    step_m: float | None = None,
 ) -> np.ndarray:
     """The rest around each frame ``(n, 12)``, every 0.5 s (linear in between): the median
     still posture over :data:`REST_WINDOW_S` before the frame or the one after it, whichever
     is the tighter (the smaller median distance of its frames from it; a Kuwahara filter),
     each from 1 s of still frames on; ``fallback`` where neither has that many. Where the arms
     settle elsewhere the window on one side holds one rest and the other a mix, so the rest
-    followed steps there instead of blurring; a held pose mixes into both and is left out."""
+    followed steps there instead of blurring; a held pose mixes into both and is left out.
+    With ``step_m``, between two centres whose rests differ by more than that, each frame
+    takes the rest nearer its posture rather than a blend of the two."""
     n = len(smooth)
     centres = np.arange(0, n, max(1, round(0.5 * rate_hz)))
     values = _tighter_window_medians(
@@ -741,9 +748,21 @@ def _rest_track(
     if not ok.any():
         return np.tile(fallback, (n, 1))
     x = np.arange(n)
-    return np.column_stack(
+    track = np.column_stack(
         [np.interp(x, centres[ok], values[ok, c]) for c in range(smooth.shape[1])]
     )
+    if step_m is not None and ok.sum() > 1:
+        # Between two centres whose rests differ by more than step_m (a settling), each frame
+        # takes the one nearer its posture instead of a blend: the step is followed to the frame.
+        cs, vs = centres[ok], values[ok]
+        after = np.clip(np.searchsorted(cs, x), 1, len(cs) - 1)
+        a, b = vs[after - 1], vs[after]
+        step = np.linalg.norm(b - a, axis=1) > step_m
+        nearer_a = np.linalg.norm(smooth - a, axis=1) <= np.linalg.norm(smooth - b, axis=1)
+        pick = np.where(nearer_a[:, None], a, b)
+        inside = step & (x > cs[after - 1]) & (x < cs[after])
+        track[inside] = pick[inside]
+    return track
 
 
 @numba.njit(cache=True)
