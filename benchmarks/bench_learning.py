@@ -38,7 +38,7 @@ from backend.learning.hac import choose_cut, linkage_tree, shared_neighbor_dista
 from backend.learning.metrics import score_clustering
 from backend.learning.pipeline import LearningParams, learn_behavior_model
 from backend.learning.recordings import trial_recordings
-from backend.simulation import SimulationConfig, simulate_dataset
+from backend.simulation import SimulationConfig, settle_arms, simulate_dataset
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import clustering_sweep  # its FRESH datasets
@@ -152,8 +152,6 @@ def moving_rest(embedder: PhraseEmbedder) -> None:
     arm at each trial start, or at random moments): learned with the rest followed where it
     moves (``moving_rest``, the default) and with one rest per session."""
     print("== arms settled elsewhere (3 cm sd per axis): moving_rest on / off")
-    from backend.simulation import settle_arms
-
     rows: dict[str, list[tuple[float, float, float]]] = {}
     for name in REST_DATASETS:
         if name not in clustering_sweep.DATASETS:

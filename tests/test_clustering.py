@@ -1329,16 +1329,19 @@ def test_arms_settled_elsewhere_in_each_trial_change_nothing_learned(
     assert [(a.start_s, a.end_s) for a in moved.model.actions] == spans
     assert np.abs(moved.distances - base.distances).max() < 0.02  # measured 0.012
     np.testing.assert_array_equal(moved.model.behavior_of_action, base.model.behavior_of_action)
-    # The stored body frames hold each trial's rest, so an executed action is put in the
-    # units its learned twin was, in the model as loaded back.
+    # The stored body frames hold each trial's rest, so the matcher puts an action's joints
+    # in the units of its unsettled twin (within the rest's estimate, measured 0.020
+    # forearms), where the session's rest would leave them up to 0.54 forearms apart.
     assert all(f.trial_rest == {} for f in model_body_frames(base.model).values())
-    frames = model_body_frames(moved.model)
-    assert all(len(f.trial_rest) == 9 for f in frames.values())
-    matcher = ExecutedActionMatcher(moved.model, distance=moved.distance, embedder=embedder)
-    for a in moved.model.actions[:20]:
-        got = matcher.joints_for_distance(a.joints, a.session_id, a.trial_index)
-        rest = frames[a.session_id].trial_rest[a.trial_index]
-        np.testing.assert_allclose(got, (a.joints - rest) / frames[a.session_id].forearm)
+    assert all(len(f.trial_rest) == 9 for f in model_body_frames(moved.model).values())
+    near = ExecutedActionMatcher(moved.model, distance=moved.distance, embedder=embedder)
+    twin = ExecutedActionMatcher(base.model, distance=base.distance, embedder=embedder)
+    for a, b in zip(moved.model.actions, base.model.actions, strict=True):
+        np.testing.assert_allclose(
+            near.joints_for_distance(a.joints, a.session_id, a.trial_index),
+            twin.joints_for_distance(b.joints, b.session_id, b.trial_index),
+            atol=0.03,
+        )
     # With one rest per session the arms settled elsewhere cut other actions.
     fixed = learn_behavior_model(
         settled, embedder=embedder, params=LearningParams(moving_rest=False)

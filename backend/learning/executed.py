@@ -25,7 +25,7 @@ from backend.learning.recordings import (
     BodyFrame,
     TrialRecording,
 )
-from backend.learning.segmentation import interpolate_lost
+from backend.learning.segmentation import SessionCalibration, interpolate_lost
 from backend.learning.states import (
     N_CHANNELS,
     PolicyInputError,
@@ -69,15 +69,23 @@ def model_body_frames(model: BehaviorModel) -> dict[str, BodyFrame]:
     return {sid: BodyFrame.from_dict(v) for sid, v in frames.items()}
 
 
+def session_body_frame(joints: np.ndarray, calibration: SessionCalibration | None) -> BodyFrame:
+    """A session's body frame from its robot joints ``(n, 12)`` and its segmentation
+    calibration: the calibration's rest postures (the session's, each trial's own where it
+    moves), else the median posture, and the median forearm (:func:`forearm_m`)."""
+    if calibration is None or calibration.rest_posture is None:
+        return BodyFrame(np.median(joints, axis=0), forearm_m(joints))
+    return BodyFrame(
+        np.asarray(calibration.rest_posture), forearm_m(joints), dict(calibration.trial_rest)
+    )
+
+
 def session_body_frames(
     model: BehaviorModel, trials: Sequence[TrialRecording]
 ) -> dict[str, BodyFrame]:
-    """Body frames of new sessions (the robot's joints only), computed as the learner does.
-
-    Empty when the model compares raw joints. The rest postures (the session's, each trial's
-    own) come from the segmentation's session calibration, the forearm from the median
-    hand-elbow distance of the session.
-    """
+    """Body frames of new sessions (the robot's joints only), computed as the learner does
+    (:func:`session_body_frame` over all of a session's tracked frames). Empty when the
+    model compares raw joints."""
     if not model_body_frames(model):
         return {}
     from backend.learning.pipeline import LearningParams
@@ -89,14 +97,8 @@ def session_body_frames(
     for sid in {t.session_id for t in trials}:
         chunks = [interpolate_lost(t.robot_joints) for t in trials if t.session_id == sid]
         tracked = [j for j, ok in chunks if ok and len(j)]
-        if not tracked:
-            continue
-        j = np.concatenate(tracked)
-        c = calib.get(sid)
-        if c is None or c.rest_posture is None:
-            out[sid] = BodyFrame(np.median(j, axis=0), forearm_m(j))
-        else:
-            out[sid] = BodyFrame(np.asarray(c.rest_posture), forearm_m(j), dict(c.trial_rest))
+        if tracked:
+            out[sid] = session_body_frame(np.concatenate(tracked), calib.get(sid))
     return out
 
 

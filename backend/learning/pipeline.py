@@ -88,6 +88,7 @@ from backend.demonstrations.bundle import Phrase
 from backend.learning.clustering import TwoStageClustering
 from backend.learning.distance import ActionDistance, ActionSet, active_part
 from backend.learning.embedding import PhraseEmbedder
+from backend.learning.executed import session_body_frame
 from backend.learning.params import check_field_types, check_range
 from backend.learning.recordings import (
     PRUNED,
@@ -485,36 +486,20 @@ def skill_view_parts(
 def body_frame(
     actions: Sequence[Action], calibration: dict[str, SessionCalibration]
 ) -> dict[str, BodyFrame]:
-    """Per session: the :class:`BodyFrame` to express its actions' joints in.
+    """Per session: the :class:`BodyFrame` to express its actions' joints in
+    (:func:`~backend.learning.executed.session_body_frame` over the frames of its actions).
 
-    The forearm (hand-elbow distance, median over frames and both arms) is a rigid segment, so
-    its tracked length is a robust body scale; the rest postures come from the segmentation's
-    session calibration (median still posture, and each trial's own), else the session's
-    median posture.
+    The forearm is a rigid segment, so its tracked length is a robust body scale; the rest
+    postures come from the segmentation's session calibration.
     """
     frames: dict[str, list[np.ndarray]] = {}
     for a in actions:
         if len(a.joints):
             frames.setdefault(a.session_id, []).append(a.joints)
-    out = {}
-    for sid, chunks in frames.items():
-        j = np.concatenate(chunks)
-        fore = np.median(
-            np.concatenate(
-                [
-                    np.linalg.norm(j[:, 0:3] - j[:, 3:6], axis=1),
-                    np.linalg.norm(j[:, 6:9] - j[:, 9:12], axis=1),
-                ]
-            )
-        )
-        c = calibration.get(sid)
-        rest = None if c is None else c.rest_posture
-        out[sid] = BodyFrame(
-            np.median(j, axis=0) if rest is None else rest,
-            float(fore) if fore > 0 else 1.0,
-            {} if c is None or rest is None else dict(c.trial_rest),
-        )
-    return out
+    return {
+        sid: session_body_frame(np.concatenate(chunks), calibration.get(sid))
+        for sid, chunks in frames.items()
+    }
 
 
 def utterance_typicality(
