@@ -1,6 +1,6 @@
 """Learning benchmark: quality (default vs paper preset), real gestures, DTW speed, scaling.
 
-    python benchmarks/bench_learning.py [--quick] [--sections quality,rest,msr,dtw,speed,scaling]
+    python benchmarks/bench_learning.py [--quick] [--sections quality,rest,lost,msr,dtw,speed,scaling]
     python benchmarks/bench_learning.py --sections count   # learning with the count given
 
 Prints one block per section; every figure is measured in this run. Quality uses the spec's
@@ -15,6 +15,8 @@ gestures are real recordings (``RECORDED`` and ``RECORDED_FRESH``: MSR Action3D 
 recorded subject per simulated person, mostly several wizards), each group averaged apart.
 ``rest``: three of them with the wizard's arms settling elsewhere now and then
 (``backend.simulation.settle_arms``), learned with the rest followed and with one rest.
+``lost``: the same datasets with the wizard's tracking lost for a whole trial per session or
+for 3 s stretches (``backend.simulation.lose_tracking``).
 """
 
 from __future__ import annotations
@@ -38,7 +40,7 @@ from backend.learning.hac import choose_cut, linkage_tree, shared_neighbor_dista
 from backend.learning.metrics import score_clustering
 from backend.learning.pipeline import LearningParams, learn_behavior_model
 from backend.learning.recordings import trial_recordings
-from backend.simulation import SimulationConfig, settle_arms, simulate_dataset
+from backend.simulation import SimulationConfig, lose_tracking, settle_arms, simulate_dataset
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import clustering_sweep  # its FRESH datasets
@@ -174,6 +176,42 @@ def moving_rest(embedder: PhraseEmbedder) -> None:
                     (s["segmentation"]["f1"], s["skills"]["accuracy"], s["behaviors"]["accuracy"])
                 )
                 print(_row(f"{name}, {kind}", s, res.timing_s["total"]), flush=True)
+    for kind, r in rows.items():
+        m = np.mean(r, axis=0)
+        print(
+            f"mean over {len(r)} datasets, {kind}: segF1 {m[0]:.3f}  skills acc {m[1]:.3f}  "
+            f"behaviors acc {m[2]:.3f}"
+        )
+
+
+LOST_KINDS: dict[str, dict[str, float]] = {
+    "tracked": {},
+    "a whole trial lost per session": {"whole_trials": 1},
+    "6 x 3 s lost per session": {"bursts": 6, "burst_s": 3.0},
+}
+"""How the tracking-loss section loses the wizard (``backend.simulation.lose_tracking``)."""
+
+
+def tracking_lost(embedder: PhraseEmbedder) -> None:
+    """The wizard out of the tracker's view (``lose_tracking``): the robot stream lost for one
+    whole trial per session, or for six 3 s stretches. Where a trial is lost whole its
+    actions' gestures are unknown (D_a gives them the typical pair's gesture term); inside a
+    tracked trial lost frames are interpolated."""
+    print("== the wizard's tracking lost: whole trials, or 3 s stretches")
+    rows: dict[str, list[tuple[float, float, float]]] = {}
+    for name in REST_DATASETS:
+        if name not in clustering_sweep.DATASETS:
+            continue  # rec0 needs shared/data beside the checkout
+        seed, cfg = clustering_sweep.DATASETS[name]
+        demos = simulate_dataset(random_state=seed, config=cfg)
+        for kind, loss in LOST_KINDS.items():
+            gone = [lose_tracking(d, **loss, random_state=k) for k, d in enumerate(demos)]
+            res = learn_behavior_model(_trials(gone), embedder=embedder)
+            s = score_clustering(gone, res.model)
+            rows.setdefault(kind, []).append(
+                (s["segmentation"]["f1"], s["skills"]["accuracy"], s["behaviors"]["accuracy"])
+            )
+            print(_row(f"{name}, {kind}", s, res.timing_s["total"]), flush=True)
     for kind, r in rows.items():
         m = np.mean(r, axis=0)
         print(
@@ -364,7 +402,7 @@ def scaling(embedder: PhraseEmbedder, factors: list[int]) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="one seed, scaling up to 4x")
-    ap.add_argument("--sections", default="quality,rest,msr,dtw,speed,scaling")
+    ap.add_argument("--sections", default="quality,rest,lost,msr,dtw,speed,scaling")
     args = ap.parse_args()
     sections = set(args.sections.split(","))
     t0 = time.perf_counter()
@@ -384,6 +422,8 @@ def main() -> None:
         scaling(embedder, [1, 2, 4] if args.quick else [1, 2, 4, 10])
     if "rest" in sections:
         moving_rest(embedder)
+    if "lost" in sections:
+        tracking_lost(embedder)
     if "count" in sections:  # not in the default sections: about 5 minutes more
         count_given(embedder)
 

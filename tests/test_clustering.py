@@ -1347,3 +1347,22 @@ def test_arms_settled_elsewhere_in_each_trial_change_nothing_learned(
         settled, embedder=embedder, params=LearningParams(moving_rest=False)
     )
     assert [(a.start_s, a.end_s) for a in fixed.model.actions] != spans
+
+
+def test_trials_lost_to_the_tracker_keep_their_skills(small_dataset, embedder) -> None:
+    from backend.simulation import lose_tracking
+
+    # The wizard out of the tracker's view for a whole trial in each session: those actions'
+    # gestures are unknown, not absent, so they are not near every action with like words.
+    gone = [lose_tracking(d, whole_trials=1, random_state=k) for k, d in enumerate(small_dataset)]
+    base = learn_behavior_model(
+        [t for d in small_dataset for t in trial_recordings(d)], embedder=embedder
+    )
+    lost = learn_behavior_model([t for d in gone for t in trial_recordings(d)], embedder=embedder)
+    assert sum("lost for the whole trial" in w for w in lost.warnings) == len(gone)
+    b, s = score_clustering(small_dataset, base.model), score_clustering(gone, lost.model)
+    # Measured: tracked 0.985 / 0.954 (12 skills); lost 0.870 / 0.863 (11), where leaving the
+    # lost gesture terms out gave 0.466 / 0.450 (5 skills).
+    assert b["skills"]["accuracy"] >= 0.95
+    assert s["skills"]["accuracy"] >= 0.8 and s["behaviors"]["accuracy"] >= 0.8
+    assert s["skills"]["clusters"] >= 10

@@ -128,15 +128,49 @@ def test_one_to_many_matches_pairwise_and_handles_missing_modalities(embedder) -
     assert np.isfinite(full).all() and np.allclose(full, full.T) and np.all(np.diag(full) == 0)
     table = metric.prepare([a[0] for a in acts], [a[1] for a in acts])
     for k in range(len(acts)):
-        np.testing.assert_allclose(
-            metric.one_to_many(acts[k], table), full[k], rtol=1e-12, atol=1e-12
-        )
-    # Without joints only the verbal term remains: same phrase -> distance 0.
-    assert full[-1, 0] == pytest.approx(0.0, abs=1e-6)
+        row = metric.one_to_many(acts[k], table)
+        # Off the diagonal: two lost gestures are as unknown as one (only self is 0).
+        off = np.arange(len(acts)) != k
+        np.testing.assert_allclose(row[off], full[k][off], rtol=1e-12, atol=1e-12)
+    # Without joints the gesture is unknown: the median fitted pair's term, whatever the other
+    # action did, so the same phrase is not distance 0.
+    g, _, alpha, _ = metric.terms(acts)
+    np.testing.assert_allclose(g[-1, :-1], metric.gesture_scale_)
+    assert full[-1, 0] == pytest.approx(alpha[-1, 0] * metric.gesture_scale_)
+    assert full[-1, 0] > 0
     # Default: a phrase against no phrase counts as an unrelated phrase (sqrt 2 before scaling).
     _, v, _, _ = metric.terms(acts)
     assert v[3, 0] == pytest.approx(math.sqrt(2.0))
     assert metric.verbal_scale_ > 0 and metric.gesture_scale_ > 0
+
+
+def test_a_lost_gesture_is_neither_near_nor_far(embedder) -> None:
+    # Waves, claps and raised arms under the same words, and the same words with tracking lost:
+    # by motion the lost action is as near one gesture as another, at the typical (median)
+    # pair's gesture term: farther than any like pair, nearer than the farthest unlike one.
+    # (Leaving its gesture term out put it at 0 from every "do this".)
+    rng = np.random.default_rng(3)
+    t = np.linspace(0.0, 2.0 * np.pi, 40)[:, None]
+    wave, clap, raised = np.zeros((40, 12)), np.zeros((40, 12)), np.zeros((40, 12))
+    wave[:, 6:9] = np.hstack([0.2 * np.sin(3 * t), 0.1 + 0 * t, 0.5 + 0 * t])
+    clap[:, [0, 6]] = np.hstack([0.15 * np.cos(2 * t), -0.15 * np.cos(2 * t)])
+    raised[:, [2, 8]] = 0.6 * np.sin(t / 2)
+    do_this = embedder.embed(["do this"])[0]
+    acts = [
+        (g + rng.normal(scale=0.01, size=g.shape), do_this)
+        for g in (wave, clap, raised)
+        for _ in range(4)
+    ]
+    acts.append((np.zeros((0, 12)), do_this))
+    like = np.kron(np.eye(3), np.ones((4, 4))).astype(bool) & ~np.eye(12, dtype=bool)
+    for metric in (ActionDistance(), ActionDistance(weighting="paper", term_scale="median")):
+        d = metric.fit(acts).pairwise(acts)
+        g, _, _, _ = metric.terms(acts)
+        np.testing.assert_allclose(g[12, :12], g[12, 0])
+        assert d[:12, :12][like].max() < d[12, :12].min()
+        assert d[12, :12].max() < d[:12, :12][~like].max()
+    again = ActionDistance.from_dict(metric.to_dict())
+    np.testing.assert_allclose(again.pairwise(acts), d)
 
 
 def test_to_dict_round_trip(embedder) -> None:

@@ -496,3 +496,26 @@ def test_participant_renders_a_live_response_window() -> None:
     # Still at rest before the answer; both hands well above the shoulders during it.
     assert z[: max(1, onset - 1)].max() < -0.3 * child.style.arm_m
     assert z[onset:].max() > 0.4 * child.style.arm_m
+
+
+def test_tracking_is_lost_where_asked(dataset: list[Demonstration]) -> None:
+    from backend.simulation import lose_tracking
+
+    demo = dataset[0]
+    stream = demo.robot_joints
+    t = stream.t0 + np.arange(stream.n_frames) / stream.rate_hz
+    starts = sorted(e.t for e in demo.events if e.type == "trial_start")
+    trials = np.searchsorted(starts, t, side="right") - 1
+    gone = lose_tracking(demo, whole_trials=2, random_state=0).robot_joints
+    new = gone.lost & ~stream.lost
+    # Two whole trials, every frame of each, and nothing else; the lost frames are NaN.
+    hit = np.isin(trials, np.unique(trials[new]))
+    assert len(np.unique(trials[new])) == 2
+    assert gone.lost[hit].all() and not new[~hit].any()
+    assert np.isnan(gone.frames[gone.lost]).all()
+    burst = lose_tracking(demo, bursts=3, burst_s=2.0, random_state=1).robot_joints
+    extra = (burst.lost & ~stream.lost).sum() / stream.rate_hz
+    assert 2.0 <= extra <= 6.0 + 3 / stream.rate_hz  # three 2 s stretches, maybe overlapping
+    assert demo.robot_phrases == lose_tracking(demo, bursts=1, random_state=0).robot_phrases
+    with pytest.raises(ValueError, match="burst_s"):
+        lose_tracking(demo, bursts=1, burst_s=0.0, random_state=0)

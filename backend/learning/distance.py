@@ -39,7 +39,10 @@ arm (:func:`one_arm_as_right`), so which hand waved does not decide what was don
 An action without a phrase is compared verbally to one with a phrase at
 ``missing_phrase_distance`` (1 = the zero vector of the literal reading, sqrt(2) = an
 unrelated phrase); two actions without phrases have no verbal term (V = 0). An action without
-joints (tracking lost for the whole trial) has no gesture term.
+joints (tracking lost for the whole trial) has an unknown gesture, not an absent one: its
+gesture term with any action is the fitted pairs' median and its G the fitted actions' median,
+so it sits neither near nor far from anything by its motion. (Left out, the term made such
+actions near everything with like words: one lost trial per session merged 12 skills into 8.)
 """
 
 from __future__ import annotations
@@ -438,6 +441,8 @@ class ActionDistance:
         else:
             self.activity_scale_ = _positive_median(s.activity[s.has_joints])
         self.verbal_quantiles_ = _quantile_grid(ev)
+        shares = s.activity[s.has_joints] if s.activity_is_share else np.zeros(0)
+        self.typical_share_ = float(np.median(shares)) if len(shares) else 0.5
         self.n_fit_actions_ = n
         return self
 
@@ -497,6 +502,10 @@ class ActionDistance:
         else:
             pairs = np.argwhere(both_j)
             gest[pairs[:, 0], pairs[:, 1]] = self._gesture_terms(sa, sb, pairs)
+        # A lost gesture is unknown, not absent: the typical (median) pair's term.
+        gest = np.where(both_j, gest, self.gesture_scale_)
+        if symmetric:
+            np.fill_diagonal(gest, 0.0)
         if self.term_scale in ("quantile", "mixed"):
             # Gesture DTW is heavy-tailed: its rank among the fitted pairs (empirical CDF),
             # bounded and unit-free.
@@ -553,7 +562,6 @@ class ActionDistance:
         """
         sa, sb, _ = self._pair_sets(a, b)
         na, nb = len(sa), len(sb)
-        both_j = sa.has_joints[:, None] & sb.has_joints[None, :]
         v_ind = (sa.has_phrase[:, None] | sb.has_phrase[None, :]).astype(np.float64)
         if self.term_scale == "quantile":
             cg, cv = self.gesture_weight, self.verbal_weight
@@ -565,7 +573,7 @@ class ActionDistance:
                 self.verbal_weight / self.verbal_scale_,
             )
         if self.weighting in ("paper", "unit_free"):
-            act_a, act_b = sa.activity, sb.activity
+            act_a, act_b = self._activity(sa), self._activity(sb)
             if self.weighting == "unit_free":
                 # G without units: a gesture share, or the speed in units of its median.
                 act_a = act_a if sa.activity_is_share else act_a / self.activity_scale_
@@ -583,9 +591,17 @@ class ActionDistance:
         else:  # "constant" (__init__ takes no other word)
             alpha = np.ones((na, nb))
             beta = v_ind
-        alpha = np.where(both_j, alpha, 0.0) * cg
+        alpha = alpha * cg
         beta = beta * cv
         return alpha, beta
+
+    def _activity(self, s: ActionSet) -> np.ndarray:
+        """Each action's G; a lost gesture moves as the median fitted action does (in the units
+        of ``s``'s activity, share or speed)."""
+        if s.has_joints.all():
+            return s.activity
+        typical = self.typical_share_ if s.activity_is_share else self.activity_scale_
+        return np.where(s.has_joints, s.activity, typical)
 
     # ------------------------------------------------------------------ D_a
 
@@ -638,6 +654,7 @@ class ActionDistance:
             out["verbal_scale_"] = self.verbal_scale_
             out["n_fit_actions_"] = self.n_fit_actions_
             out["activity_scale_"] = self.activity_scale_
+            out["typical_share_"] = self.typical_share_
             out["gesture_quantiles_"] = self.gesture_quantiles_.tolist()
             out["verbal_quantiles_"] = self.verbal_quantiles_.tolist()
         return out
@@ -652,6 +669,7 @@ class ActionDistance:
             out.verbal_scale_ = float(data["verbal_scale_"])
             out.n_fit_actions_ = int(data["n_fit_actions_"])
             out.activity_scale_ = float(data.get("activity_scale_", 1.0))
+            out.typical_share_ = float(data.get("typical_share_", 0.5))
             out.gesture_quantiles_ = np.asarray(
                 data.get("gesture_quantiles_", _quantile_grid(np.zeros(0)))
             )

@@ -25,7 +25,7 @@ from backend.learning.recordings import (
     BodyFrame,
     TrialRecording,
 )
-from backend.learning.segmentation import SessionCalibration, interpolate_lost
+from backend.learning.segmentation import SessionCalibration, action_joints, interpolate_lost
 from backend.learning.states import (
     N_CHANNELS,
     PolicyInputError,
@@ -45,13 +45,7 @@ def action_from_span(trial: TrialRecording, *, start_s: float, end_s: float) -> 
     that overlaps the span most (None if none does).
     """
     joints, tracked = interpolate_lost(trial.robot_joints)
-    rate = trial.robot_rate_hz
-    if tracked and len(joints):
-        i0 = int(np.clip(np.ceil((start_s - trial.robot_t0_s) * rate - 1e-9), 0, len(joints) - 1))
-        i1 = int(np.clip(np.ceil((end_s - trial.robot_t0_s) * rate - 1e-9), i0 + 1, len(joints)))
-        seg = joints[i0:i1].copy()
-    else:
-        seg = np.zeros((0, N_CHANNELS))
+    seg = action_joints(trial, joints if tracked else joints[:0], start_s=start_s, end_s=end_s)
 
     def overlap(p: Any) -> float:
         return max(0.0, min(p.end, end_s) - max(p.start, start_s))
@@ -59,7 +53,13 @@ def action_from_span(trial: TrialRecording, *, start_s: float, end_s: float) -> 
     inside = [p for p in trial.robot_phrases if p.text.strip() and overlap(p) > 0]
     phrase = max(inside, key=overlap).text if inside else None
     return Action(
-        trial.session_id, trial.trial_index, float(start_s), float(end_s), phrase, seg, rate
+        trial.session_id,
+        trial.trial_index,
+        float(start_s),
+        float(end_s),
+        phrase,
+        seg,
+        trial.robot_rate_hz,
     )
 
 

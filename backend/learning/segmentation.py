@@ -577,13 +577,7 @@ def actions_from_trace(trial: TrialRecording, trace: SegmentationTrace) -> list[
     rate = trial.robot_rate_hz
     out = []
     for (start, end), phrase in zip(trace.spans_s, trace.phrases, strict=True):
-        if len(trace.joints):
-            n = len(trace.joints)
-            i0 = int(np.clip(np.ceil((start - trial.robot_t0_s) * rate - 1e-9), 0, n - 1))
-            i1 = int(np.clip(np.ceil((end - trial.robot_t0_s) * rate - 1e-9), i0 + 1, n))
-            seg = trace.joints[i0:i1].copy()
-        else:
-            seg = np.zeros((0, N_JOINT_CHANNELS))
+        seg = action_joints(trial, trace.joints, start_s=start, end_s=end)
         out.append(
             Action(
                 session_id=trial.session_id,
@@ -596,6 +590,26 @@ def actions_from_trace(trial: TrialRecording, trace: SegmentationTrace) -> list[
             )
         )
     return out
+
+
+def action_joints(
+    trial: TrialRecording, joints: np.ndarray, *, start_s: float, end_s: float
+) -> np.ndarray:
+    """The joint segment of the action over ``[start_s, end_s)`` of a trial.
+
+    ``joints`` are the trial's robot joints with lost frames interpolated
+    (:func:`interpolate_lost`); ``(0, 12)`` when none was tracked, and then so is the segment.
+    Frames lost inside a tracked trial stay interpolated: over a gap, the postures on both
+    sides still say more about the gesture than an unknown one would (measured: an action
+    mostly lost taken as unknown cost as much skill accuracy as it gained).
+    """
+    n = len(joints)
+    if n == 0:
+        return np.zeros((0, N_JOINT_CHANNELS))
+    rate = trial.robot_rate_hz
+    i0 = int(np.clip(np.ceil((start_s - trial.robot_t0_s) * rate - 1e-9), 0, n - 1))
+    i1 = int(np.clip(np.ceil((end_s - trial.robot_t0_s) * rate - 1e-9), i0 + 1, n))
+    return joints[i0:i1].copy()
 
 
 def _smooth(joints: np.ndarray, *, rate_hz: float, window_s: float, polyorder: int) -> np.ndarray:

@@ -47,6 +47,7 @@ from backend.simulation.session import (
     write_dataset,
 )
 from backend.simulation.settling import settle_arms
+from backend.simulation.tracking import lose_tracking
 
 __all__ = [
     "OUTCOMES",
@@ -56,6 +57,7 @@ __all__ = [
     "SimulatedWizard",
     "SimulationConfig",
     "TrueResponse",
+    "lose_tracking",
     "response_kind",
     "settle_arms",
     "simulate_dataset",
