@@ -370,3 +370,40 @@ def test_a_rest_that_moves_at_random_moments_is_followed_too() -> None:
     # over three sessions and two draws): a settling next to an action can still lengthen it,
     # or a settling followed a moment late read as a held pose.
     assert _f1(got, want) >= 0.92
+
+
+def _interpolated_up(demo, rate_hz: float):
+    """``demo``'s robot stream interpolated up to ``rate_hz`` (a rig whose frames are not each
+    a new measurement), lost frames kept lost."""
+    from backend.demonstrations.bundle import JointStream
+
+    s = demo.robot_joints
+    t_old = np.arange(s.n_frames) / s.rate_hz
+    t_new = np.arange(int(t_old[-1] * rate_hz) + 1) / rate_hz
+    frames = np.column_stack(
+        [np.interp(t_new, t_old[np.isfinite(c)], c[np.isfinite(c)]) for c in s.frames.T]
+    )
+    near = np.minimum(np.rint(t_new * s.rate_hz).astype(int), s.n_frames - 1)
+    frames[~np.isfinite(s.frames[near])] = np.nan
+    up = JointStream(t0=s.t0, rate_hz=rate_hz, frames=frames, lost=s.lost[near].copy())
+    return dataclasses.replace(demo, robot_joints=up)
+
+
+def test_a_fast_robot_stream_is_learned_at_20_hz() -> None:
+    from backend.learning.recordings import ANALYSIS_RATE_HZ, analysis_stream
+
+    demo = simulate_session(session_id="S-1", participant="P01", wizard="W1", random_state=5)
+    assert analysis_stream(demo.robot_joints) is demo.robot_joints  # 20 Hz stays as it is
+    up = _interpolated_up(demo, 120.0)
+    back = analysis_stream(up.robot_joints)
+    assert back.rate_hz == ANALYSIS_RATE_HZ and back.n_frames == demo.robot_joints.n_frames
+    np.testing.assert_array_equal(back.lost, demo.robot_joints.lost)
+    np.testing.assert_allclose(back.frames, demo.robot_joints.frames, atol=1e-9)
+    # Interpolated frames are not each a new measurement: the tracker's noise is no longer
+    # white, and at its own rate the noise model read it 4x too low and the whole trial as
+    # motion (segmentation F1 0.81 on seed 0's 16 sessions). At 20 Hz, the same actions.
+    trials = trial_recordings(demo)
+    assert {t.robot_rate_hz for t in trial_recordings(up)} == {ANALYSIS_RATE_HZ}
+    want = _flat(_settled_spans(trials, SegmentationParams()))
+    got = _flat(_settled_spans(trial_recordings(up), SegmentationParams()))
+    np.testing.assert_allclose(got, want, atol=1e-9)

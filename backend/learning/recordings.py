@@ -55,11 +55,44 @@ def _slice(stream: JointStream, start_s: float, end_s: float) -> tuple[np.ndarra
     return stream.frames[i0:i1], stream.t0 + i0 / stream.rate_hz
 
 
+ANALYSIS_RATE_HZ = 20.0
+"""The robot joints' rate for learning, the paper's 20 Hz: a faster stream is resampled to it
+(:func:`analysis_stream`). The segmentation's noise model takes tracker noise to be white
+from frame to frame; a faster rig's noise is not (a tracker's own smoothing, or frames
+interpolated up from a slower sensor), and with the noise read too low the whole trial
+read as motion (seed 0 resampled to 120 Hz: segmentation F1 0.983 -> 0.808). DTW also costs
+the square of the rate. Slower streams keep their rate."""
+
+
+def analysis_stream(stream: JointStream) -> JointStream:
+    """``stream`` at :data:`ANALYSIS_RATE_HZ` if it is faster (linear interpolation per channel,
+    from the same ``t0``); a sample whose nearest original frame lost a channel loses it too,
+    so gaps stay gaps for the segmentation to interpolate."""
+    n = stream.n_frames
+    if stream.rate_hz <= ANALYSIS_RATE_HZ * (1.0 + 1e-9) or n < 2:
+        return stream
+    t_old = np.arange(n) / stream.rate_hz
+    t_new = np.arange(int(np.floor(t_old[-1] * ANALYSIS_RATE_HZ + 1e-9)) + 1) / ANALYSIS_RATE_HZ
+    nearest = np.minimum(np.rint(t_new * stream.rate_hz).astype(np.int64), n - 1)
+    frames = np.full((len(t_new), stream.frames.shape[1]), np.nan)
+    for c in range(stream.frames.shape[1]):
+        ok = np.isfinite(stream.frames[:, c])
+        if ok.any():
+            frames[:, c] = np.interp(t_new, t_old[ok], stream.frames[ok, c])
+    frames[~np.isfinite(stream.frames[nearest])] = np.nan
+    return JointStream(
+        t0=stream.t0, rate_hz=ANALYSIS_RATE_HZ, frames=frames, lost=stream.lost[nearest].copy()
+    )
+
+
 def trial_recordings(demo: Demonstration) -> list[TrialRecording]:
-    """Split a demonstration into its trials (on ``trial_start`` events), annotations left out."""
+    """Split a demonstration into its trials (on ``trial_start`` events), annotations left out.
+
+    The robot joints are at most :data:`ANALYSIS_RATE_HZ` (:func:`analysis_stream`)."""
     out = []
+    robot = analysis_stream(demo.robot_joints)
     for span in demo.trials():
-        rj, rt0 = _slice(demo.robot_joints, span.start_s, span.end_s)
+        rj, rt0 = _slice(robot, span.start_s, span.end_s)
         cj, ct0 = _slice(demo.child_joints, span.start_s, span.end_s)
         last = span.index == len(demo.trials()) - 1
 
@@ -75,7 +108,7 @@ def trial_recordings(demo: Demonstration) -> list[TrialRecording]:
                 end_s=span.end_s,
                 robot_joints=rj,
                 robot_t0_s=rt0,
-                robot_rate_hz=demo.robot_joints.rate_hz,
+                robot_rate_hz=robot.rate_hz,
                 child_joints=cj,
                 child_t0_s=ct0,
                 child_rate_hz=demo.child_joints.rate_hz,
