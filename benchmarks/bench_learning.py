@@ -1,6 +1,6 @@
 """Learning benchmark: quality (default vs paper preset), real gestures, DTW speed, scaling.
 
-    python benchmarks/bench_learning.py [--quick] [--sections quality,rest,lost,msr,dtw,speed,scaling]
+    python benchmarks/bench_learning.py [--quick] [--sections quality,rest,lost,rates,msr,dtw,speed,scaling]
     python benchmarks/bench_learning.py --sections count   # learning with the count given
 
 Prints one block per section; every figure is measured in this run. Quality uses the spec's
@@ -16,7 +16,8 @@ recorded subject per simulated person, mostly several wizards), each group avera
 ``rest``: three of them with the wizard's arms settling elsewhere now and then
 (``backend.simulation.settle_arms``), learned with the rest followed and with one rest.
 ``lost``: the same datasets with the wizard's tracking lost for a whole trial per session or
-for 3 s stretches (``backend.simulation.lose_tracking``).
+for 3 s stretches (``backend.simulation.lose_tracking``). ``rates``: seed 0's robot stream at
+60 and 120 Hz, simulated at that rate and interpolated up (``interpolate_up``).
 """
 
 from __future__ import annotations
@@ -40,7 +41,13 @@ from backend.learning.hac import choose_cut, linkage_tree, shared_neighbor_dista
 from backend.learning.metrics import score_clustering
 from backend.learning.pipeline import LearningParams, learn_behavior_model
 from backend.learning.recordings import trial_recordings
-from backend.simulation import SimulationConfig, lose_tracking, settle_arms, simulate_dataset
+from backend.simulation import (
+    SimulationConfig,
+    interpolate_up,
+    lose_tracking,
+    settle_arms,
+    simulate_dataset,
+)
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import clustering_sweep  # its FRESH datasets
@@ -217,6 +224,34 @@ def tracking_lost(embedder: PhraseEmbedder) -> None:
         print(
             f"mean over {len(r)} datasets, {kind}: segF1 {m[0]:.3f}  skills acc {m[1]:.3f}  "
             f"behaviors acc {m[2]:.3f}"
+        )
+
+
+RATES_HZ = (60.0, 120.0)
+"""Robot stream rates the rates section learns at (seed 0, as simulated and interpolated up)."""
+
+
+def robot_rates(embedder: PhraseEmbedder) -> None:
+    """Seed 0 with the wizard's tracker at 60 and 120 Hz: simulated at that rate (white noise
+    per frame) and interpolated up from 20 Hz (frames not each measured, as a rig that
+    resamples a slower sensor's). Learning reads the robot joints at 20 Hz either way
+    (``recordings.ANALYSIS_RATE_HZ``)."""
+    print("== robot joints faster than 20 Hz: simulated at the rate / interpolated up")
+    base = simulate_dataset(random_state=0)
+    cases = [("20 Hz", base)]
+    for rate in RATES_HZ:
+        cases.append(
+            (
+                f"{rate:g} Hz simulated",
+                simulate_dataset(random_state=0, config=SimulationConfig(rate_hz=rate)),
+            )
+        )
+        cases.append((f"{rate:g} Hz interpolated", [interpolate_up(d, rate_hz=rate) for d in base]))
+    for name, demos in cases:
+        res = learn_behavior_model(_trials(demos), embedder=embedder)
+        print(
+            _row(f"seed 0, {name}", score_clustering(demos, res.model), res.timing_s["total"]),
+            flush=True,
         )
 
 
@@ -402,7 +437,7 @@ def scaling(embedder: PhraseEmbedder, factors: list[int]) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="one seed, scaling up to 4x")
-    ap.add_argument("--sections", default="quality,rest,lost,msr,dtw,speed,scaling")
+    ap.add_argument("--sections", default="quality,rest,lost,rates,msr,dtw,speed,scaling")
     args = ap.parse_args()
     sections = set(args.sections.split(","))
     t0 = time.perf_counter()
@@ -424,6 +459,8 @@ def main() -> None:
         moving_rest(embedder)
     if "lost" in sections:
         tracking_lost(embedder)
+    if "rates" in sections:
+        robot_rates(embedder)
     if "count" in sections:  # not in the default sections: about 5 minutes more
         count_given(embedder)
 

@@ -19,7 +19,7 @@ from backend.learning.segmentation import (
     segment_trial,
     trace_trial,
 )
-from backend.simulation import settle_arms, simulate_session
+from backend.simulation import interpolate_up, settle_arms, simulate_session
 from tests.learning_fixtures import REST, bump, make_trial
 
 PAPER = SegmentationParams(
@@ -372,29 +372,12 @@ def test_a_rest_that_moves_at_random_moments_is_followed_too() -> None:
     assert _f1(got, want) >= 0.92
 
 
-def _interpolated_up(demo, rate_hz: float):
-    """``demo``'s robot stream interpolated up to ``rate_hz`` (a rig whose frames are not each
-    a new measurement), lost frames kept lost."""
-    from backend.demonstrations.bundle import JointStream
-
-    s = demo.robot_joints
-    t_old = np.arange(s.n_frames) / s.rate_hz
-    t_new = np.arange(int(t_old[-1] * rate_hz) + 1) / rate_hz
-    frames = np.column_stack(
-        [np.interp(t_new, t_old[np.isfinite(c)], c[np.isfinite(c)]) for c in s.frames.T]
-    )
-    near = np.minimum(np.rint(t_new * s.rate_hz).astype(int), s.n_frames - 1)
-    frames[~np.isfinite(s.frames[near])] = np.nan
-    up = JointStream(t0=s.t0, rate_hz=rate_hz, frames=frames, lost=s.lost[near].copy())
-    return dataclasses.replace(demo, robot_joints=up)
-
-
 def test_a_fast_robot_stream_is_learned_at_20_hz() -> None:
     from backend.learning.recordings import ANALYSIS_RATE_HZ, analysis_stream
 
     demo = simulate_session(session_id="S-1", participant="P01", wizard="W1", random_state=5)
     assert analysis_stream(demo.robot_joints) is demo.robot_joints  # 20 Hz stays as it is
-    up = _interpolated_up(demo, 120.0)
+    up = interpolate_up(demo, rate_hz=120.0)
     back = analysis_stream(up.robot_joints)
     assert back.rate_hz == ANALYSIS_RATE_HZ and back.n_frames == demo.robot_joints.n_frames
     np.testing.assert_array_equal(back.lost, demo.robot_joints.lost)
@@ -407,3 +390,20 @@ def test_a_fast_robot_stream_is_learned_at_20_hz() -> None:
     want = _flat(_settled_spans(trials, SegmentationParams()))
     got = _flat(_settled_spans(trial_recordings(up), SegmentationParams()))
     np.testing.assert_allclose(got, want, atol=1e-9)
+
+
+def test_the_speed_threshold_is_read_from_measured_frames_only() -> None:
+    from backend.simulation import lose_tracking
+
+    params = SegmentationParams()
+    demo = simulate_session(session_id="S-1", participant="P01", wizard="W1", random_state=8)
+    gone = lose_tracking(demo, bursts=9, burst_s=2.0, random_state=0)
+    whole = calibrate_sessions(trial_recordings(demo), params=params)["S-1"]
+    gaps = calibrate_sessions(trial_recordings(gone), params=params)["S-1"]
+    # Across a gap the interpolated joints have no residual and move at a constant speed or
+    # not at all: counted, they read the noise 23 % low and put the log-speed Otsu cut at 0,
+    # so the threshold was the noise floor alone. Measured: cut 0.341, floor 0.263, both
+    # the same with 18 s lost.
+    assert whole.activity_threshold > 1.2 * params.noise_factor * whole.noise_level
+    assert gaps.noise_level == pytest.approx(whole.noise_level, rel=0.02)
+    assert gaps.activity_threshold == pytest.approx(whole.activity_threshold, rel=0.02)

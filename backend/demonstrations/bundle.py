@@ -99,6 +99,26 @@ class JointStream:
         """Frames with ``start_s <= t < end_s``."""
         return self.frames[self.index_at(start_s) : self.index_at(end_s)]
 
+    def resampled(self, rate_hz: float) -> JointStream:
+        """The stream at ``rate_hz`` from the same ``t0``, to its last frame: linear interpolation
+        per channel over the tracked samples; a sample whose nearest frame lost a number loses
+        it too, so gaps stay gaps."""
+        if rate_hz <= 0:
+            raise ValueError(f"rate_hz must be positive, got {rate_hz}")
+        n = self.n_frames
+        if n == 0:
+            return JointStream(self.t0, rate_hz, self.frames.copy(), self.lost.copy())
+        t_old = np.arange(n) / self.rate_hz
+        t_new = np.arange(int(np.floor(t_old[-1] * rate_hz + 1e-9)) + 1) / rate_hz
+        frames = np.full((len(t_new), self.frames.shape[1]), np.nan)
+        for c, channel in enumerate(self.frames.T):
+            ok = np.isfinite(channel)
+            if ok.any():
+                frames[:, c] = np.interp(t_new, t_old[ok], channel[ok])
+        nearest = np.minimum(np.rint(t_new * self.rate_hz).astype(np.int64), n - 1)
+        frames[~np.isfinite(self.frames[nearest])] = np.nan
+        return JointStream(self.t0, rate_hz, frames, self.lost[nearest].copy())
+
     @classmethod
     def empty(cls, rate_hz: float = 20.0) -> JointStream:
         return cls(0.0, rate_hz, np.zeros((0, N_CHANNELS)), np.zeros(0, dtype=bool))

@@ -65,24 +65,11 @@ the square of the rate. Slower streams keep their rate."""
 
 
 def analysis_stream(stream: JointStream) -> JointStream:
-    """``stream`` at :data:`ANALYSIS_RATE_HZ` if it is faster (linear interpolation per channel,
-    from the same ``t0``); a sample whose nearest original frame lost a channel loses it too,
-    so gaps stay gaps for the segmentation to interpolate."""
-    n = stream.n_frames
-    if stream.rate_hz <= ANALYSIS_RATE_HZ * (1.0 + 1e-9) or n < 2:
+    """``stream`` at :data:`ANALYSIS_RATE_HZ` if it is faster (:meth:`JointStream.resampled`:
+    linear interpolation, gaps kept for the segmentation to interpolate), else as it is."""
+    if stream.rate_hz <= ANALYSIS_RATE_HZ * (1.0 + 1e-9) or stream.n_frames < 2:
         return stream
-    t_old = np.arange(n) / stream.rate_hz
-    t_new = np.arange(int(np.floor(t_old[-1] * ANALYSIS_RATE_HZ + 1e-9)) + 1) / ANALYSIS_RATE_HZ
-    nearest = np.minimum(np.rint(t_new * stream.rate_hz).astype(np.int64), n - 1)
-    frames = np.full((len(t_new), stream.frames.shape[1]), np.nan)
-    for c in range(stream.frames.shape[1]):
-        ok = np.isfinite(stream.frames[:, c])
-        if ok.any():
-            frames[:, c] = np.interp(t_new, t_old[ok], stream.frames[ok, c])
-    frames[~np.isfinite(stream.frames[nearest])] = np.nan
-    return JointStream(
-        t0=stream.t0, rate_hz=ANALYSIS_RATE_HZ, frames=frames, lost=stream.lost[nearest].copy()
-    )
+    return stream.resampled(ANALYSIS_RATE_HZ)
 
 
 def trial_recordings(demo: Demonstration) -> list[TrialRecording]:

@@ -17,7 +17,8 @@ Threshold (``activity_threshold``): an explicit value in joint units per second,
 adapt to the data. The adaptive rule is scale-free: the noise level of ``g`` is estimated from
 the residual of the smoothing (robust MAD, propagated through the derivative filter), and
 the threshold is the larger of ``noise_factor`` times that level and the Otsu cut of
-``log g`` (rest and motion are two modes of the log speed whatever the unit or body size).
+``log g`` (rest and motion are two modes of the log speed whatever the unit or body size),
+both over the frames the tracker measured (not across its gaps, :func:`_measured_frames`).
 The ``paper`` preset uses the Otsu cut of ``g`` itself.
 
 Held poses count as activity too: frames whose smoothed posture lies farther from rest than a
@@ -36,7 +37,7 @@ from typing import TypedDict
 
 import numba
 import numpy as np
-from scipy.ndimage import binary_closing, correlate1d, label
+from scipy.ndimage import binary_closing, binary_dilation, correlate1d, label
 from scipy.signal import savgol_coeffs
 
 from backend.demonstrations.bundle import N_CHANNELS as N_JOINT_CHANNELS
@@ -242,9 +243,17 @@ def gestural_activity(
 
 
 def activity_noise_level(
-    joints: np.ndarray, *, rate_hz: float, window_s: float = 0.35, polyorder: int = 2
+    joints: np.ndarray,
+    *,
+    rate_hz: float,
+    window_s: float = 0.35,
+    polyorder: int = 2,
+    measured: np.ndarray | None = None,
 ) -> float:
     """Typical g of pure tracker noise: residual MAD propagated through the derivative filter.
+
+    ``measured``: the frames to take the residual on (default all); interpolated ones have
+    none, and would read the noise low.
 
     With white noise of std sigma per channel, the smoothing residual has std
     ``sigma * ||delta - s||`` and the derivative ``sigma * ||h||`` (s, h: the smoothing and
@@ -260,6 +269,8 @@ def activity_noise_level(
     resid_filter = -smooth.copy()
     resid_filter[w // 2] += 1.0
     resid = joints - savgol(joints, window=w, polyorder=polyorder)
+    if measured is not None and measured.sum() >= 5:
+        resid = resid[measured]
     mad = np.median(np.abs(resid - np.median(resid, axis=0)), axis=0) * 1.4826
     return float(np.linalg.norm(deriv) / np.linalg.norm(resid_filter) * np.sqrt(np.sum(mad**2)))
 
@@ -612,6 +623,17 @@ def action_joints(
     return joints[i0:i1].copy()
 
 
+def _measured_frames(
+    frames: np.ndarray, *, rate_hz: float, window_s: float, polyorder: int
+) -> np.ndarray:
+    """Frames whose smoothing window holds no lost sample: where ``g`` is a measured speed."""
+    lost = ~np.isfinite(frames).all(axis=1)
+    if not lost.any():
+        return ~lost
+    w = _window_frames(window_s, rate_hz, polyorder, len(frames))
+    return ~binary_dilation(lost, structure=np.ones(max(w, 1), dtype=bool))
+
+
 def _smooth(joints: np.ndarray, *, rate_hz: float, window_s: float, polyorder: int) -> np.ndarray:
     w = _window_frames(window_s, rate_hz, polyorder, len(joints))
     if w <= polyorder:
@@ -635,6 +657,7 @@ def calibrate_sessions(
     out = {}
     for sid, ts in by_session.items():
         acts, smooths, noises, weights, indices, rates = [], [], [], [], [], []
+        measured: list[np.ndarray] = []
         for t in ts:
             joints, ok = interpolate_lost(t.robot_joints)
             if not ok or len(joints) < 5:
@@ -645,15 +668,20 @@ def calibrate_sessions(
                 "polyorder": params.smooth_polyorder,
             }
             acts.append(gestural_activity(joints, **kw))
+            measured.append(_measured_frames(t.robot_joints, **kw))
             smooths.append(_smooth(joints, **kw))
-            noises.append(activity_noise_level(joints, **kw))
+            noises.append(activity_noise_level(joints, **kw, measured=measured[-1]))
             weights.append(len(joints))
             indices.append(t.trial_index)
             rates.append(t.robot_rate_hz)
         if not acts:
             continue
         noise = float(np.average(noises, weights=weights))
-        thr = adaptive_threshold(np.concatenate(acts), noise, params)
+        # The threshold from measured speeds only: across a gap the interpolated joints move
+        # at a constant speed or not at all (g = 0 at a held edge), which drowned the log-speed
+        # Otsu cut (0 wherever a trial began or ended lost) and left the noise floor alone.
+        g = np.concatenate([a[m] for a, m in zip(acts, measured, strict=True)])
+        thr = adaptive_threshold(g if len(g) else np.concatenate(acts), noise, params)
         rest, p_thr, trial_rest, track = _rest_postures(
             smooths, [a <= thr for a in acts], rates, indices, params=params
         )

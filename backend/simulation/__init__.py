@@ -47,7 +47,7 @@ from backend.simulation.session import (
     write_dataset,
 )
 from backend.simulation.settling import settle_arms
-from backend.simulation.tracking import lose_tracking
+from backend.simulation.tracking import interpolate_up, lose_tracking
 
 __all__ = [
     "OUTCOMES",
@@ -57,6 +57,7 @@ __all__ = [
     "SimulatedWizard",
     "SimulationConfig",
     "TrueResponse",
+    "interpolate_up",
     "lose_tracking",
     "response_kind",
     "settle_arms",

@@ -1,10 +1,13 @@
-"""The wizard out of the tracker's view: robot frames lost for whole trials or long stretches.
+"""Rigs other than the simulator's: the wizard out of the tracker's view, faster frames.
 
 The simulator's own dropouts (``SimulationConfig.dropout_rate``) are bursts of a fraction of
 a second. A real rig also loses a person for longer: the wizard steps out of the camera's
 view, turns away, or the tracker locks onto someone else. :func:`lose_tracking` adds that to
 a demonstration's robot stream (the wizard's tracked upper body), a check of how D_a treats
-an unknown gesture (``bench_learning.py --sections lost``).
+an unknown gesture (``bench_learning.py --sections lost``). :func:`interpolate_up` gives the
+robot stream at a higher rate whose frames are interpolated, not measured (a sensor's frames
+upsampled to a rig's clock): the tracker noise is then no longer white from frame to frame
+(``bench_learning.py --sections rates``).
 """
 
 from __future__ import annotations
@@ -49,3 +52,9 @@ def lose_tracking(
     frames = np.where(lost[:, None], np.nan, stream.frames)
     gone = dataclasses.replace(stream, frames=frames, lost=stream.lost | lost)
     return dataclasses.replace(demo, robot_joints=gone)
+
+
+def interpolate_up(demo: Demonstration, *, rate_hz: float) -> Demonstration:
+    """``demo`` with its robot stream linearly interpolated to ``rate_hz``
+    (:meth:`JointStream.resampled`)."""
+    return dataclasses.replace(demo, robot_joints=demo.robot_joints.resampled(rate_hz))
