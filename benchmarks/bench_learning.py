@@ -28,13 +28,16 @@ import os
 import sys
 import time
 import tracemalloc
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from backend.demonstrations.bundle import Demonstration
 from backend.learning.distance import ActionDistance, dtw_matrix, mirror_arms, warm_up
 from backend.learning.embedding import PhraseEmbedder
 from backend.learning.hac import choose_cut, linkage_tree, shared_neighbor_distances
@@ -156,33 +159,33 @@ REST_DATASETS = ("0", "rec0", "mixed", "1", "rec3")
 gestures, two wizards)."""
 
 
-def moving_rest(embedder: PhraseEmbedder) -> None:
-    """The wizard's arms settled elsewhere now and then (``settle_arms``: 3 cm per axis and
-    arm at each trial start, or at random moments): learned with the rest followed where it
-    moves (``moving_rest``, the default) and with one rest per session."""
-    print("== arms settled elsewhere (3 cm sd per axis): moving_rest on / off")
-    rows: dict[str, list[tuple[float, float, float]]] = {}
+def _perturbed_datasets() -> Iterator[tuple[str, list[Demonstration]]]:
+    """The :data:`REST_DATASETS` the perturbation sections change, as simulated."""
     for name in REST_DATASETS:
         if name not in clustering_sweep.DATASETS:
             continue  # rec0 needs shared/data beside the checkout
         seed, cfg = clustering_sweep.DATASETS[name]
-        demos = simulate_dataset(random_state=seed, config=cfg)
-        for at in (None, "trials", "random"):
-            moved = (
-                demos
-                if at is None
-                else [settle_arms(d, sd_m=0.03, at=at, random_state=k) for k, d in enumerate(demos)]
-            )
-            for follow in (True, False) if at else (True,):
-                res = learn_behavior_model(
-                    _trials(moved), params=LearningParams(moving_rest=follow), embedder=embedder
-                )
-                s = score_clustering(moved, res.model)
-                kind = f"{at or 'steady'}, {'followed' if follow else 'one rest'}"
-                rows.setdefault(kind, []).append(
-                    (s["segmentation"]["f1"], s["skills"]["accuracy"], s["behaviors"]["accuracy"])
-                )
-                print(_row(f"{name}, {kind}", s, res.timing_s["total"]), flush=True)
+        yield name, simulate_dataset(random_state=seed, config=cfg)
+
+
+def _learn_row(
+    rows: dict[str, list[tuple[float, float, float]]],
+    label: str,
+    kind: str,
+    demos: list[Demonstration],
+    embedder: PhraseEmbedder,
+    params: LearningParams | None = None,
+) -> None:
+    """Learn ``demos``, print their row and keep its figures under ``kind`` for the means."""
+    res = learn_behavior_model(_trials(demos), params=params, embedder=embedder)
+    s = score_clustering(demos, res.model)
+    rows.setdefault(kind, []).append(
+        (s["segmentation"]["f1"], s["skills"]["accuracy"], s["behaviors"]["accuracy"])
+    )
+    print(_row(f"{label}, {kind}", s, res.timing_s["total"]), flush=True)
+
+
+def _print_means(rows: dict[str, list[tuple[float, float, float]]]) -> None:
     for kind, r in rows.items():
         m = np.mean(r, axis=0)
         print(
@@ -191,7 +194,26 @@ def moving_rest(embedder: PhraseEmbedder) -> None:
         )
 
 
-LOST_KINDS: dict[str, dict[str, float]] = {
+def moving_rest(embedder: PhraseEmbedder) -> None:
+    """The wizard's arms settled elsewhere now and then (``settle_arms``: 3 cm per axis and
+    arm at each trial start, or at random moments): learned with the rest followed where it
+    moves (``moving_rest``, the default) and with one rest per session."""
+    print("== arms settled elsewhere (3 cm sd per axis): moving_rest on / off")
+    rows: dict[str, list[tuple[float, float, float]]] = {}
+    for name, demos in _perturbed_datasets():
+        for at in (None, "trials", "random"):
+            moved = (
+                demos
+                if at is None
+                else [settle_arms(d, sd_m=0.03, at=at, random_state=k) for k, d in enumerate(demos)]
+            )
+            for follow in (True, False) if at else (True,):
+                kind = f"{at or 'steady'}, {'followed' if follow else 'one rest'}"
+                _learn_row(rows, name, kind, moved, embedder, LearningParams(moving_rest=follow))
+    _print_means(rows)
+
+
+LOST_KINDS: dict[str, dict[str, Any]] = {
     "tracked": {},
     "a whole trial lost per session": {"whole_trials": 1},
     "6 x 3 s lost per session": {"bursts": 6, "burst_s": 3.0},
@@ -206,25 +228,11 @@ def tracking_lost(embedder: PhraseEmbedder) -> None:
     tracked trial lost frames are interpolated."""
     print("== the wizard's tracking lost: whole trials, or 3 s stretches")
     rows: dict[str, list[tuple[float, float, float]]] = {}
-    for name in REST_DATASETS:
-        if name not in clustering_sweep.DATASETS:
-            continue  # rec0 needs shared/data beside the checkout
-        seed, cfg = clustering_sweep.DATASETS[name]
-        demos = simulate_dataset(random_state=seed, config=cfg)
+    for name, demos in _perturbed_datasets():
         for kind, loss in LOST_KINDS.items():
             gone = [lose_tracking(d, **loss, random_state=k) for k, d in enumerate(demos)]
-            res = learn_behavior_model(_trials(gone), embedder=embedder)
-            s = score_clustering(gone, res.model)
-            rows.setdefault(kind, []).append(
-                (s["segmentation"]["f1"], s["skills"]["accuracy"], s["behaviors"]["accuracy"])
-            )
-            print(_row(f"{name}, {kind}", s, res.timing_s["total"]), flush=True)
-    for kind, r in rows.items():
-        m = np.mean(r, axis=0)
-        print(
-            f"mean over {len(r)} datasets, {kind}: segF1 {m[0]:.3f}  skills acc {m[1]:.3f}  "
-            f"behaviors acc {m[2]:.3f}"
-        )
+            _learn_row(rows, name, kind, gone, embedder)
+    _print_means(rows)
 
 
 RATES_HZ = (60.0, 120.0)
