@@ -1366,3 +1366,35 @@ def test_trials_lost_to_the_tracker_keep_their_skills(small_dataset, embedder) -
     assert b["skills"]["accuracy"] >= 0.95
     assert s["skills"]["accuracy"] >= 0.8 and s["behaviors"]["accuracy"] >= 0.8
     assert s["skills"]["clusters"] >= 10
+
+
+def _word_by_word(demo, *, gap_s: float):
+    """``demo`` as a recogniser that reports every word as its own phrase, ``gap_s`` apart."""
+    words = []
+    for p in demo.robot_phrases:
+        w = p.text.split()
+        gap = min(gap_s, 0.5 * (p.end - p.start) / max(len(w) - 1, 1))
+        each = (p.end - p.start - gap * (len(w) - 1)) / len(w)
+        words += [
+            dataclasses.replace(
+                p, start=p.start + k * (each + gap), end=p.start + k * (each + gap) + each, text=t
+            )
+            for k, t in enumerate(w)
+        ]
+    return dataclasses.replace(demo, robot_phrases=words)
+
+
+def test_a_recogniser_that_reports_words_is_joined_by_the_gap(small_dataset, embedder) -> None:
+    # Every utterance cut into words 0.1 s apart: no phrase is a complete utterance, so the
+    # typicality of joins means nothing and the gap alone joins them. Measured: F1 / skills
+    # 0.974 / 0.969 against 0.985 / 0.985 as recognised; each word stayed an action before
+    # (0.289 / 0.084).
+    demos = small_dataset
+    words = [_word_by_word(d, gap_s=0.1) for d in demos]
+    assert sum(len(d.robot_phrases) for d in words) > 2 * sum(len(d.robot_phrases) for d in demos)
+    trials = [t for d in words for t in trial_recordings(d)]
+    res = learn_behavior_model(trials, embedder=embedder)
+    base = learn_behavior_model([t for d in demos for t in trial_recordings(d)], embedder=embedder)
+    seg, want = score_clustering(words, res.model), score_clustering(demos, base.model)
+    assert seg["segmentation"]["f1"] >= want["segmentation"]["f1"] - 0.03
+    assert seg["skills"]["accuracy"] >= want["skills"]["accuracy"] - 0.05

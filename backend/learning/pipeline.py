@@ -502,6 +502,13 @@ def body_frame(
     }
 
 
+FRAGMENTED_SHARE = 0.5
+"""Share of phrases within ``phrase_merge_gap_s`` of another above which the phrases are taken
+for a recogniser's fragments, joined by the gap alone (see :func:`utterance_typicality`). The
+simulator's datasets: 1-5 %; its sessions with every phrase cut into words 0.1 s apart: 97 %
+(joined by typicality there, each word stayed an action: segmentation F1 0.26)."""
+
+
 def utterance_typicality(
     phrases_of: Sequence[Sequence[Phrase]],
     *,
@@ -516,14 +523,19 @@ def utterance_typicality(
     the console's button presses) break runs where :func:`phrase_runs` does. Demonstrations
     repeat their utterances, so a complete one has a near twin among the isolated phrases
     and a fragment does not. ``None`` when nothing is that close or nothing is isolated
-    (joins fall back to the gap alone). Every candidate join is embedded in one batch up
-    front.
+    (joins fall back to the gap alone), and when more than :data:`FRAGMENTED_SHARE` of the
+    phrases have a neighbour that close: the recogniser then cuts every utterance (word by
+    word), and the isolated phrases are not a sample of complete ones. Every candidate join is
+    embedded in one batch up front.
     """
     runs = [
         r
         for ph, pr in zip(phrases_of, presses_of, strict=True)
         for r in phrase_runs(ph, max_gap_s=max_gap_s, presses_s=pr)
     ]
+    in_runs = sum(len(r) for r in runs if len(r) > 1)
+    if in_runs > FRAGMENTED_SHARE * sum(len(r) for r in runs):
+        return None  # a recogniser that cuts everything (word by word): no complete utterances
     isolated = sorted({r[0].text for r in runs if len(r) == 1})
     candidates = sorted(
         {
