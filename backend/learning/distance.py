@@ -502,10 +502,11 @@ class ActionDistance:
         else:
             pairs = np.argwhere(both_j)
             gest[pairs[:, 0], pairs[:, 1]] = self._gesture_terms(sa, sb, pairs)
-        # A lost gesture is unknown, not absent: the typical (median) pair's term.
-        gest = np.where(both_j, gest, self.gesture_scale_)
-        if symmetric:
-            np.fill_diagonal(gest, 0.0)
+        if not both_j.all():
+            # A lost gesture is unknown, not absent: the typical (median) pair's term.
+            gest = np.where(both_j, gest, self.gesture_scale_)
+            if symmetric:
+                np.fill_diagonal(gest, 0.0)
         if self.term_scale in ("quantile", "mixed"):
             # Gesture DTW is heavy-tailed: its rank among the fitted pairs (empirical CDF),
             # bounded and unit-free.
