@@ -505,8 +505,9 @@ def body_frame(
 FRAGMENTED_SHARE = 0.5
 """Share of phrases within ``phrase_merge_gap_s`` of another above which the phrases are taken
 for a recogniser's fragments, joined by the gap alone (see :func:`utterance_typicality`). The
-simulator's datasets: 1-5 %; its sessions with every phrase cut into words 0.1 s apart: 97 %
-(joined by typicality there, each word stayed an action: segmentation F1 0.26)."""
+simulator's datasets: 1-5.7 % (all 56 of ``clustering_sweep.py``); seed 0 with every phrase
+cut into words 0.1 s apart: 97 % (joined by typicality there, each word stayed an action:
+segmentation F1 0.264)."""
 
 
 def utterance_typicality(

@@ -60,7 +60,7 @@ ANALYSIS_RATE_HZ = 20.0
 (:func:`analysis_stream`). The segmentation's noise model takes tracker noise to be white
 from frame to frame; a faster rig's noise is not (a tracker's own smoothing, or frames
 interpolated up from a slower sensor), and with the noise read too low the whole trial
-read as motion (seed 0 resampled to 120 Hz: segmentation F1 0.983 -> 0.808). DTW also costs
+read as motion (seed 0 interpolated to 120 Hz: segmentation F1 0.983 -> 0.808). DTW also costs
 the square of the rate. Slower streams keep their rate."""
 
 

@@ -678,8 +678,8 @@ def calibrate_sessions(
             continue
         noise = float(np.average(noises, weights=weights))
         # The threshold from measured speeds only: across a gap the interpolated joints move
-        # at a constant speed or not at all (g = 0 at a held edge), which drowned the log-speed
-        # Otsu cut (0 wherever a trial began or ended lost) and left the noise floor alone.
+        # at a constant speed or not at all (g = 0 at a held edge); those near-zero speeds put
+        # the log-speed Otsu cut at 0, so the noise floor alone was the threshold.
         g = np.concatenate([a[m] for a, m in zip(acts, measured, strict=True)])
         thr = adaptive_threshold(g if len(g) else np.concatenate(acts), noise, params)
         rest, p_thr, trial_rest, track = _rest_postures(
