@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 import json
 from typing import Any
 
@@ -111,6 +112,39 @@ def test_state_windows_follow_the_spec(oracle_run, test_demos) -> None:
         end = demo.trials()[0].end_s if nxt is None else nxt.start_s
         assert r["window_s"][0] == pytest.approx(prev.start_s, abs=1e-3)
         assert r["window_s"][1] == pytest.approx(min(end, prev.end_s + 6.0), abs=1e-3)
+
+
+def _child_word_by_word(demo: Demonstration, *, gap_s: float) -> Demonstration:
+    """``demo`` as a recogniser that reports each of the child's words alone, ``gap_s`` apart."""
+    words = []
+    for p in demo.child_phrases:
+        w = p.text.split()
+        gap = min(gap_s, 0.5 * (p.end - p.start) / max(len(w) - 1, 1))
+        each = (p.end - p.start - gap * (len(w) - 1)) / len(w)
+        words += [
+            dataclasses.replace(
+                p, start=p.start + k * (each + gap), end=p.start + k * (each + gap) + each, text=t
+            )
+            for k, t in enumerate(w)
+        ]
+    return dataclasses.replace(demo, child_phrases=words)
+
+
+def test_a_childs_words_reported_one_by_one_are_read_as_the_utterance(
+    oracle_run, train_demos, test_demos, oracle, embedder
+) -> None:
+    # A word-level recogniser's "i", "am", "sad" (0.1 s apart) is one utterance: the states
+    # read it as "i am sad", not as the mean of three words' meanings (seed 0, P04 held out:
+    # policy 0.846 before joining, 0.872 as recognised and now).
+    _, records = oracle_run
+    demo = test_demos[0]
+    words = _child_word_by_word(demo, gap_s=0.1)
+    assert len(words.child_phrases) > len(demo.child_phrases)
+    cut: list[dict] = []
+    evaluate(train=train_demos, test=[words], model=oracle, embedder=embedder, decisions=cut.append)
+    whole = [r for r in records if r["session"] == demo.session.id]
+    keys = ("trial", "window_s", "suggestion", "certain", "distance")
+    assert [[r.get(k) for k in keys] for r in cut] == [[r.get(k) for k in keys] for r in whole]
 
 
 def test_oracle_policy_is_accurate_and_its_certainty_means_something(oracle_run) -> None:

@@ -20,6 +20,7 @@ from backend.api.main import create_app
 from backend.config import Settings
 from backend.db.session import session_scope
 from backend.demonstrations import parse_bundle
+from backend.learning.recordings import trial_recordings
 from backend.live.protocol import MAX_BATCH
 from backend.live.sandbox import SandboxModel, cached_oracle_model, store_sandbox
 from tests.conftest import POSTGRES_URL, make_user
@@ -803,6 +804,41 @@ def test_a_provisional_suggestion_can_be_decided_before_it_is_final(
     view = c.get(f"/api/v1/live/{lid}").json()["state"]
     assert view["decisions"][-1]["final"] is False  # the log says it was decided early
     assert cmd(c, lid, {"kind": "end"}).status_code == 200
+
+
+def test_a_childs_words_arriving_one_by_one_are_heard_as_one_utterance(
+    app_client: TestClient, store: Settings
+) -> None:
+    # A word-level recogniser: "how", "now", "brown", "cow" 0.1 s apart are one utterance, so
+    # the suggestion is asked with "how now brown cow" embedded whole (as a recording of it
+    # is read offline: backend.learning.recordings.child_utterances), not with four words.
+    logic_only(store)
+    c = app_client
+    with _response_window(c) as (live, ws, child):
+        lid = live["id"]
+        end = None
+        for word in ("how", "now", "brown", "cow"):
+            now = c.get(f"/api/v1/live/{lid}").json()["clock_s"]
+            start = now - 0.1 if end is None else end + 0.1  # 0.1 s after the word before
+            end = max(now, start + 0.05)
+            child.send_json({"type": "phrase", "start": start, "end": end, "text": word})
+            time.sleep(0.15)
+        st = ws_wait(
+            ws,
+            lambda m: (
+                m["type"] == "state"
+                and m["state"]["pending"] is not None
+                and "cow"
+                in " ".join(_stored_phrases(store, m["state"]["pending"]["suggestion_id"]))
+            ),
+        )["state"]
+        assert _stored_phrases(store, st["pending"]["suggestion_id"]) == ["how now brown cow"]
+    key = cmd(c, lid, {"kind": "end"}).json()["session_id"]
+    # the stored recording keeps what the recogniser reported; reading it joins them again
+    demo = parse_bundle(c.get(f"/api/v1/sessions/{key}/bundle").json())
+    assert [p.text for p in demo.child_phrases] == ["how", "now", "brown", "cow"]
+    heard = [p.text for t in trial_recordings(demo) for p in t.child_phrases]
+    assert heard == ["how now brown cow"]
 
 
 def test_auto_accept_never_takes_a_provisional_suggestion(

@@ -9,7 +9,7 @@ import pytest
 
 from backend.demonstrations.bundle import Event, Phrase
 from backend.learning.metrics import iou, match_actions
-from backend.learning.recordings import TrialRecording, trial_recordings
+from backend.learning.recordings import TrialRecording, child_utterances, trial_recordings
 from backend.learning.segmentation import (
     SegmentationParams,
     calibrate_sessions,
@@ -219,6 +219,25 @@ def test_a_button_pressed_before_a_phrase_starts_a_new_action_however_short_the_
     other = Event(t=2.3, type="note", value="x", has_value=True)
     assert len(segment_trial(dataclasses.replace(trial, events=(reward,)))) == 2
     assert len(segment_trial(dataclasses.replace(trial, events=(other,)))) == 1
+
+
+def test_a_childs_fragments_are_joined_and_rival_hypotheses_are_not() -> None:
+    heard = [
+        Phrase(5.0, 5.2, "i", 0.9),
+        Phrase(5.3, 5.5, "am", 0.7),  # 0.1 s after "i": the same utterance
+        Phrase(5.6, 6.0, "sad", 0.8),
+        Phrase(6.5, 6.9, "no"),  # 0.5 s later: a new one
+        Phrase(6.8, 7.0, "know"),  # overlaps "no": the recogniser's rival reading, not a half
+    ]
+    out = child_utterances(list(reversed(heard)))  # time order is the function's business
+    assert [(p.start, p.end, p.text, p.confidence) for p in out] == [
+        (5.0, 6.0, "i am sad", 0.7),
+        (6.5, 6.9, "no", None),
+        (6.8, 7.0, "know", None),
+    ]
+    assert [p.text for p in child_utterances(heard, max_gap_s=0.05)] == [
+        "i", "am", "sad", "no", "know"
+    ]  # fmt: skip
 
 
 def test_short_silent_motion_is_not_an_action_but_explicit_threshold_is_honoured() -> None:

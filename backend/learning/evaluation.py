@@ -361,7 +361,9 @@ def _replay(
         trial = _trial_of(trials, ta.start_s, ta.end_s)
         if trial is not None:
             acts.setdefault(trial.trial_index, []).append(ta)
-    texts = sorted({p.text for p in demo.child_phrases} | {p.text for p in demo.robot_phrases})
+    texts = sorted(
+        {p.text for t in trials for p in t.child_phrases} | {p.text for p in demo.robot_phrases}
+    )
     emb = dict(zip(texts, embedder.embed(texts), strict=True)) if texts else {}
     window = policy.params_.response_window_s
     for index, true in sorted(acts.items()):

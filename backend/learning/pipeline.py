@@ -97,6 +97,7 @@ from backend.learning.recordings import (
     BodyFrame,
     TrialRecording,
     button_presses_s,
+    joined_phrase,
     prompted_actions,
     rewards_of_actions,
 )
@@ -107,7 +108,6 @@ from backend.learning.segmentation import (
     actions_from_trace,
     calibrate_sessions,
     gesture_share,
-    joined_phrase,
     merge_phrases,
     phrase_runs,
     trace_trial,

@@ -72,12 +72,47 @@ def analysis_stream(stream: JointStream) -> JointStream:
     return stream.resampled(ANALYSIS_RATE_HZ)
 
 
+def joined_phrase(parts: Sequence[Phrase]) -> Phrase:
+    """One continuous phrase from consecutive fragments: their span, texts and lowest confidence."""
+    confs = [p.confidence for p in parts]
+    conf = None if any(c is None for c in confs) else min(c for c in confs if c is not None)
+    return Phrase(parts[0].start, max(p.end for p in parts), " ".join(p.text for p in parts), conf)
+
+
+CHILD_PHRASE_GAP_S = 0.25
+"""A participant's phrases less than this apart are one utterance (:func:`child_utterances`).
+The policy reads a state's phrases by meaning, and a recogniser that reports word by word
+would hand it "i", "am", "sad": their mean embedding is not that of "i am sad" (seed 0, P04
+held out, words 0.1 s apart: policy 0.872 -> 0.846). The simulator's children never pause
+less than 1 s between phrases (seeds 0 and 5: 296 phrases), so nothing there is joined."""
+
+
+def child_utterances(
+    phrases: Sequence[Phrase], *, max_gap_s: float = CHILD_PHRASE_GAP_S
+) -> list[Phrase]:
+    """The participant's phrases in time order, each joined to the one before it if it starts
+    less than ``max_gap_s`` after that one ends (fragments follow each other; phrases that
+    overlap are a recogniser's rival hypotheses, not halves, and stay apart).
+
+    The live intake joins the same way as each phrase arrives (``services/live.py``), so a
+    live state and a recorded one read the same utterance."""
+    runs: list[list[Phrase]] = []
+    for p in sorted(phrases, key=lambda p: p.start):
+        if runs and 0.0 <= p.start - runs[-1][-1].end < max_gap_s:
+            runs[-1].append(p)
+        else:
+            runs.append([p])
+    return [joined_phrase(r) if len(r) > 1 else r[0] for r in runs]
+
+
 def trial_recordings(demo: Demonstration) -> list[TrialRecording]:
     """Split a demonstration into its trials (on ``trial_start`` events), annotations left out.
 
-    The robot joints are at most :data:`ANALYSIS_RATE_HZ` (:func:`analysis_stream`)."""
+    The robot joints are at most :data:`ANALYSIS_RATE_HZ` (:func:`analysis_stream`); the
+    participant's phrase fragments are joined (:func:`child_utterances`)."""
     out = []
     robot = analysis_stream(demo.robot_joints)
+    child_phrases = child_utterances(demo.child_phrases)
     for span in demo.trials():
         rj, rt0 = _slice(robot, span.start_s, span.end_s)
         cj, ct0 = _slice(demo.child_joints, span.start_s, span.end_s)
@@ -100,7 +135,7 @@ def trial_recordings(demo: Demonstration) -> list[TrialRecording]:
                 child_t0_s=ct0,
                 child_rate_hz=demo.child_joints.rate_hz,
                 robot_phrases=tuple(p for p in demo.robot_phrases if inside(p.start)),
-                child_phrases=tuple(p for p in demo.child_phrases if inside(p.start)),
+                child_phrases=tuple(p for p in child_phrases if inside(p.start)),
                 events=tuple(e for e in demo.events if inside(e.t)),
                 wizard=demo.session.wizard,
             )

@@ -43,7 +43,13 @@ from scipy.signal import savgol_coeffs
 from backend.demonstrations.bundle import N_CHANNELS as N_JOINT_CHANNELS
 from backend.demonstrations.bundle import Phrase
 from backend.learning.params import check_choice
-from backend.learning.recordings import Action, TrialRecording, button_presses_s, pressed_for
+from backend.learning.recordings import (
+    Action,
+    TrialRecording,
+    button_presses_s,
+    joined_phrase,
+    pressed_for,
+)
 
 TRIAL_REST_S = 2.0
 """Still time (s) from which a trial's own rest posture is measured (``moving_rest``)."""
@@ -361,13 +367,6 @@ def phrase_runs(
         else:
             runs.append([p])
     return runs
-
-
-def joined_phrase(parts: Sequence[Phrase]) -> Phrase:
-    """One continuous phrase from consecutive fragments: their span, texts and lowest confidence."""
-    confs = [p.confidence for p in parts]
-    conf = None if any(c is None for c in confs) else min(c for c in confs if c is not None)
-    return Phrase(parts[0].start, max(p.end for p in parts), " ".join(p.text for p in parts), conf)
 
 
 # Typicality ties (an exact repeat on both sides of the comparison) join, as the gap rule does.

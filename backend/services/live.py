@@ -68,6 +68,7 @@ from backend.demonstrations.bundle import (
     Phrase,
     SessionInfo,
 )
+from backend.learning.recordings import CHILD_PHRASE_GAP_S, joined_phrase
 from backend.learning.states import END, PolicyInputError
 from backend.live import protocol as wire
 from backend.services import policy as policy_service
@@ -523,9 +524,7 @@ class LiveRuntime:
                     phrase["confidence"] = m.confidence
                 self._append(source, "phrases", phrase)
                 if source == "participant":
-                    # embedded as it arrives (cached by text), so a suggestion needs no model call
-                    emb = await asyncio.to_thread(self.hub.embedder.embed, [m.text])
-                    self.window_phrases.append({**phrase, "embedding": emb[0].tolist()})
+                    await self.hear(phrase, timed=m.start is not None)
                     self._active_since = self._active_since or start
                     self._mark_response(end, heard=True)
                 self.broadcast({"type": "phrase", "source": source, "phrase": phrase})
@@ -581,6 +580,24 @@ class LiveRuntime:
             resp["heard_t"] = max(at, resp.get("heard_t", at))
             self._wake.set()
         st["response"] = resp
+
+    async def hear(self, phrase: dict[str, Any], *, timed: bool = True) -> None:
+        """Add a participant's phrase to the response window, embedded as it arrives (cached by
+        text) so a suggestion needs no model call. A fragment of the utterance before it (less
+        than ``CHILD_PHRASE_GAP_S`` after it, a recogniser reporting word by word) is joined to
+        it and the joined text embedded, as :func:`child_utterances` joins a recording. An
+        untimed phrase (``timed`` False: its start is a guess) is never joined."""
+        last = self.window_phrases[-1] if self.window_phrases else None
+        if timed and last is not None and 0 <= phrase["start"] - last["end"] < CHILD_PHRASE_GAP_S:
+            j = joined_phrase([_phrase_of(last), _phrase_of(phrase)])
+            heard = {"start": j.start, "end": j.end, "text": j.text}
+        else:
+            heard, last = phrase, None
+        emb = await asyncio.to_thread(self.hub.embedder.embed, [heard["text"]])
+        # swapped in only now: a suggestion asked meanwhile still sees the fragment
+        if last is not None and self.window_phrases and self.window_phrases[-1] is last:
+            self.window_phrases.pop()
+        self.window_phrases.append({**heard, "embedding": emb[0].tolist()})
 
     def _child_payload(self, start: float, end: float) -> dict[str, Any]:
         frames = [(t, f) for t, f in self.window_frames if start <= t < end]
@@ -1488,6 +1505,10 @@ def _robot_stream_of_actions(
     return 0.0, out
 
 
+def _phrase_of(p: dict[str, Any]) -> Phrase:
+    return Phrase(float(p["start"]), float(p["end"]), str(p["text"]))
+
+
 def _phrase_of_action(a: dict[str, Any]) -> Phrase | None:
     text = a.get("phrase")
     if not text:
@@ -1732,8 +1753,7 @@ class LiveHub:
                     rt.window_frames.append((float(t), f))
             for p in c.payload.get("phrases", []):
                 if p["end"] >= start - 1.0:
-                    emb = await asyncio.to_thread(self.embedder.embed, [p["text"]])
-                    rt.window_phrases.append({**p, "embedding": emb[0].tolist()})
+                    await rt.hear(p)
 
     async def takeover(self, live_id: int, *, actor: str) -> LiveRuntime:
         rt = await self.get(live_id)
