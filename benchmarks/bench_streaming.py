@@ -1,6 +1,6 @@
 """Streaming: a participant's phrase arriving -> the suggestions that use it, in a live session.
 
-    python benchmarks/bench_streaming.py [--n 20] [--json]
+    python benchmarks/bench_streaming.py [--n 20] [--json] [--words]
 
 An assisted live session on the sandbox store (simulated sessions + their annotated model,
 ``backend.live.sandbox``), driven as the console and a speech recogniser drive it: the
@@ -24,6 +24,13 @@ fitted on (already embedded), half new wordings (embedded when they arrive). Per
   a second phrase or a gesture still counts; auto-accept waits for this one;
 * ``held``: of ``to_final``, the quiet rule's wait, from the server's own stamps (the
   response's last moment + ``QUIET_S`` - the phrase's arrival).
+
+``--words`` sends each phrase as a word-level recogniser reports it: word by word, each
+stamped ``WORD_GAP_S`` after the one before and sent as it ends, each waited on until its own
+provisional suggestion is pushed. The server joins the words into one utterance
+(``LiveRuntime.hear``) and embeds the joined text, always a new one, so the last word's
+latencies carry an embedding; they are timed from the last word, and the stored state must
+name the whole phrase.
 
 ``final_same`` counts the trials whose final suggestion is the provisional one itself (nothing
 was heard since, so the console's view did not change; a new suggestion otherwise).
@@ -79,7 +86,12 @@ def _known_phrases(settings: Settings) -> list[str]:
     return sorted(set(texts))[:20] or ["cow"]
 
 
-def run(n: int) -> dict[str, Any]:
+# A word-level recogniser (``--words``): each word lasts WORD_S, the next starts WORD_GAP_S later.
+WORD_S = 0.15
+WORD_GAP_S = 0.1
+
+
+def run(n: int, *, words: bool = False) -> dict[str, Any]:
     tmp = Path(tempfile.mkdtemp(prefix="bench-streaming-"))
     settings = Settings(data_dir=tmp, database_url=f"sqlite:///{tmp / 'store.db'}")
     store_sandbox(settings)
@@ -97,7 +109,7 @@ def run(n: int) -> dict[str, Any]:
         "to_final": [],
         "held": [],
     }
-    used = same = 0
+    used = same = joined = 0
     app = create_app(settings)
     with TestClient(app, headers={"Authorization": f"Bearer {token}"}) as c:
         # A long response window: the suggestion comes when the response is over, not at a deadline.
@@ -121,16 +133,44 @@ def run(n: int) -> dict[str, Any]:
                 time.sleep(max(0.0, state["last_action"]["t_end"] - clock) + 0.1)
                 new_wording = i % 2 == 1
                 text = f"{NEW_WORDS[i % 5]} {i}" if new_wording else known[i % len(known)]
+                seen: set[str] = set()
+                last_word = text
+                if words:
+                    # a word-level recogniser: each word sent as it ends, stamped WORD_GAP_S
+                    # after the one before; the server joins them into one utterance
+                    *head, last_word = text.split()
+                    offset = c.get(f"/api/v1/live/{lid}").json()["clock_s"] - time.perf_counter()
+                    start = time.perf_counter() + offset
+                    for w in head:
+                        end = start + WORD_S
+                        time.sleep(max(0.0, end - offset - time.perf_counter()))
+                        stream.send_json({"type": "phrase", "start": start, "end": end, "text": w})
+                        while True:  # its provisional suggestion, before the next word
+                            msg = ws.receive_json()
+                            if msg["type"] == "state" and msg["state"]["pending"] is not None:
+                                sid = msg["state"]["pending"]["suggestion_id"]
+                                if sid not in seen:
+                                    seen.add(sid)
+                                    break
+                        start = end + WORD_GAP_S
+                    end = start + WORD_S
+                    time.sleep(max(0.0, end - offset - time.perf_counter()))
+                    phrase = {"type": "phrase", "start": start, "end": end}
+                    joined += bool(head)
+                else:
+                    phrase = {"type": "phrase"}  # unstamped: the server stamps its arrival
                 t0 = time.perf_counter()
-                stream.send_json({"type": "phrase", "text": text})
+                stream.send_json({**phrase, "text": last_word})
                 echoed = first = None
                 while True:
                     msg = ws.receive_json()
                     now = time.perf_counter()
-                    if msg["type"] == "phrase" and msg["phrase"]["text"] == text:
+                    if msg["type"] == "phrase" and msg["phrase"]["text"] == last_word:
                         echoed = now
                     if msg["type"] != "state" or msg["state"]["pending"] is None:
                         continue
+                    if msg["state"]["pending"]["suggestion_id"] in seen:
+                        continue  # made before the last word arrived
                     if first is None:
                         first = (now, msg["state"])
                     if msg["state"]["pending_final"]:
@@ -167,6 +207,8 @@ def run(n: int) -> dict[str, Any]:
         "trials": n,
         "suggestions_using_the_phrase": used,
         "final_same": same,
+        "words": words,
+        "joined": joined,
         "quiet_s": QUIET_S,
         **{k: latency_summary(v) for k, v in samples.items()},
     }
@@ -176,8 +218,13 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=20, help="trials (one phrase each)")
     ap.add_argument("--json", action="store_true")
+    ap.add_argument(
+        "--words",
+        action="store_true",
+        help="send each phrase word by word (a word-level recogniser); timed from the last word",
+    )
     args = ap.parse_args()
-    out = run(args.n)
+    out = run(args.n, words=args.words)
     if args.json:
         print(json.dumps(out, indent=2))
         return 0
@@ -186,6 +233,11 @@ def main() -> int:
         f"final suggestions used the phrase just sent; {out['final_same']} final ones were the "
         f"first itself (quiet rule {out['quiet_s']:g} s)"
     )
+    if out["words"]:
+        print(
+            f"word by word: {out['joined']} phrases of more than one word, each joined from its "
+            "words on arrival; latencies from the last word"
+        )
     print(f"{'latency':<16}{'n':>4}{'p50 ms':>10}{'p95 ms':>10}{'max ms':>10}")
     for k in ("embedded", "to_first", "to_first_known", "to_first_new", "to_final", "held"):
         r = out[k]
