@@ -1,6 +1,6 @@
 """Learning benchmark: quality (default vs paper preset), real gestures, DTW speed, scaling.
 
-    python benchmarks/bench_learning.py [--quick] [--sections quality,rest,lost,rates,msr,dtw,speed,scaling]
+    python benchmarks/bench_learning.py [--quick] [--sections quality,rest,lost,rates,targets,msr,dtw,speed,scaling]
     python benchmarks/bench_learning.py --sections count   # learning with the count given
 
 Prints one block per section; every figure is measured in this run. Quality uses the spec's
@@ -17,7 +17,9 @@ recorded subject per simulated person, mostly several wizards), each group avera
 (``backend.simulation.settle_arms``), learned with the rest followed and with one rest.
 ``lost``: the same datasets with the wizard's tracking lost for a whole trial per session or
 for 3 s stretches (``backend.simulation.lose_tracking``). ``rates``: seed 0's robot stream at
-60 and 120 Hz, simulated at that rate and interpolated up (``interpolate_up``).
+60 and 120 Hz, simulated at that rate and interpolated up (``interpolate_up``). ``targets``:
+each child taught only their own six of the twelve skills (``skills_per_participant``), beside
+every child every skill, learned whole and with P04 held out (the policy scored on P04).
 """
 
 from __future__ import annotations
@@ -40,6 +42,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from backend.demonstrations.bundle import Demonstration
 from backend.learning.distance import ActionDistance, dtw_matrix, mirror_arms, warm_up
 from backend.learning.embedding import PhraseEmbedder
+from backend.learning.evaluation import evaluate
 from backend.learning.hac import choose_cut, linkage_tree, shared_neighbor_distances
 from backend.learning.metrics import score_clustering
 from backend.learning.pipeline import LearningParams, learn_behavior_model
@@ -233,6 +236,43 @@ def tracking_lost(embedder: PhraseEmbedder) -> None:
             gone = [lose_tracking(d, **loss, random_state=k) for k, d in enumerate(demos)]
             _learn_row(rows, name, kind, gone, embedder)
     _print_means(rows)
+
+
+TARGET_SEEDS = tuple(range(9))
+"""Seeds of the per-child targets section."""
+
+
+def child_targets(embedder: PhraseEmbedder) -> None:
+    """Each child taught only their own targets, as in DTT practice (``simulate_dataset``'s
+    ``skills_per_participant=6``: every skill taught to two of the four children) beside every
+    child every skill: learned on all 16 sessions, and with P04 held out (the policy scored
+    on P04 as ``tlfd evaluate`` does). Held out, half the skills are then seen with one child
+    only, six trials each, and two similar skills are often taught to different children."""
+    print("== each child their own targets (6 of 12 skills) / every child every skill")
+    rows: dict[str, list[tuple[float, float, float]]] = {}
+    policy: dict[str, list[float]] = {}
+    for seed in TARGET_SEEDS:
+        for kind, per_child in (("every skill a child", None), ("6 skills a child", 6)):
+            demos = simulate_dataset(random_state=seed, skills_per_participant=per_child)
+            _learn_row(rows, str(seed), kind, demos, embedder)
+            train = [d for d in demos if d.session.participant != "P04"]
+            test = [d for d in demos if d.session.participant == "P04"]
+            r = evaluate(train=train, test=test, embedder=embedder)
+            held = f"{kind}, P04 held out"
+            rows.setdefault(held, []).append(
+                (r["segmentation"]["f1"], r["skills"]["accuracy"], r["behaviors"]["accuracy"])
+            )
+            policy.setdefault(held, []).append(r["policy"]["all"]["all"]["accuracy"])
+            print(
+                f"{seed}, {held}: skills acc {r['skills']['accuracy']:.3f} "
+                f"n={r['skills']['clusters']}/{r['skills']['true_labels']} | behaviors acc "
+                f"{r['behaviors']['accuracy']:.3f} | policy on P04 "
+                f"{policy[held][-1]:.3f} (gestural {r['policy']['gestural']['all']['accuracy']:.3f})",
+                flush=True,
+            )
+    _print_means(rows)
+    for kind, v in policy.items():
+        print(f"mean over {len(v)} datasets, {kind}: policy {np.mean(v):.3f}")
 
 
 RATES_HZ = (60.0, 120.0)
@@ -445,7 +485,7 @@ def scaling(embedder: PhraseEmbedder, factors: list[int]) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="one seed, scaling up to 4x")
-    ap.add_argument("--sections", default="quality,rest,lost,rates,msr,dtw,speed,scaling")
+    ap.add_argument("--sections", default="quality,rest,lost,rates,targets,msr,dtw,speed,scaling")
     args = ap.parse_args()
     sections = set(args.sections.split(","))
     t0 = time.perf_counter()
@@ -469,6 +509,8 @@ def main() -> None:
         tracking_lost(embedder)
     if "rates" in sections:
         robot_rates(embedder)
+    if "targets" in sections:
+        child_targets(embedder)
     if "count" in sections:  # not in the default sections: about 5 minutes more
         count_given(embedder)
 

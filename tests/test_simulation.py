@@ -117,6 +117,23 @@ def test_every_trial_is_annotated_and_skills_are_balanced(dataset: list[Demonstr
     assert kinds == {"verbal": 7, "gestural": 5}
 
 
+def test_each_child_can_be_taught_their_own_targets() -> None:
+    # DTT practice: every child their own targets. Six of twelve a child, four children:
+    # every skill taught to exactly two of them, each child's own balanced.
+    demos = simulate_dataset(n_sessions=2, random_state=4, skills_per_participant=6)
+    taught: dict[str, Counter[str]] = {}
+    for d in demos:
+        taught.setdefault(d.session.participant, Counter()).update(
+            t["skill"] for t in d.annotations["trials"]
+        )
+    assert all(len(c) == 6 and max(c.values()) - min(c.values()) <= 1 for c in taught.values())
+    children_of = Counter(s for c in taught.values() for s in c)
+    assert sorted(children_of) == sorted(SKILLS) and set(children_of.values()) == {2}
+    assert len({tuple(sorted(c)) for c in taught.values()}) == 4
+    with pytest.raises(ValueError, match="skills_per_participant"):
+        simulate_dataset(n_sessions=1, skills_per_participant=13)
+
+
 def test_share_of_correct_first_responses_is_about_half(dataset: list[Demonstration]) -> None:
     # 144 trials, per-participant p ~ N(0.5, 0.08): sd of the share ~ sqrt(.25/144 + .08^2/4)
     # = 0.058, so +-0.15 is ~2.6 sd; a broken decision rule (all or none correct) fails.

@@ -27,6 +27,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--robot-scale", action="store_true", help="NAO-sized robot motion")
     parser.add_argument(
+        "--skills-per-participant",
+        type=int,
+        help="each child is taught only their own targets, this many of the skills "
+        "(default: every child every skill)",
+    )
+    parser.add_argument(
         "--recorded-gestures",
         type=Path,
         help="a tlfd.gestures/1 file (e.g. shared/data/msr-action3d-arm-gestures.json): the "
@@ -48,6 +54,7 @@ def dataset_from_args(args: argparse.Namespace) -> list[Demonstration]:
         n_trials=args.trials,
         random_state=args.seed,
         config=config,
+        skills_per_participant=args.skills_per_participant,
     )
 
 

@@ -428,6 +428,7 @@ def simulate_dataset(
     random_state: int = 0,
     config: SimulationConfig | None = None,
     true_responses: list[TrueResponse] | None = None,
+    skills_per_participant: int | None = None,
 ) -> list[Demonstration]:
     """The bundled dataset: ``n_participants`` x ``n_sessions`` sessions of ``n_trials``.
 
@@ -436,21 +437,38 @@ def simulate_dataset(
     assigned round-robin over participants). Skills are balanced over the dataset (each
     session a varied mix, every skill about equally often). Deterministic for a seed.
     ``true_responses``: as for :func:`simulate_session`.
+    ``skills_per_participant``: each child is taught only their own targets, as in DTT
+    practice: that many consecutive skills of a ring over the skills in a random order,
+    the ring stepped so the children cover it evenly (12 skills, 4 children, 6 each: every
+    skill is taught to two children), balanced within each child's own; ``None``: every
+    child every skill.
     """
     if min(n_participants, n_sessions, n_trials) < 1:
         raise ValueError("n_participants, n_sessions and n_trials must be at least 1")
     cfg = config or SimulationConfig()
+    n_skills = len(cfg.skills)
+    if skills_per_participant is not None and not 1 <= skills_per_participant <= n_skills:
+        raise ValueError(f"skills_per_participant must lie in [1, {n_skills}]")
     if cfg.population_seed is None:
         cfg = replace(cfg, population_seed=random_state)
     root = np.random.SeedSequence(random_state)
     schedule_rng = np.random.default_rng(root.spawn(1)[0])
     session_seeds = root.spawn(n_participants * n_sessions + 1)[1:]
     counts = dict.fromkeys(cfg.skills, 0)
+    if skills_per_participant is not None:
+        ring = [cfg.skills[i] for i in schedule_rng.permutation(n_skills)]
+        step = n_skills / n_participants
+        targets = [
+            [ring[(round(p * step) + k) % n_skills] for k in range(skills_per_participant)]
+            for p in range(n_participants)
+        ]
     base = datetime(2026, 11, 2, 9, 0, tzinfo=UTC)
     demos: list[Demonstration] = []
     for p in range(n_participants):
         participant = f"P{p + 1:02d}"
         wizard = f"W{p % cfg.n_wizards + 1}"
+        if skills_per_participant is not None:
+            counts = dict.fromkeys(targets[p], 0)
         for s in range(n_sessions):
             skills = _balanced_skills(counts, n_trials, schedule_rng)
             when = base + timedelta(days=7 * s, hours=p)
