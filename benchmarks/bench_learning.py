@@ -246,8 +246,9 @@ def child_targets(embedder: PhraseEmbedder) -> None:
     """Each child taught only their own targets, as in DTT practice (``simulate_dataset``'s
     ``skills_per_participant=6``: every skill taught to two of the four children) beside every
     child every skill: learned on all 16 sessions, and with P04 held out (the policy scored
-    on P04 as ``tlfd evaluate`` does). Held out, half the skills are then seen with one child
-    only, six trials each, and two similar skills are often taught to different children."""
+    on P04 as ``tlfd evaluate`` does), also with the count of skills given (as a therapist
+    may tell the Repair page). Held out, half the skills are then seen with one child only,
+    six trials each, and two similar skills are often taught to different children."""
     print("== each child their own targets (6 of 12 skills) / every child every skill")
     rows: dict[str, list[tuple[float, float, float]]] = {}
     policy: dict[str, list[float]] = {}
@@ -257,19 +258,23 @@ def child_targets(embedder: PhraseEmbedder) -> None:
             _learn_row(rows, str(seed), kind, demos, embedder)
             train = [d for d in demos if d.session.participant != "P04"]
             test = [d for d in demos if d.session.participant == "P04"]
-            r = evaluate(train=train, test=test, embedder=embedder)
-            held = f"{kind}, P04 held out"
-            rows.setdefault(held, []).append(
-                (r["segmentation"]["f1"], r["skills"]["accuracy"], r["behaviors"]["accuracy"])
-            )
-            policy.setdefault(held, []).append(r["policy"]["all"]["all"]["accuracy"])
-            print(
-                f"{seed}, {held}: skills acc {r['skills']['accuracy']:.3f} "
-                f"n={r['skills']['clusters']}/{r['skills']['true_labels']} | behaviors acc "
-                f"{r['behaviors']['accuracy']:.3f} | policy on P04 "
-                f"{policy[held][-1]:.3f} (gestural {r['policy']['gestural']['all']['accuracy']:.3f})",
-                flush=True,
-            )
+            taught = len({t["skill"] for d in train for t in d.annotations["trials"]})
+            # the count given: what a therapist can tell the Repair page
+            for how, params in (("", None), (", count given", LearningParams(n_skills=taught))):
+                r = evaluate(train=train, test=test, embedder=embedder, learning_params=params)
+                held = f"{kind}, P04 held out{how}"
+                rows.setdefault(held, []).append(
+                    (r["segmentation"]["f1"], r["skills"]["accuracy"], r["behaviors"]["accuracy"])
+                )
+                policy.setdefault(held, []).append(r["policy"]["all"]["all"]["accuracy"])
+                gestural = r["policy"]["gestural"]["all"]["accuracy"]
+                print(
+                    f"{seed}, {held}: skills acc {r['skills']['accuracy']:.3f} "
+                    f"n={r['skills']['clusters']}/{r['skills']['true_labels']} | behaviors acc "
+                    f"{r['behaviors']['accuracy']:.3f} | policy on P04 "
+                    f"{policy[held][-1]:.3f} (gestural {gestural:.3f})",
+                    flush=True,
+                )
     _print_means(rows)
     for kind, v in policy.items():
         print(f"mean over {len(v)} datasets, {kind}: policy {np.mean(v):.3f}")
