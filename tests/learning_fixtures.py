@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 from collections.abc import Sequence
@@ -82,3 +83,20 @@ def make_trial(
         child_rate_hz=rate_hz,
         robot_phrases=tuple(Phrase(s, e, t) for s, e, t in phrases),
     )
+
+
+def word_by_word(phrases: Sequence[Phrase], *, gap_s: float) -> list[Phrase]:
+    """``phrases`` as a recogniser that reports every word as its own phrase, ``gap_s`` apart
+    (less where a phrase is too short for it), spread over each phrase's span."""
+    words = []
+    for p in phrases:
+        w = p.text.split()
+        gap = min(gap_s, 0.5 * (p.end - p.start) / max(len(w) - 1, 1))
+        each = (p.end - p.start - gap * (len(w) - 1)) / len(w)
+        words += [
+            dataclasses.replace(
+                p, start=p.start + k * (each + gap), end=p.start + k * (each + gap) + each, text=t
+            )
+            for k, t in enumerate(w)
+        ]
+    return words

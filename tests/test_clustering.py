@@ -36,7 +36,7 @@ from backend.learning.refinements import (
     split_by_opening,
     worded_like,
 )
-from tests.learning_fixtures import bump, make_trial
+from tests.learning_fixtures import bump, make_trial, word_by_word
 
 
 def test_behavior_distances_are_the_mean_over_member_pairs() -> None:
@@ -1368,29 +1368,16 @@ def test_trials_lost_to_the_tracker_keep_their_skills(small_dataset, embedder) -
     assert s["skills"]["clusters"] >= 10
 
 
-def _word_by_word(demo, *, gap_s: float):
-    """``demo`` as a recogniser that reports every word as its own phrase, ``gap_s`` apart."""
-    words = []
-    for p in demo.robot_phrases:
-        w = p.text.split()
-        gap = min(gap_s, 0.5 * (p.end - p.start) / max(len(w) - 1, 1))
-        each = (p.end - p.start - gap * (len(w) - 1)) / len(w)
-        words += [
-            dataclasses.replace(
-                p, start=p.start + k * (each + gap), end=p.start + k * (each + gap) + each, text=t
-            )
-            for k, t in enumerate(w)
-        ]
-    return dataclasses.replace(demo, robot_phrases=words)
-
-
 def test_a_recogniser_that_reports_words_is_joined_by_the_gap(small_dataset, embedder) -> None:
     # Every utterance cut into words 0.1 s apart: no phrase is a complete utterance, so the
     # typicality of joins means nothing and the gap alone joins them. Measured: F1 / skills
     # 0.974 / 0.969 against 0.985 / 0.985 as recognised; each word stayed an action before
     # (0.289 / 0.084).
     demos = small_dataset
-    words = [_word_by_word(d, gap_s=0.1) for d in demos]
+    words = [
+        dataclasses.replace(d, robot_phrases=word_by_word(d.robot_phrases, gap_s=0.1))
+        for d in demos
+    ]
     assert sum(len(d.robot_phrases) for d in words) > 2 * sum(len(d.robot_phrases) for d in demos)
     trials = [t for d in words for t in trial_recordings(d)]
     res = learn_behavior_model(trials, embedder=embedder)

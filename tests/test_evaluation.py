@@ -21,6 +21,7 @@ from backend.learning.evaluation import (
 from backend.learning.metrics import true_actions
 from backend.learning.policy import PolicyParams
 from backend.learning.recordings import BehaviorModel
+from tests.learning_fixtures import word_by_word
 from tests.policy_fixtures import *  # noqa: F403
 
 CELLS = ("all", "certain", "uncertain")
@@ -114,22 +115,6 @@ def test_state_windows_follow_the_spec(oracle_run, test_demos) -> None:
         assert r["window_s"][1] == pytest.approx(min(end, prev.end_s + 6.0), abs=1e-3)
 
 
-def _child_word_by_word(demo: Demonstration, *, gap_s: float) -> Demonstration:
-    """``demo`` as a recogniser that reports each of the child's words alone, ``gap_s`` apart."""
-    words = []
-    for p in demo.child_phrases:
-        w = p.text.split()
-        gap = min(gap_s, 0.5 * (p.end - p.start) / max(len(w) - 1, 1))
-        each = (p.end - p.start - gap * (len(w) - 1)) / len(w)
-        words += [
-            dataclasses.replace(
-                p, start=p.start + k * (each + gap), end=p.start + k * (each + gap) + each, text=t
-            )
-            for k, t in enumerate(w)
-        ]
-    return dataclasses.replace(demo, child_phrases=words)
-
-
 def test_a_childs_words_reported_one_by_one_are_read_as_the_utterance(
     oracle_run, train_demos, test_demos, oracle, embedder
 ) -> None:
@@ -138,7 +123,7 @@ def test_a_childs_words_reported_one_by_one_are_read_as_the_utterance(
     # policy 0.846 before joining, 0.872 as recognised and now).
     _, records = oracle_run
     demo = test_demos[0]
-    words = _child_word_by_word(demo, gap_s=0.1)
+    words = dataclasses.replace(demo, child_phrases=word_by_word(demo.child_phrases, gap_s=0.1))
     assert len(words.child_phrases) > len(demo.child_phrases)
     cut: list[dict] = []
     evaluate(train=train_demos, test=[words], model=oracle, embedder=embedder, decisions=cut.append)
