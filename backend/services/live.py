@@ -68,7 +68,7 @@ from backend.demonstrations.bundle import (
     Phrase,
     SessionInfo,
 )
-from backend.learning.recordings import CHILD_PHRASE_GAP_S, joined_phrase
+from backend.learning.recordings import child_utterances
 from backend.learning.states import END, PolicyInputError
 from backend.live import protocol as wire
 from backend.services import policy as policy_service
@@ -583,14 +583,14 @@ class LiveRuntime:
 
     async def hear(self, phrase: dict[str, Any], *, timed: bool = True) -> None:
         """Add a participant's phrase to the response window, embedded as it arrives (cached by
-        text) so a suggestion needs no model call. A fragment of the utterance before it (less
-        than ``CHILD_PHRASE_GAP_S`` after it, a recogniser reporting word by word) is joined to
-        it and the joined text embedded, as :func:`child_utterances` joins a recording. An
-        untimed phrase (``timed`` False: its start is a guess) is never joined."""
-        last = self.window_phrases[-1] if self.window_phrases else None
-        if timed and last is not None and 0 <= phrase["start"] - last["end"] < CHILD_PHRASE_GAP_S:
-            j = joined_phrase([_phrase_of(last), _phrase_of(phrase)])
-            heard = {"start": j.start, "end": j.end, "text": j.text}
+        text) so a suggestion needs no model call. A fragment of the utterance before it (a
+        recogniser reporting word by word) is joined to it by :func:`child_utterances`, the
+        rule a recording is read by, and the joined text embedded. An untimed phrase
+        (``timed`` False: its start is a guess) is never joined."""
+        last = self.window_phrases[-1] if timed and self.window_phrases else None
+        one = child_utterances([_phrase_of(last), _phrase_of(phrase)]) if last else []
+        if len(one) == 1:  # the one rule recordings are read by
+            heard = {"start": one[0].start, "end": one[0].end, "text": one[0].text}
         else:
             heard, last = phrase, None
         emb = await asyncio.to_thread(self.hub.embedder.embed, [heard["text"]])
