@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -20,6 +19,7 @@ from backend.db.session import session_scope
 from backend.demonstrations import bundle_to_dict, read_bundle
 from backend.services import sessions as service
 from backend.simulation import simulate_dataset
+from tests.servers import free_ports
 
 
 @pytest.fixture(scope="module")
@@ -75,20 +75,14 @@ def test_simulate_then_import_cli(tmp_path: Path, capsys) -> None:
         assert bundle_to_dict(read_bundle(original)) == bundle_to_dict(read_bundle(exported))
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.mark.slow
 def test_tlfd_demo_serves_the_bundled_dataset(tmp_path: Path) -> None:
-    port = _free_port()
+    port, bridge_port, viser_port = free_ports(3)
     env = {
         **os.environ,
         "TLFD_DATA_DIR": str(tmp_path / "data"),
-        "TLFD_BRIDGE_PORT": str(_free_port()),
-        "TLFD_VISER_PORT": str(_free_port()),
+        "TLFD_BRIDGE_PORT": str(bridge_port),
+        "TLFD_VISER_PORT": str(viser_port),
     }
     env.pop("DATABASE_URL", None)
     env["TLFD_ADMIN_PASSWORD"] = "demo-password"
@@ -130,7 +124,8 @@ def test_tlfd_demo_serves_the_bundled_dataset(tmp_path: Path) -> None:
             time.sleep(0.2)
         assert robot["connected"] and robot["robot"], robot
     finally:
-        os.kill(proc.pid, signal.SIGTERM)
+        if proc.poll() is None:  # a server that already exited has told why above
+            os.kill(proc.pid, signal.SIGTERM)
         try:
             out, _ = proc.communicate(timeout=15)
         except subprocess.TimeoutExpired:
